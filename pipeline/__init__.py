@@ -1,0 +1,3 @@
+"""Spectral Human pipeline framework: stages, config, content-addressed cache, runner, CLI."""
+
+CACHE_VERSION = 1

@@ -1,0 +1,243 @@
+"""Command line: ``python -m pipeline {run,status,show,gc,dvc,params} ...``.
+
+::
+
+    python -m pipeline run DATASET [--until STAGE] [--only SAMPLE ...] [--force STAGE]
+                                   [--dry-run] [-j N] [--set STAGE.KEY=VALUE ...]
+    python -m pipeline status DATASET        fresh / stale (and why) per stage and sample
+    python -m pipeline show DATASET SAMPLE   "stage/artifact<TAB>absolute path", one per line
+    python -m pipeline gc [--dry-run]        drop cache entries no dataset refers to
+    python -m pipeline dvc                   print the dvc.yaml generated from the registry
+    python -m pipeline params                print every stage's default parameters
+"""
+from __future__ import annotations
+
+import argparse
+import os
+import shutil
+import sys
+import time
+from pathlib import Path
+from typing import Any, Sequence
+
+from .cache import Cache
+from .config import load_config, write_defaults
+from .errors import PipelineError
+from .keys import ROOT
+from .progress import Progress
+from .runner import Plan, artifact_dirs, make_plan, run_plan
+from .stage import load_stages
+
+
+def _common(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--params", default=str(ROOT / "params.yaml"), help="config file (default: params.yaml)")
+    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="STAGE.KEY=VALUE",
+                   help="override one parameter (repeatable)")
+    p.add_argument("--cache", default=os.environ.get("SPECTRAL_CACHE", str(ROOT / "cache")),
+                   help="cache folder (default: cache/, or $SPECTRAL_CACHE)")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(prog="python -m pipeline", description=__doc__.split("\n")[0],
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    sub = ap.add_subparsers(dest="cmd", required=True)
+    r = sub.add_parser("run", help="run the stale stages of a dataset")
+    r.add_argument("dataset")
+    r.add_argument("--until", help="stop after this stage")
+    r.add_argument("--only", nargs="+", default=None, metavar="SAMPLE", help="only these samples")
+    r.add_argument("--force", action="append", default=[], metavar="STAGE",
+                   help="rerun this stage (and what follows) even if fresh")
+    r.add_argument("--dry-run", action="store_true", help="list what would run, run nothing")
+    r.add_argument("-j", "--jobs", type=int, default=1, help="parallel task processes")
+    _common(r)
+    s = sub.add_parser("status", help="fresh / stale per stage and sample")
+    s.add_argument("dataset")
+    s.add_argument("--until")
+    s.add_argument("--only", nargs="+", default=None)
+    _common(s)
+    sh = sub.add_parser("show", help="paths of every artifact of a sample")
+    sh.add_argument("dataset")
+    sh.add_argument("sample")
+    _common(sh)
+    g = sub.add_parser("gc", help="drop cache entries nothing refers to")
+    g.add_argument("--dry-run", action="store_true")
+    g.add_argument("--cache", default=os.environ.get("SPECTRAL_CACHE", str(ROOT / "cache")))
+    m = sub.add_parser("manifest", help="write {sample: {key, path}} of one stage (used by dvc.yaml)")
+    m.add_argument("dataset")
+    m.add_argument("stage")
+    m.add_argument("out")
+    _common(m)
+    sub.add_parser("dvc", help="print dvc.yaml generated from the stage registry")
+    sub.add_parser("params", help="print the default parameters of every stage")
+    return ap
+
+
+def _setup(args: argparse.Namespace) -> tuple[dict, dict, Any, list, Cache]:
+    from data.adapters import open_dataset
+
+    stages = load_stages()
+    params = load_config(stages, args.params, args.overrides)
+    adapter = open_dataset(args.dataset)
+    samples = adapter.samples()
+    if getattr(args, "only", None):
+        names = {s.name for s in samples}
+        unknown = [o for o in args.only if o not in names]
+        if unknown:
+            raise PipelineError(f"--only: unknown sample(s) {unknown} in {args.dataset}; samples are {sorted(names)}")
+        samples = [s for s in samples if s.name in args.only]
+    return stages, params, adapter, samples, Cache(args.cache)
+
+
+def _plan(args: argparse.Namespace, force: Sequence[str] = ()) -> tuple[dict, dict, Any, Plan, Cache]:
+    stages, params, adapter, samples, cache = _setup(args)
+    plan = make_plan(stages, params, samples, cache, adapter.name, until=getattr(args, "until", None), force=force)
+    return stages, params, adapter, plan, cache
+
+
+def cmd_status(args: argparse.Namespace) -> int:
+    stages, params, adapter, plan, cache = _plan(args)
+    samples = sorted({t.sample.name for t in plan.tasks.values()})
+    w = max([len(s) for s in samples] + [6])
+    print(f"dataset {args.dataset}: {len(samples)} samples, cache {cache.root}")
+    for s in samples:
+        for t in plan.for_sample(s):
+            print(f"{s:<{w}}  {t.stage:<12} {'fresh' if t.fresh else 'stale'}"
+                  + ("" if t.fresh else f"  ({t.reason})"))
+    n = len(plan.stale)
+    print(f"{n} of {len(plan.tasks)} tasks stale" if n else "all fresh")
+    return 0
+
+
+def cmd_show(args: argparse.Namespace) -> int:
+    args.only = [args.sample]
+    stages, params, adapter, plan, cache = _plan(args)
+    dirs = artifact_dirs(plan, cache, args.sample)
+    for t in plan.for_sample(args.sample):
+        if t.stage not in dirs:
+            print(f"# {t.stage}: not built ({t.reason})", file=sys.stderr)
+            continue
+        d = dirs[t.stage]
+        for f in sorted(d.rglob("*")):
+            if f.is_file():
+                print(f"{t.stage}/{f.relative_to(d)}\t{f}")
+    return 0
+
+
+def _report(plan: Plan, cache: Cache, adapter: Any) -> None:
+    """Build the dataset report when evaluation ran (or the report is missing)."""
+    if "evaluate" not in plan.stages:
+        return
+    try:
+        from stages.evaluate.report import build_report
+    except ModuleNotFoundError:
+        return
+    samples = sorted({t.sample.name for t in plan.tasks.values()})
+    entries = []
+    for s in samples:
+        dirs = artifact_dirs(plan, cache, s)
+        if "evaluate" in dirs:
+            entries.append({"sample": s, "dirs": dirs})
+    if not entries:
+        return
+    out = ROOT / "reports" / adapter.name
+    stamp = ",".join(e["dirs"]["evaluate"].name for e in entries)
+    if (out / "keys.txt").is_file() and (out / "keys.txt").read_text() == stamp:
+        print(f"report fresh: {out / 'index.html'}")
+        print((out / "summary.md").read_text() if (out / "summary.md").is_file() else "")
+        return
+    tmp = out.with_name(f".tmp-{adapter.name}-{os.getpid()}")
+    shutil.rmtree(tmp, ignore_errors=True)
+    tmp.mkdir(parents=True)
+    text = build_report(adapter.spec, entries, tmp)
+    (tmp / "keys.txt").write_text(stamp)
+    if out.exists():
+        old = out.with_name(f".old-{adapter.name}-{os.getpid()}")
+        os.rename(out, old)
+        os.rename(tmp, out)
+        shutil.rmtree(old, ignore_errors=True)
+    else:
+        os.rename(tmp, out)
+    print(text)
+    print(f"report: {out / 'index.html'}")
+
+
+def cmd_run(args: argparse.Namespace) -> int:
+    stages, params, adapter, plan, cache = _plan(args, force=args.force)
+    stale = plan.stale
+    if args.dry_run:
+        for t in stale:
+            print(f"would run {t.id:<40} {t.reason}")
+        print(f"{len(stale)} of {len(plan.tasks)} tasks would run" if stale else "all fresh: nothing to run")
+        return 0
+    if not stale:
+        print(f"all fresh: nothing to run ({len(plan.tasks)} tasks of {args.dataset} up to date)")
+    else:
+        for t in stale:
+            print(f"run {t.id:<40} {t.reason}")
+        bar = Progress(len(stale))
+        t0 = time.perf_counter()
+        result = run_plan(plan, stages, params, cache, jobs=args.jobs, progress=bar.update)
+        bar.close()
+        done = sum(t.state == "done" for t in result.ran)
+        cached = sum(t.state == "cached" for t in result.ran)
+        print(f"ran {done} task(s)" + (f", {cached} made meanwhile by another run" if cached else "")
+              + f" in {time.perf_counter() - t0:.1f} s")
+        if result.failed:
+            print(f"\n{len(result.failed)} task(s) failed or skipped:", file=sys.stderr)
+            for t in result.failed:
+                print(f"  {t.id}: {t.error}" + (f"\n    log: {t.log}" if t.state == "failed" else ""), file=sys.stderr)
+    last = plan.stages[-1]
+    print(f"\noutputs ({last} of each sample; all artifacts: python -m pipeline show {args.dataset} SAMPLE):")
+    for s in sorted({t.sample.name for t in plan.tasks.values()}):
+        t = plan.tasks[(s, last)]
+        print(f"  {s}\t{cache.artifact(last, t.key) if cache.exists(last, t.key) else '(not built)'}")
+    _report(plan, cache, adapter)
+    failed = [t for t in plan.tasks.values() if t.state in ("failed", "skipped")]
+    return 1 if failed else 0
+
+
+def cmd_manifest(args: argparse.Namespace) -> int:
+    from .io import write_json
+
+    args.until = args.stage
+    stages, params, adapter, plan, cache = _plan(args)
+    out = {t.sample.name: {"key": t.key, "path": str(cache.artifact(t.stage, t.key)),
+                           "built": cache.exists(t.stage, t.key)}
+           for t in plan.tasks.values() if t.stage == args.stage}
+    write_json(args.out, dict(sorted(out.items())))
+    return 0
+
+
+def cmd_gc(args: argparse.Namespace) -> int:
+    cache = Cache(args.cache)
+    dropped = cache.gc(dry_run=args.dry_run)
+    for p in dropped:
+        print(("would drop " if args.dry_run else "dropped ") + str(p))
+    print(f"{len(dropped)} cache entr{'y' if len(dropped) == 1 else 'ies'} {'to drop' if args.dry_run else 'dropped'}")
+    return 0
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        if args.cmd == "run":
+            return cmd_run(args)
+        if args.cmd == "status":
+            return cmd_status(args)
+        if args.cmd == "show":
+            return cmd_show(args)
+        if args.cmd == "gc":
+            return cmd_gc(args)
+        if args.cmd == "manifest":
+            return cmd_manifest(args)
+        if args.cmd == "dvc":
+            from .dvc import dvc_yaml
+            sys.stdout.write(dvc_yaml(load_stages()))
+            return 0
+        if args.cmd == "params":
+            sys.stdout.write(write_defaults(load_stages()))
+            return 0
+    except PipelineError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    return 2

@@ -1,0 +1,1 @@
+"""Kernels shared by several stages (renderer)."""

@@ -1,0 +1,1 @@
+"""Tiny stages for the framework tests (not part of the pipeline)."""
