@@ -1,0 +1,53 @@
+# Spectral Human — the two commands a user needs are `make reconstruct` and `make test`.
+# Both create .venv on first use (about a minute) and do nothing more while it is current.
+
+PYTHON  ?= python3
+VENV    := .venv
+PY      := $(VENV)/bin/python
+STAMP   := $(VENV)/.installed
+DATASET ?= synthetic
+JOBS    ?= 2
+UNTIL   ?=
+SET     ?=
+ARGS    ?=
+
+RUN_ARGS := $(DATASET) -j $(JOBS) $(if $(UNTIL),--until $(UNTIL)) $(foreach s,$(SET),--set $(s)) $(ARGS)
+
+.PHONY: all reconstruct status test test-fast bench train clean distclean venv
+
+all: reconstruct
+
+venv: $(STAMP)
+
+# torch first, pinned: it is the CPU build this machine keeps on disk (any other torch is a
+# CUDA download of several GB); then the project and its dependencies, editable.
+$(STAMP): pyproject.toml
+	@test -x $(PY) || $(PYTHON) -m venv $(VENV)
+	$(PY) -m pip install -q --disable-pip-version-check "torch==2.13.0"
+	$(PY) -m pip install -q --disable-pip-version-check -e ".[test]"
+	@touch $(STAMP)
+
+reconstruct: $(STAMP)
+	$(PY) -m pipeline run $(RUN_ARGS)
+
+status: $(STAMP)
+	$(PY) -m pipeline status $(DATASET)
+
+test: $(STAMP)
+	$(PY) -m pytest -q
+
+test-fast: $(STAMP)
+	$(PY) -m pytest -q -m "not slow"
+
+bench: $(STAMP)
+	@set -e; for b in bench/[a-z]*.py; do n=$$(basename $$b .py); \
+	  [ "$$n" = common ] && continue; echo "== bench/$$n.py"; $(PY) -m bench.$$n; done
+
+train: $(STAMP)
+	$(PY) -m stages.normals.train $(ARGS)
+
+clean:
+	rm -rf cache reports bench/results/*.json .pytest_cache
+
+distclean: clean
+	rm -rf $(VENV)
