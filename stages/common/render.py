@@ -1,0 +1,369 @@
+"""Ray-cast renderer: front/back normal maps, depth maps, masks and a shaded image of a mesh.
+
+One ray per pixel (``Camera.rays()``), cast with embree (``embreex``, the engine under trimesh's
+``RayMeshIntersector``, called directly: its float64 <-> float32 wrapping doubled the cost of
+a cast). Each ray is cast twice: once forwards from in front of the mesh (its first hit is the
+**front** surface) and once backwards from behind the mesh along the reversed ray (its first
+hit is the **farthest** hit along the original ray, the **back** surface). Embree returns the
+ray parameter and the barycentric coordinates of each hit; as trimesh does, the mesh is moved
+to its box corner and scaled to ~100 units first, so float32 precision does not depend on the
+units, and the ray parameter is then recomputed in float64 on the plane of the hit triangle::
+
+        camera / eye                                 front hit        back hit
+           o ----------------------------------------->| ............ |<------------ o
+           forward ray: first hit = nearest            |   (inside)   |   reversed ray from
+                                                       |              |   behind the mesh
+
+Both hits of pixel (v, u) lie on the same camera ray, so the front and back maps share one
+pixel grid (DESIGN §2). A pixel is in the mask when both casts hit; embree misses a grazing ray
+in one direction only very rarely, and such a pixel is dropped from both maps, so the front and
+back masks coincide pixel for pixel by construction.
+
+Normals are the mesh's **outward** normals (its winding), never flipped towards the viewer: on
+a closed, consistently wound mesh the front hit is where the ray enters (n_z > 0 in the camera
+frame) and the back hit where it leaves (n_z < 0). Smooth normals interpolate area-weighted
+vertex normals with the barycentric coordinates of the hit; ``smooth=False`` gives face normals.
+
+Depth follows the :mod:`pipeline.camera` conventions: orthographic maps hold the camera-frame
+z of the hit (front above back), perspective maps the positive distance along the optical axis.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from pipeline.camera import Camera
+
+
+# --------------------------------------------------------------------------- results
+@dataclass(frozen=True)
+class Render:
+    """What :meth:`Renderer.render` returns (all on the camera's (H, W) pixel grid).
+
+    Attributes
+    ----------
+    mask : (H, W) bool
+        Pixels whose ray hits the mesh; the front and back maps share it.
+    normal_front : (H, W, 3) float32
+        Unit normals of the nearest hit in the camera frame (x right, y up, z towards the
+        viewer); zeros outside the mask.
+    normal_back : (H, W, 3) float32
+        Unit normals of the farthest hit along the same ray, same frame; zeros outside.
+    depth_front, depth_back : (H, W) float32
+        Depth of the hits in the Camera conventions; NaN outside the mask.
+    face_front, face_back : (H, W) int64
+        Index of the hit triangle, -1 outside the mask.
+    color : (H, W, 3) uint8 or None
+        Vertex colours interpolated at the front hit (black outside), when the mesh has them.
+    """
+
+    mask: np.ndarray
+    normal_front: np.ndarray
+    normal_back: np.ndarray
+    depth_front: np.ndarray
+    depth_back: np.ndarray
+    face_front: np.ndarray
+    face_back: np.ndarray
+    color: np.ndarray | None = None
+
+
+# --------------------------------------------------------------------------- helpers
+def _mul(P: np.ndarray, M: np.ndarray) -> np.ndarray:
+    """``P @ M.T`` for (k, 3) P and (3, 3) M, by broadcasting. Measured here for 512² points:
+    ``@`` 0.06 s, ``np.dot`` 0.002 s on an idle machine but 0.2 s when its BLAS threads compete
+    with other processes, broadcasting a steady ~0.01 s."""
+    return P[:, 0:1] * M[:, 0] + P[:, 1:2] * M[:, 1] + P[:, 2:3] * M[:, 2]
+
+
+def _check_mesh(V: np.ndarray, F: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    V = np.asarray(V)
+    F = np.asarray(F)
+    if V.ndim != 2 or V.shape[1] != 3 or not np.issubdtype(V.dtype, np.number):
+        raise ValueError(f"V must be (n, 3) float, got {V.shape} {V.dtype}")
+    if F.ndim != 2 or F.shape[1] != 3 or not np.issubdtype(F.dtype, np.integer):
+        raise ValueError(f"F must be (m, 3) int, got {F.shape} {F.dtype}")
+    if len(V) == 0 or len(F) == 0:
+        raise ValueError(f"mesh must have vertices and faces, got {len(V)} vertices, {len(F)} faces")
+    if F.min() < 0 or F.max() >= len(V):
+        raise ValueError(f"F indexes vertices 0..{len(V) - 1}, got indices {F.min()}..{F.max()}")
+    if not np.all(np.isfinite(V)):
+        raise ValueError("V must be finite")
+    return V.astype(np.float64), F.astype(np.int64)
+
+
+def vertex_normals(V: np.ndarray, F: np.ndarray) -> np.ndarray:
+    """Area-weighted vertex normals (sum of the incident faces' cross products, normalised).
+
+    Parameters
+    ----------
+    V : (n, 3) float64
+    F : (m, 3) int64
+
+    Returns
+    -------
+    (n, 3) float64 unit normals, oriented by the winding of F (zeros at isolated vertices).
+    """
+    c = np.cross(V[F[:, 1]] - V[F[:, 0]], V[F[:, 2]] - V[F[:, 0]])  # |c| = 2 * area
+    N = np.zeros_like(V)
+    for k in range(3):
+        for j in range(3):
+            N[:, j] += np.bincount(F[:, k], weights=c[:, j], minlength=len(V))
+    nrm = np.linalg.norm(N, axis=1, keepdims=True)
+    return np.divide(N, nrm, out=np.zeros_like(N), where=nrm > 0)
+
+
+def _face_normals(V: np.ndarray, F: np.ndarray) -> np.ndarray:
+    c = np.cross(V[F[:, 1]] - V[F[:, 0]], V[F[:, 2]] - V[F[:, 0]])
+    nrm = np.linalg.norm(c, axis=1, keepdims=True)
+    return np.divide(c, nrm, out=np.zeros_like(c), where=nrm > 0)
+
+
+def _unit(a: np.ndarray) -> np.ndarray:
+    n = np.linalg.norm(a, axis=-1, keepdims=True)
+    return np.divide(a, n, out=np.zeros_like(a), where=n > 0)
+
+
+# --------------------------------------------------------------------------- renderer
+class Renderer:
+    """Ray-cast renderer of one mesh; builds the embree BVH once, renders any camera.
+
+    Parameters
+    ----------
+    V : (n, 3) float
+        Vertices in the world frame (the frame ``camera.world_to_camera`` maps from).
+    F : (m, 3) int
+        Triangles; their winding defines the outward normals.
+    colors : (n, 3) uint8 or None
+        Optional vertex colours, interpolated at the front hit into ``Render.color``.
+
+    Examples
+    --------
+    >>> r = Renderer(V, F)
+    >>> out = r.render(Camera.look_from_front(512, 512, V.min(0), V.max(0)))
+    """
+
+    def __init__(self, V: np.ndarray, F: np.ndarray, colors: np.ndarray | None = None):
+        from embreex import rtcore_scene
+        from embreex.mesh_construction import TriangleMesh
+
+        self.V, self.F = _check_mesh(V, F)
+        if colors is not None:
+            colors = np.asarray(colors)
+            if colors.ndim != 2 or colors.shape[0] != len(self.V) or colors.shape[1] < 3:
+                raise ValueError(f"colors must be ({len(self.V)}, 3) uint8, got {colors.shape} {colors.dtype}")
+            colors = colors[:, :3].astype(np.float64)
+        self.colors = colors
+        self.vertex_normals = vertex_normals(self.V, self.F)
+        self.face_normals = _face_normals(self.V, self.F)
+        # embree works in float32: shift the mesh to its box corner and scale it to ~100 units,
+        # as trimesh's RayMeshIntersector does, so that precision does not depend on the units
+        self._origin = self.V.min(axis=0)
+        self._scale = 100.0 / max(float(np.ptp(self.V, axis=0).max()), 1e-12)
+        self._scene = rtcore_scene.EmbreeScene()
+        TriangleMesh(scene=self._scene, vertices=((self.V - self._origin) * self._scale).astype(np.float32),
+                     indices=self.F.astype(np.int32))
+
+    # ------------------------------------------------------------------ casting
+    def _cast(self, o: np.ndarray, d: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """First hits of world rays ``o + t d`` (d need not be unit).
+
+        Returns
+        -------
+        face : (k,) int64, -1 for a miss
+        t : (k,) float64, the world ray parameter of the hit
+        w : (k, 3) float64 barycentric weights of the hit in its triangle
+        """
+        os_ = np.ascontiguousarray((o - self._origin) * self._scale, dtype=np.float32)
+        ds = np.ascontiguousarray(d, dtype=np.float32)
+        res = self._scene.run(os_, ds, output=1)
+        face = np.asarray(res["primID"]).astype(np.int64)
+        face[np.asarray(res["geomID"]) < 0] = -1
+        u = np.asarray(res["u"], np.float64)
+        v = np.asarray(res["v"], np.float64)
+        t = np.asarray(res["tfar"], np.float64) / self._scale
+        # refine t in float64 on the plane of the hit triangle (embree's float32 t is ~1e-5 off)
+        k = np.flatnonzero(face >= 0)
+        n = self.face_normals[face[k]]
+        den = np.einsum("ij,ij->i", n, d[k])
+        ok = np.abs(den) > 1e-12 * np.linalg.norm(d[k], axis=1)
+        t_plane = np.einsum("ij,ij->i", n, self.V[self.F[face[k], 0]] - o[k]) / np.where(ok, den, 1.0)
+        t[k] = np.where(ok, t_plane, t[k])
+        return face, t, np.stack([1.0 - u - v, u, v], axis=1)
+
+    def _rays(self, camera: Camera) -> dict[str, np.ndarray]:
+        """Forward and reversed rays of every pixel in both frames.
+
+        Returns camera-frame origins ``oc_f``, ``oc_b`` and direction ``dc`` (forward rays run
+        along ``dc``, reversed ones along ``-dc``) and their world images ``ow_f``, ``ow_b``,
+        ``dw = A^-1 dc`` (not normalised), so that a world point ``ow + t dw`` is the camera
+        point ``oc + t dc`` for the same t, for any affine ``world_to_camera`` (A, b).
+        """
+        o, d = camera.rays()
+        T = camera.T
+        A, b = T[:3, :3], T[:3, 3]
+        Ainv = np.linalg.inv(A)
+        Vc = _mul(self.V, A) + b  # mesh in the camera frame
+        ext = float(np.linalg.norm(Vc.max(0) - Vc.min(0))) + 1e-9
+        if camera.projection == "orthographic":
+            oc_f = o.copy()
+            oc_f[:, 2] = Vc[:, 2].max() + 0.01 * ext
+            oc_b = o.copy()
+            oc_b[:, 2] = Vc[:, 2].min() - 0.01 * ext
+            ow_f = _mul(oc_f - b, Ainv)
+            ow_b = ow_f + (oc_b[0, 2] - oc_f[0, 2]) * Ainv[:, 2][None, :]
+        else:
+            far = float(np.linalg.norm(Vc, axis=1).max()) + 0.01 * ext
+            oc_f = o
+            oc_b = o + far * d
+            ow_f = np.broadcast_to(_mul(oc_f[:1] - b, Ainv), o.shape)
+            ow_b = _mul(oc_b - b, Ainv)
+        return dict(oc_f=oc_f, oc_b=oc_b, dc=d, ow_f=ow_f, ow_b=ow_b, dw=_mul(d, Ainv), Ainv=Ainv)
+
+    def render(self, camera: Camera, smooth: bool = True) -> Render:
+        """Render front and back maps through ``camera``.
+
+        Parameters
+        ----------
+        camera : Camera
+            Orthographic or perspective; any resolution.
+        smooth : bool
+            Interpolated area-weighted vertex normals (default) or face normals.
+
+        Returns
+        -------
+        Render
+        """
+        H, W = camera.height, camera.width
+        R = self._rays(camera)
+        dw, Ainv = R["dw"], R["Ainv"]
+        casts = {"front": self._cast(R["ow_f"], dw), "back": self._cast(R["ow_b"], -dw)}
+        hit = (casts["front"][0] >= 0) & (casts["back"][0] >= 0)
+        idx = np.flatnonzero(hit)
+        out = {}
+        for side, sgn in (("front", 1.0), ("back", -1.0)):
+            face, t, w = (a[idx] for a in casts[side])
+            if smooth:
+                nw = np.einsum("ij,ijk->ik", w, self.vertex_normals[self.F[face]])
+            else:
+                nw = self.face_normals[face]
+            nc = _unit(_mul(nw, Ainv.T))  # normals transform with the inverse transpose: n_c = A^-T n_w
+            zc = R["oc_" + side[0]][idx, 2] + sgn * t * R["dc"][idx, 2]
+            depth = zc if camera.projection == "orthographic" else -zc
+            nmap = np.zeros((H * W, 3), np.float32)
+            nmap[idx] = nc
+            dmap = np.full(H * W, np.nan, np.float32)
+            dmap[idx] = depth
+            fmap = np.full(H * W, -1, np.int64)
+            fmap[idx] = face
+            out[side] = (nmap.reshape(H, W, 3), dmap.reshape(H, W), fmap.reshape(H, W))
+            if side == "front" and self.colors is not None:
+                col = np.zeros((H * W, 3), np.uint8)
+                c = np.einsum("ij,ijk->ik", np.clip(w, 0, 1), self.colors[self.F[face]])
+                col[idx] = np.clip(c + 0.5, 0, 255).astype(np.uint8)
+                out["color"] = col.reshape(H, W, 3)
+        return Render(mask=hit.reshape(H, W), normal_front=out["front"][0], normal_back=out["back"][0],
+                      depth_front=out["front"][1], depth_back=out["back"][1],
+                      face_front=out["front"][2], face_back=out["back"][2], color=out.get("color"))
+
+
+def render(V: np.ndarray, F: np.ndarray, camera: Camera, smooth: bool = True,
+           colors: np.ndarray | None = None) -> Render:
+    """One-call form of :class:`Renderer` (builds the BVH, renders once)."""
+    return Renderer(V, F, colors).render(camera, smooth=smooth)
+
+
+def render_reference(V: np.ndarray, F: np.ndarray, camera: Camera) -> Render:
+    """Slow, obviously-correct reference: every hit along every ray (``intersects_location`` with
+    ``multiple_hits``), nearest = front, farthest = back; face normals. For tests and benchmarks."""
+    import trimesh
+    from trimesh.ray.ray_pyembree import RayMeshIntersector
+
+    V, F = _check_mesh(V, F)
+    H, W = camera.height, camera.width
+    o, d = camera.rays()
+    T = camera.T
+    A, t = T[:3, :3], T[:3, 3]
+    Ainv = np.linalg.inv(A)
+    ow, dw = _mul(o - t, Ainv), _unit(_mul(d, Ainv))
+    mesh = trimesh.Trimesh(V, F, process=False, validate=False)
+    loc, ray, tri = RayMeshIntersector(mesh).intersects_location(ow, dw, multiple_hits=True)
+    s = np.einsum("ij,ij->i", loc - ow[ray], dw[ray])  # distance along the ray
+    fn = _face_normals(V, F)
+    mask = np.zeros(H * W, bool)
+    mask[ray] = True
+    res = {}
+    for side, pick in (("front", np.argmin), ("back", np.argmax)):
+        nmap = np.zeros((H * W, 3), np.float32)
+        dmap = np.full(H * W, np.nan, np.float32)
+        fmap = np.full(H * W, -1, np.int64)
+        order = np.lexsort((s if pick is np.argmin else -s, ray))
+        r_sorted = ray[order]
+        first = order[np.r_[True, r_sorted[1:] != r_sorted[:-1]]]
+        Pc = _mul(loc[first], A) + t
+        dmap[ray[first]] = Pc[:, 2] if camera.projection == "orthographic" else -Pc[:, 2]
+        fmap[ray[first]] = tri[first]
+        nmap[ray[first]] = _unit(_mul(fn[tri[first]], Ainv.T))
+        res[side] = (nmap.reshape(H, W, 3), dmap.reshape(H, W), fmap.reshape(H, W))
+    return Render(mask=mask.reshape(H, W), normal_front=res["front"][0], normal_back=res["back"][0],
+                  depth_front=res["front"][1], depth_back=res["back"][1],
+                  face_front=res["front"][2], face_back=res["back"][2])
+
+
+# --------------------------------------------------------------------------- images
+def shade(render: Render, light: tuple[float, float, float] = (0.3, 0.4, 1.0), albedo: float = 0.7,
+          colors: np.ndarray | None = None, ambient: float = 0.15) -> np.ndarray:
+    """Lambertian shading of the front surface under one fixed directional light.
+
+    ``I = c * (ambient + (1 - ambient) * max(0, n . l))`` per pixel, with ``c`` the albedo
+    colour: ``colors`` if given, else ``render.color`` (vertex colours) when present, else the
+    grey ``albedo``. Background black.
+
+    Parameters
+    ----------
+    render : Render
+    light : (3,) float
+        Direction towards the light in the camera frame (normalised here).
+    albedo : float in [0, 1]
+        Grey albedo used when there are no colours.
+    colors : (H, W, 3) uint8 or None
+        Per-pixel albedo colours.
+    ambient : float in [0, 1]
+
+    Returns
+    -------
+    (H, W, 3) uint8
+    """
+    n = render.normal_front
+    H, W = render.mask.shape
+    l = np.asarray(light, np.float64)
+    if l.shape != (3,) or not np.linalg.norm(l) > 0:
+        raise ValueError(f"light must be a non-zero (3,) vector, got {l!r}")
+    l = l / np.linalg.norm(l)
+    lam = np.clip(n[..., 0] * l[0] + n[..., 1] * l[1] + n[..., 2] * l[2], 0.0, None)
+    I = ambient + (1.0 - ambient) * lam
+    if colors is None:
+        colors = render.color
+    if colors is not None:
+        colors = np.asarray(colors)
+        if colors.shape != (H, W, 3):
+            raise ValueError(f"colors must be ({H}, {W}, 3) uint8, got {colors.shape} {colors.dtype}")
+        c = colors.astype(np.float64) / 255.0
+    else:
+        c = np.full((H, W, 3), float(albedo))
+    img = np.clip(c * I[..., None] * 255.0 + 0.5, 0, 255).astype(np.uint8)
+    img[~render.mask] = 0
+    return img
+
+
+def normal_image(V: np.ndarray, F: np.ndarray, camera: Camera, smooth: bool = True) -> np.ndarray:
+    """The evaluation normal image of DESIGN §4: front normals mapped to [0, 1], background 0.
+
+    Returns
+    -------
+    (H, W, 3) float32, ``(n + 1) / 2`` inside the mask, 0 outside.
+    """
+    r = render(V, F, camera, smooth=smooth)
+    img = (r.normal_front + 1.0) * 0.5
+    img[~r.mask] = 0.0
+    return img.astype(np.float32)

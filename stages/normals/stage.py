@@ -1,0 +1,194 @@
+"""Stage ``normals``: front and back normal maps on one pixel grid (DESIGN §2).
+
+Sources (``normals.source``)::
+
+    render   oracle maps ray-cast from the ground-truth scan gt.ply (evaluates the geometric
+             stages on their own; needs a mesh sample)
+    files    the maps that came with the sample (prepare's normal_front_in.exr /
+             normal_back_in.exr), resampled to the resolution: normals bilinear (area when
+             shrinking) and renormalised, masks nearest
+    network  stages.normals.infer.predict_normals(image, mask, body_front, body_back, checkpoint),
+             with the body prior's normals rendered from body.ply through the same camera
+
+Every map is written at ``resolution`` rows; the camera is prepare's camera rescaled to it
+(same field of view, pixel size / focal length scaled), written as camera.json. Outputs::
+
+    normal_front.exr, normal_back.exr   float32 "RGB", camera frame, zeros outside the mask
+    normal_front.png, normal_back.png   previews in the ICON RGBA form, RGB = (n + 1) / 2
+    mask_front.png, mask_back.png
+    camera.json
+    preview.png                          front | back side by side
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Literal
+
+import numpy as np
+
+from pipeline.camera import Camera
+from pipeline.errors import ConfigError, InputError
+from pipeline.io import (normals_to_png, read_exr_channel, read_mask, read_ply, read_png, write_exr, write_json,
+                         write_mask, write_png)
+from pipeline.stage import Inputs, stage
+from stages.common.render import Renderer
+
+
+@dataclass(frozen=True)
+class NormalsParams:
+    """The ``normals:`` section of params.yaml."""
+
+    source: Literal["render", "files", "network"] = "render"
+    resolution: int = 512          # rows of the maps; columns follow the image's aspect ratio
+    checkpoint: str = ""           # network weights (source=network)
+    smooth_normals: bool = True    # interpolated vertex normals (else face normals) when rendering
+
+
+def rescale_camera(cam: Camera, height: int) -> Camera:
+    """``cam`` resampled to ``height`` rows (width by the aspect ratio), same field of view.
+
+    Pixel centres sit at integer coordinates, so a principal point c maps to
+    ``(c + 0.5) * s - 0.5``; an orthographic pixel size is divided by the scale s.
+    """
+    if height < 1:
+        raise ValueError(f"height must be positive, got {height}")
+    W2 = max(1, int(round(cam.width * height / cam.height)))
+    sx, sy = W2 / cam.width, height / cam.height
+    if cam.projection == "orthographic":
+        return Camera(width=W2, height=height, projection="orthographic", pixel_size=cam.pixel_size / sy,
+                      center=cam.center, world_to_camera=cam.world_to_camera)
+    K = cam.Kmat
+    K2 = ((K[0, 0] * sx, K[0, 1] * sx, (K[0, 2] + 0.5) * sx - 0.5),
+          (0.0, K[1, 1] * sy, (K[1, 2] + 0.5) * sy - 0.5), (0.0, 0.0, 1.0))
+    return Camera(width=W2, height=height, projection="perspective", K=K2, world_to_camera=cam.world_to_camera)
+
+
+def resample_normals(n: np.ndarray, mask: np.ndarray, width: int, height: int) -> tuple[np.ndarray, np.ndarray]:
+    """Resample a normal map and its mask to (height, width).
+
+    Parameters
+    ----------
+    n : (H, W, 3) float32, zeros outside ``mask``
+    mask : (H, W) bool
+
+    Returns
+    -------
+    normals : (height, width, 3) float32, unit inside the mask, zeros outside
+    mask : (height, width) bool (nearest; pixels whose resampled normal vanishes are dropped)
+    """
+    import cv2
+
+    if n.ndim != 3 or n.shape[2] != 3 or mask.shape != n.shape[:2]:
+        raise ValueError(f"normals must be (H, W, 3) with an (H, W) mask, got {n.shape} and {mask.shape}")
+    if n.shape[:2] == (height, width):
+        m2, n2 = mask.copy(), n.astype(np.float32).copy()
+    else:
+        shrink = width < n.shape[1] or height < n.shape[0]
+        interp = cv2.INTER_AREA if shrink else cv2.INTER_LINEAR
+        n0 = np.where(mask[..., None], n, 0.0).astype(np.float32)
+        n2 = cv2.resize(n0, (width, height), interpolation=interp)
+        m2 = cv2.resize(mask.astype(np.uint8), (width, height), interpolation=cv2.INTER_NEAREST) > 0
+    length = np.linalg.norm(n2, axis=2)
+    m2 &= length > 1e-3
+    out = np.zeros((height, width, 3), np.float32)
+    out[m2] = n2[m2] / length[m2][:, None]
+    return out, m2
+
+
+def _resize_image(img: np.ndarray, width: int, height: int) -> np.ndarray:
+    import cv2
+
+    if img.shape[:2] == (height, width):
+        return img
+    interp = cv2.INTER_AREA if width < img.shape[1] else cv2.INTER_LINEAR
+    return cv2.resize(img, (width, height), interpolation=interp)
+
+
+def _from_render(prep: Path, cam: Camera, params: NormalsParams):
+    gt = prep / "gt.ply"
+    if not gt.is_file():
+        raise InputError(gt, "normals.source=render needs the ground-truth scan gt.ply, which this sample has not "
+                             "(an images: sample?); use normals.source=files or network")
+    mesh = read_ply(gt)
+    r = Renderer(mesh.V, mesh.F).render(cam, smooth=params.smooth_normals)
+    return r.normal_front, r.normal_back, r.mask, r.mask
+
+
+def _from_files(prep: Path, cam: Camera):
+    maps, masks = [], []
+    for side in ("front", "back"):
+        p = prep / f"normal_{side}_in.exr"
+        if not p.is_file():
+            raise InputError(p, f"normals.source=files needs the sample's {side} normal map (NAME_normal_{side}.png "
+                                f"or .exr beside the image); none came with it")
+        n = read_exr_channel(p, "RGB")
+        m = np.linalg.norm(n, axis=2) > 0.5
+        n2, m2 = resample_normals(n, m, cam.width, cam.height)
+        maps.append(n2)
+        masks.append(m2)
+    return maps[0], maps[1], masks[0], masks[1]
+
+
+def _from_network(prep: Path, cam: Camera, params: NormalsParams):
+    import cv2
+
+    body = prep / "body.ply"
+    if not body.is_file():
+        raise InputError(body, "normals.source=network needs the body prior body.ply (NAME_body.* beside the "
+                               "sample), which this sample has not")
+    from stages.normals.infer import predict_normals
+
+    H, W = cam.height, cam.width
+    image = _resize_image(read_png(prep / "image.png")[..., :3], W, H)
+    mask = cv2.resize(read_mask(prep / "mask.png").astype(np.uint8), (W, H), interpolation=cv2.INTER_NEAREST) > 0
+    b = read_ply(body)
+    rb = Renderer(b.V, b.F).render(cam, smooth=params.smooth_normals)
+    nf, nb = predict_normals(image, mask, rb.normal_front, rb.normal_back, params.checkpoint)
+    out = []
+    for name, n in (("front", nf), ("back", nb)):
+        n = np.asarray(n, np.float32)
+        if n.shape != (H, W, 3):
+            raise ValueError(f"predict_normals {name} must be ({H}, {W}, 3) float, got {n.shape} {n.dtype}")
+        n = np.nan_to_num(n)
+        length = np.linalg.norm(n, axis=2, keepdims=True)
+        n = np.divide(n, length, out=np.zeros_like(n), where=length > 1e-6)
+        n[~mask] = 0.0
+        out.append(n)
+    return out[0], out[1], mask, mask
+
+
+def preview_pair(front: np.ndarray, back: np.ndarray, mask_front: np.ndarray, mask_back: np.ndarray) -> np.ndarray:
+    """(H, 2W + 4, 3) uint8 preview: front | back, RGB = (n + 1) / 2, black background, grey divider."""
+    a = normals_to_png(front, mask_front)[..., :3]
+    b = normals_to_png(back, mask_back)[..., :3]
+    sep = np.full((a.shape[0], 4, 3), 128, np.uint8)
+    return np.concatenate([a, sep, b], axis=1)
+
+
+@stage(name="normals", after=("prepare",), params=NormalsParams,
+       outputs=("normal_front.exr", "normal_back.exr", "mask_front.png", "mask_back.png", "normal_front.png",
+                "normal_back.png", "camera.json", "preview.png"))
+def run(inputs: Inputs, params: NormalsParams, out: Path) -> None:
+    """Front and back normal maps from the oracle render, the sample's files, or a network."""
+    if params.resolution < 8:
+        raise ConfigError(f"normals.resolution must be >= 8, got {params.resolution}")
+    prep = inputs["prepare"]
+    cam = rescale_camera(Camera.load(prep / "camera.json"), params.resolution)
+    if params.source == "render":
+        nf, nb, mf, mb = _from_render(prep, cam, params)
+    elif params.source == "files":
+        nf, nb, mf, mb = _from_files(prep, cam)
+    elif params.source == "network":
+        nf, nb, mf, mb = _from_network(prep, cam, params)
+    else:
+        raise ConfigError(f"normals.source must be render, files or network, got {params.source!r}")
+    if not mf.any() or not mb.any():
+        raise InputError(prep, f"normals.source={params.source} gives an empty mask at {cam.width}x{cam.height}")
+    for side, n, m in (("front", nf, mf), ("back", nb, mb)):
+        n = np.where(m[..., None], n, 0.0).astype(np.float32)
+        write_exr(out / f"normal_{side}.exr", {"RGB": n})
+        write_png(out / f"normal_{side}.png", normals_to_png(n, m))
+        write_mask(out / f"mask_{side}.png", m)
+    write_json(out / "camera.json", cam.to_json())
+    write_png(out / "preview.png", preview_pair(nf, nb, mf, mb))

@@ -1,0 +1,222 @@
+"""Renderer against closed forms on a sphere and against the slow multiple-hit reference."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import trimesh
+
+from pipeline.camera import Camera
+from stages.common.render import Renderer, normal_image, render, render_reference, shade, vertex_normals
+
+R = 0.8
+
+
+@pytest.fixture(scope="module")
+def sphere():
+    m = trimesh.creation.icosphere(subdivisions=5, radius=R)
+    return np.asarray(m.vertices), np.asarray(m.faces)
+
+
+def _angle_deg(a, b):
+    return np.degrees(np.arccos(np.clip((a * b).sum(-1), -1.0, 1.0)))
+
+
+def _perspective(W, H, D, f):
+    T = np.eye(4)
+    T[2, 3] = -D  # world origin at depth D in front of the eye
+    K = ((f, 0.0, (W - 1) / 2), (0.0, f, (H - 1) / 2), (0.0, 0.0, 1.0))
+    return Camera(width=W, height=H, projection="perspective", K=K, world_to_camera=tuple(map(tuple, T.tolist())))
+
+
+def test_sphere_orthographic_closed_form(sphere):
+    V, F = sphere
+    cam = Camera(256, 256, pixel_size=2.2 * R / 256)
+    r = Renderer(V, F).render(cam)
+    x, y = cam.pixel_xy()
+    rho2 = (x ** 2 + y ** 2) / R ** 2
+    # mask: every pixel well inside the disc, none outside it
+    assert r.mask[rho2 < 0.98].all() and not r.mask[rho2 > 1.0].any()
+    z = R * np.sqrt(np.clip(1 - rho2, 0, None))
+    m = r.mask
+    nf = np.stack([x, y, z], -1) / R
+    nb = np.stack([x, y, -z], -1) / R
+    assert _angle_deg(r.normal_front, nf)[m].mean() < 0.5
+    assert _angle_deg(r.normal_back, nb)[m].mean() < 0.5
+    err_f = np.abs(r.depth_front - z)
+    err_b = np.abs(r.depth_back + z)
+    assert err_f[m].mean() < 0.005 * R and err_b[m].mean() < 0.005 * R
+    inner = m & (rho2 < 0.9)
+    assert err_f[inner].max() < 0.005 * R and err_b[inner].max() < 0.005 * R
+    # back normals face away from the viewer, front ones towards it
+    assert (r.normal_back[inner][:, 2] < 0).all() and (r.normal_front[inner][:, 2] > 0).all()
+    assert (r.normal_back[m][:, 2] < 0).mean() > 0.99
+
+
+def test_sphere_perspective_closed_form(sphere):
+    V, F = sphere
+    W = H = 256
+    D, f = 4.0, 500.0
+    cam = _perspective(W, H, D, f)
+    r = Renderer(V, F).render(cam)
+    _, d = cam.rays()
+    c = np.array([0.0, 0.0, -D])
+    b = d @ c
+    disc = b ** 2 - (c @ c - R ** 2)
+    hit = (disc > 0).reshape(H, W)
+    sq = np.sqrt(np.clip(disc, 0, None))
+    m = r.mask
+    assert not m[~hit].any() and m.sum() > 0.98 * hit.sum()
+    for t, depth, n in ((b - sq, r.depth_front, r.normal_front), (b + sq, r.depth_back, r.normal_back)):
+        P = t[:, None] * d
+        depth_true = (-P[:, 2]).reshape(H, W)
+        n_true = ((P - c) / R).reshape(H, W, 3)
+        assert _angle_deg(n, n_true)[m].mean() < 0.5
+        assert np.abs(depth - depth_true)[m].mean() < 0.005 * R
+    inner = m & (disc.reshape(H, W) > 0.1 * disc.max())
+    assert (r.normal_back[inner][:, 2] < 0).all()
+    assert (r.depth_back[m] > r.depth_front[m]).all()  # farther along the axis
+
+
+@pytest.mark.parametrize("projection", ["orthographic", "perspective"])
+def test_masks_coincide_and_match_reference(projection):
+    m = trimesh.creation.torus(major_radius=0.6, minor_radius=0.25, major_sections=48, minor_sections=24)
+    V, F = np.asarray(m.vertices), np.asarray(m.faces)
+    # view the torus obliquely, so that rays cross it up to four times
+    a = np.deg2rad(60)
+    T = np.eye(4)
+    T[:3, :3] = [[1, 0, 0], [0, np.cos(a), -np.sin(a)], [0, np.sin(a), np.cos(a)]]
+    T4 = tuple(map(tuple, T.tolist()))
+    if projection == "orthographic":
+        cam = Camera(96, 80, pixel_size=2.0 / 80, world_to_camera=T4)
+    else:
+        T[2, 3] = -3.5
+        cam = Camera(96, 80, projection="perspective", K=((90.0, 0, 47.5), (0, 90.0, 39.5), (0, 0, 1)),
+                     world_to_camera=tuple(map(tuple, T.tolist())))
+    r = render(V, F, cam, smooth=False)
+    ref = render_reference(V, F, cam)
+    mask = r.mask
+    # one mask for both maps: every field is defined exactly on it
+    for arr in (r.depth_front, r.depth_back):
+        assert np.array_equal(np.isfinite(arr), mask)
+    assert np.array_equal(r.face_front >= 0, mask) and np.array_equal(r.face_back >= 0, mask)
+    for n in (r.normal_front, r.normal_back):
+        assert np.allclose(np.linalg.norm(n[mask], axis=1), 1, atol=1e-5) and not n[~mask].any()
+    # the torus has a hole: some rays pass through it
+    assert mask.sum() > 500 and (~mask[20:60, 30:66]).any()
+    # the fast two-cast renderer finds the nearest and farthest of all hits
+    assert (mask != ref.mask).sum() <= 2
+    both = mask & ref.mask
+    assert (r.face_front[both] == ref.face_front[both]).mean() > 0.99
+    assert (r.face_back[both] == ref.face_back[both]).mean() > 0.99
+    assert np.abs(r.depth_front - ref.depth_front)[both].max() < 1e-3
+    assert np.abs(r.depth_back - ref.depth_back)[both].max() < 1e-3
+    assert np.abs(r.normal_back - ref.normal_back)[both].max(axis=-1).mean() < 1e-3
+    # front above back (ortho: larger z), or nearer (perspective: smaller distance)
+    sign = 1 if projection == "orthographic" else -1
+    assert (sign * (r.depth_front - r.depth_back)[mask] >= -1e-9).all()
+
+
+def test_camera_rotation_equals_rotated_mesh():
+    m = trimesh.creation.box(extents=(0.5, 0.8, 0.3))
+    V, F = np.asarray(m.vertices), np.asarray(m.faces)
+    Rz = trimesh.transformations.rotation_matrix(0.4, [0.2, 1, 0.3])
+    T = Rz.copy()
+    T[:3, 3] = [0.1, -0.05, 0.2]
+    cam_rot = Camera(64, 64, pixel_size=1.5 / 64, world_to_camera=tuple(map(tuple, T.tolist())))
+    cam_id = Camera(64, 64, pixel_size=1.5 / 64)
+    a = render(V, F, cam_rot, smooth=False)
+    b = render(V @ T[:3, :3].T + T[:3, 3], F, cam_id, smooth=False)
+    assert (a.mask != b.mask).sum() <= 2
+    both = a.mask & b.mask
+    assert np.allclose(a.depth_front[both], b.depth_front[both], atol=1e-5)
+    assert np.allclose(a.normal_back[both], b.normal_back[both], atol=1e-4)
+
+
+def test_face_normals_box_are_axis_aligned():
+    m = trimesh.creation.box(extents=(1.0, 1.0, 1.0))
+    V, F = np.asarray(m.vertices), np.asarray(m.faces)
+    cam = Camera(64, 64, pixel_size=1.4 / 64)
+    r = render(V, F, cam, smooth=False)
+    inside = r.mask
+    assert np.allclose(r.normal_front[inside], [0, 0, 1], atol=1e-6)
+    assert np.allclose(r.normal_back[inside], [0, 0, -1], atol=1e-6)
+    assert np.allclose(r.depth_front[inside], 0.5) and np.allclose(r.depth_back[inside], -0.5)
+
+
+def test_vertex_normals_of_sphere_are_radial(sphere):
+    V, F = sphere
+    N = vertex_normals(V, F)
+    assert np.allclose(np.linalg.norm(N, axis=1), 1.0)
+    assert _angle_deg(N, V / R).max() < 0.2
+
+
+def test_shade_and_vertex_colours(sphere):
+    V, F = sphere
+    cam = Camera(64, 64, pixel_size=2.2 * R / 64)
+    grey = shade(Renderer(V, F).render(cam), light=(0, 0, 1))
+    assert grey.dtype == np.uint8 and grey.shape == (64, 64, 3)
+    r = Renderer(V, F).render(cam)
+    assert not grey[~r.mask].any()
+    assert np.all(grey[..., 0] == grey[..., 1])
+    # Lambertian: the centre (n = l) is brighter than near the rim
+    assert grey[32, 32, 0] > grey[32, 4, 0] > 0
+    assert abs(int(grey[32, 32, 0]) - round(0.7 * 255)) <= 2
+    red = np.tile(np.array([[255, 0, 0]], np.uint8), (len(V), 1))
+    col = shade(Renderer(V, F, colors=red).render(cam))
+    assert col[r.mask][:, 0].min() > 0 and not col[..., 1:].any()
+
+
+def test_normal_image_is_evaluation_form(sphere):
+    V, F = sphere
+    cam = Camera(64, 64, pixel_size=2.2 * R / 64)
+    img = normal_image(V, F, cam)
+    r = render(V, F, cam)
+    assert img.dtype == np.float32 and img.min() >= 0 and img.max() <= 1
+    assert not img[~r.mask].any()
+    assert np.allclose(img[r.mask], (r.normal_front[r.mask] + 1) / 2)
+
+
+def test_bad_arguments():
+    with pytest.raises(ValueError, match=r"V must be \(n, 3\)"):
+        Renderer(np.zeros((4, 2)), np.zeros((1, 3), int))
+    with pytest.raises(ValueError, match=r"F must be \(m, 3\) int"):
+        Renderer(np.zeros((4, 3)), np.zeros((1, 3), float))
+    with pytest.raises(ValueError, match="indexes vertices"):
+        Renderer(np.zeros((3, 3)), np.array([[0, 1, 5]]))
+    with pytest.raises(ValueError, match="colors must be"):
+        Renderer(np.eye(3), np.array([[0, 1, 2]]), colors=np.zeros((2, 3), np.uint8))
+
+
+def _slow_smooth_normals(V, F, cam, depth, faces, mask):
+    """Per-pixel reference: back-project the depth, barycentric coordinates of that point in its
+    hit triangle by solving a small least-squares system, interpolate the vertex normals."""
+    N = vertex_normals(V, F)
+    P = cam.to_world(cam.backproject(np.where(mask, depth, 0.0)).reshape(-1, 3)).reshape(depth.shape + (3,))
+    out = np.zeros(depth.shape + (3,))
+    for v, u in zip(*np.nonzero(mask)):
+        a, b, c = V[F[faces[v, u]]]
+        M = np.stack([b - a, c - a], axis=1)
+        (l1, l2), *_ = np.linalg.lstsq(M, P[v, u] - a, rcond=None)
+        n = (1 - l1 - l2) * N[F[faces[v, u], 0]] + l1 * N[F[faces[v, u], 1]] + l2 * N[F[faces[v, u], 2]]
+        n = cam.T[:3, :3] @ n
+        out[v, u] = n / np.linalg.norm(n)
+    return out
+
+
+@pytest.mark.parametrize("projection", ["orthographic", "perspective"])
+def test_smooth_normals_match_slow_interpolation(projection):
+    m = trimesh.creation.torus(major_radius=0.6, minor_radius=0.25, major_sections=16, minor_sections=8)
+    V, F = np.asarray(m.vertices), np.asarray(m.faces)
+    a = np.deg2rad(50)
+    T = np.eye(4)
+    T[:3, :3] = [[1, 0, 0], [0, np.cos(a), -np.sin(a)], [0, np.sin(a), np.cos(a)]]
+    if projection == "orthographic":
+        cam = Camera(40, 40, pixel_size=2.0 / 40, world_to_camera=tuple(map(tuple, T.tolist())))
+    else:
+        T[2, 3] = -3.0
+        cam = Camera(40, 40, projection="perspective", K=((40.0, 0, 19.5), (0, 40.0, 19.5), (0, 0, 1)),
+                     world_to_camera=tuple(map(tuple, T.tolist())))
+    r = render(V, F, cam)
+    for depth, faces, n in ((r.depth_front, r.face_front, r.normal_front), (r.depth_back, r.face_back, r.normal_back)):
+        ref = _slow_smooth_normals(V, F, cam, depth, faces, r.mask)
+        assert np.abs(n - ref)[r.mask].max() < 1e-4
