@@ -1,0 +1,120 @@
+"""Benchmark of ``stitch`` and ``interpolate`` on the synthetic people.
+
+1. Alignment accuracy, ``align=contour`` against the paper's ``align=top`` (the baseline), on
+   front/back depth maps of every ``data/synthetic/meshes/*.ply`` person with free offsets:
+   * ``oracle``: the renderer's depth maps (512²) plus random offsets per map;
+   * ``bini``: BiNI (:mod:`stages.depth.bini`, k = 2) integrated from the renderer's oracle
+     normals (the back map from the flipped back normals), at ``--bini-res`` (default 256² to
+     keep the run short); each 4-connected component has BiNI's own zero-mean offset.
+   The error at a pixel is ``|delta_est - delta_true|``, where ``delta_true`` is the shift of the
+   back map that puts ``z_b - z_f`` on the ground truth's; reported as the median over the mask
+   in millimetres and pixels. ``floor_mm`` is the same error for the best constant offset per
+   component: what is left of it is BiNI's drift, which no offset rule removes.
+2. Speed: both stages (kernels, no I/O) at 512² on the oracle maps, with vertex counts.
+
+Run: ``.venv/bin/python -m bench.stitch [--bini-res 256] [--no-bini]``
+"""
+from __future__ import annotations
+
+import argparse
+import glob
+import os
+
+import numpy as np
+
+from bench.common import Timer, print_table, write_results
+from pipeline.camera import Camera
+
+ROOT = os.path.join(os.path.dirname(os.path.abspath(__file__)), "..")
+
+
+def offset_error(hf_in, hb_in, hf_gt, hb_gt, offset, labels):
+    """Median over the common mask of |offset - delta_true| (heights' units), and the same for the
+    best constant offset per component (the floor no offset rule can beat: integration drift)."""
+    true = (hb_gt - hb_in) - (hf_gt - hf_in)
+    ok = np.isfinite(true) & np.isfinite(offset)
+    best = np.full(true.shape, np.nan)
+    for c in np.unique(labels[ok]):
+        sel = ok & (labels == c)
+        best[sel] = np.median(true[sel])
+    return float(np.median(np.abs(offset[ok] - true[ok]))), float(np.median(np.abs(best[ok] - true[ok])))
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--res", type=int, default=512)
+    ap.add_argument("--bini-res", type=int, default=256)
+    ap.add_argument("--no-bini", action="store_true")
+    args = ap.parse_args()
+
+    from pipeline.io import load_mesh
+    from stages.common.render import Renderer
+    from stages.interpolate.bridge import close_holed
+    from stages.interpolate.stage import holed_to_maps
+    from stages.stitch.align import align_back
+    from stages.stitch.stage import StitchParams, stitch
+
+    paths = sorted(p for p in glob.glob(os.path.join(ROOT, "data", "synthetic", "meshes", "*.ply"))
+                   if not p.endswith("_body.ply"))
+    if not paths:
+        raise SystemExit("no meshes in data/synthetic/meshes")
+    rng = np.random.default_rng(0)
+    acc, speed = [], []
+    for path in paths:
+        name = os.path.basename(path)[:-4]
+        m = load_mesh(path)
+        rend = Renderer(m.V, m.F)
+        inputs = {}
+        cam = Camera.look_from_front(args.res, args.res, m.V.min(0), m.V.max(0))
+        r = rend.render(cam)
+        gtf, gtb = r.depth_front.astype(np.float64), r.depth_back.astype(np.float64)
+        o = rng.uniform(-0.5, 0.5, 2)
+        inputs["oracle"] = (cam, gtf, gtb, gtf + o[0], gtb + o[1])
+        if not args.no_bini:
+            from stages.depth.bini import bilateral_integration
+
+            cb = Camera.look_from_front(args.bini_res, args.bini_res, m.V.min(0), m.V.max(0))
+            rb = rend.render(cb)
+            with Timer() as tb:
+                zf = bilateral_integration(rb.normal_front, rb.mask, pixel_size=cb.pixel_size, nonpositive="clamp")
+                zb = bilateral_integration(-rb.normal_back, rb.mask, pixel_size=cb.pixel_size, nonpositive="clamp")
+            inputs["bini"] = (cb, rb.depth_front.astype(np.float64), rb.depth_back.astype(np.float64),
+                              zf.depth, zb.depth)
+        for kind, (c, gf, gb, hf, hb) in inputs.items():
+            for method in ("top", "contour"):
+                with Timer() as t:
+                    al = align_back(hf, hb, method)
+                e, floor = offset_error(hf, hb, gf, gb, al.offset, al.labels)
+                acc.append({"case": f"{name}/{kind}{c.width}", "method": method, "seconds": t.seconds,
+                            "offset_err_mm": 1000 * e, "offset_err_px": e / c.pixel_size,
+                            "floor_mm": 1000 * floor})
+        # speed at full resolution, oracle maps with offsets
+        cam, gf, gb, hf, hb = inputs["oracle"]
+        for method in ("top", "contour"):
+            with Timer() as ts:
+                h = stitch(hf, hb, cam, StitchParams(align=method))
+            mp = holed_to_maps(h.V, h.F, h.side, h.pix // cam.width, h.pix % cam.width, (cam.height, cam.width))
+            with Timer() as ti:
+                c = close_holed(mp.height_front, mp.height_back, mp.faces_front, mp.faces_back, cam)
+            speed.append({"case": f"{name}/{cam.width}", "method": f"align={method}", "seconds": ts.seconds + ti.seconds,
+                          "stitch_s": ts.seconds, "interpolate_s": ti.seconds, "holed_V": len(h.V),
+                          "closed_V": len(c.V), "interp_V": int(c.interpolated.sum()), "rows": c.rows,
+                          "loops": c.stats["boundary_loops"], "discarded": h.stats["discarded_back"]})
+    print_table(acc, ["case", "method", "offset_err_mm", "offset_err_px", "floor_mm", "seconds"],
+                "front-back offset error against the ground truth (median over the mask)")
+    summary = []
+    for kind in sorted({r["case"].split("/")[1] for r in acc}):
+        for method in ("top", "contour"):
+            errs = [r["offset_err_mm"] for r in acc if r["method"] == method and r["case"].endswith("/" + kind)]
+            floors = [r["floor_mm"] for r in acc if r["method"] == method and r["case"].endswith("/" + kind)]
+            summary.append({"case": f"median over people/{kind}", "method": method, "seconds": 0.0,
+                            "offset_err_mm": float(np.median(errs)), "offset_err_px": None,
+                            "floor_mm": float(np.median(floors))})
+    print_table(summary, ["case", "method", "offset_err_mm", "floor_mm"], "summary (contour should beat top)")
+    print_table(speed, ["case", "method", "stitch_s", "interpolate_s", "holed_V", "closed_V", "interp_V", "rows",
+                        "loops", "discarded"], "speed and sizes at full resolution")
+    write_results("stitch", acc + summary + speed)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,147 @@
+"""The ``interpolate`` stage: holed.ply -> a closed 2-manifold with the new vertices flagged.
+
+::
+
+    stitch/holed.ply (+ camera.json) --holed_to_maps--> front/back on the pixel grid
+        --close_holed--> interpolated.ply   vertex properties: interpolated (uchar, the set p of
+                                            the paper), side (0 front, 1 back, 2 strip, 3 tear),
+                                            pix_v, pix_u (-1 for tear points)
+                         interpolate.json   rows inserted, boundary loops, vertex counts
+                         interpolated.png   front / side / back, interpolated vertices in red
+
+See :mod:`stages.interpolate.bridge` for how front and back are paired (paper §3.3, Fig. 6a).
+"""
+from __future__ import annotations
+
+import shutil
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from pipeline.camera import Camera
+from pipeline.errors import InputError
+from pipeline.io import read_ply, write_json, write_ply, write_png
+from pipeline.stage import Inputs, stage
+
+from .bridge import close_holed
+
+
+@dataclass(frozen=True)
+class HoledMaps:
+    """The two surfaces of a holed.ply on the pixel grid (input of :func:`close_holed`).
+
+    Attributes
+    ----------
+    height_front, height_back : (H, W) float64   camera-frame z, NaN where a side has no vertex
+    faces_front, faces_back : (m, 3) int64       triangles as flat pixel indices
+    """
+
+    height_front: np.ndarray
+    height_back: np.ndarray
+    faces_front: np.ndarray
+    faces_back: np.ndarray
+
+
+def holed_to_maps(V: np.ndarray, F: np.ndarray, side: np.ndarray, pix_v: np.ndarray, pix_u: np.ndarray,
+                  shape: tuple[int, int]) -> HoledMaps:
+    """Put the vertices of a holed mesh back on their pixels.
+
+    Parameters
+    ----------
+    V : (n, 3) float      camera frame
+    F : (m, 3) int
+    side : (n,) int       0 front, 1 back
+    pix_v, pix_u : (n,) int
+    shape : (H, W)
+
+    Raises
+    ------
+    ValueError
+        When a pixel is outside the grid, a pixel has two vertices on one side, or a triangle
+        mixes the two sides.
+    """
+    H, W = shape
+    V = np.asarray(V, np.float64)
+    F = np.asarray(F, np.int64)
+    side = np.asarray(side).astype(np.int64)
+    pv, pu = np.asarray(pix_v, np.int64), np.asarray(pix_u, np.int64)
+    n = len(V)
+    if side.shape != (n,) or pv.shape != (n,) or pu.shape != (n,):
+        raise ValueError(f"side, pix_v and pix_u must be ({n},), got {side.shape}, {pv.shape}, {pu.shape}")
+    if n and (pv.min() < 0 or pv.max() >= H or pu.min() < 0 or pu.max() >= W):
+        raise ValueError(f"pixels must lie in the {H} x {W} grid, got v in {pv.min()}..{pv.max()}, "
+                         f"u in {pu.min()}..{pu.max()}")
+    if not np.isin(side, (0, 1)).all():
+        raise ValueError(f"side must be 0 (front) or 1 (back), got values {np.unique(side).tolist()}")
+    pix = pv * W + pu
+    maps = []
+    for s in (0, 1):
+        sel = side == s
+        if len(np.unique(pix[sel])) != sel.sum():
+            raise ValueError(f"a pixel has two vertices on the {'front' if s == 0 else 'back'} surface")
+        h = np.full(H * W, np.nan)
+        h[pix[sel]] = V[sel, 2]
+        maps.append(h.reshape(H, W))
+    fs = side[F]
+    mixed = ~(np.all(fs == 0, axis=1) | np.all(fs == 1, axis=1))
+    if mixed.any():
+        raise ValueError(f"{int(mixed.sum())} triangles join a front and a back vertex; expected two separate surfaces")
+    return HoledMaps(maps[0], maps[1], pix[F[fs[:, 0] == 0]], pix[F[fs[:, 0] == 1]])
+
+
+@dataclass(frozen=True)
+class InterpolateParams:
+    """The ``interpolate:`` section of params.yaml.
+
+    ratio : rows per edge length of the widest front-back gap (n = ceil(ratio dmax / h) - 1).
+    max_rows : cap on the rows inserted.
+    tear : cut edges longer than this many edge lengths get interpolated points.
+    min_faces : silhouette pieces with fewer grid triangles are dropped.
+    min_gap : smallest front-back gap at the boundary, in edge lengths.
+    preview : write ``interpolated.png``.
+    """
+
+    ratio: float = 0.5
+    max_rows: int = 32
+    tear: float = 2.0
+    min_faces: int = 20
+    min_gap: float = 0.05
+    preview: bool = True
+
+
+@stage(name="interpolate", after=("stitch",), params=InterpolateParams,
+       outputs=("interpolated.ply", "interpolate.json", "camera.json"))
+def run(inputs: Inputs, params: InterpolateParams, out: Path) -> None:
+    """Close the side gap of ``holed.ply`` with regular strips of interpolated vertices."""
+    d = inputs["stitch"]
+    path = d / "holed.ply"
+    camera = Camera.load(d / "camera.json")
+    holed = read_ply(path)
+    need = [k for k in ("side", "pix_v", "pix_u") if k not in holed.vertex]
+    if need:
+        raise InputError(path, f"expected vertex properties side, pix_v, pix_u (as stitch writes), "
+                               f"missing {need}; have {sorted(holed.vertex)}")
+    try:
+        maps = holed_to_maps(holed.V, holed.F, holed.vertex["side"], holed.vertex["pix_v"], holed.vertex["pix_u"],
+                             (camera.height, camera.width))
+        closed = close_holed(maps.height_front, maps.height_back, maps.faces_front, maps.faces_back, camera,
+                             ratio=params.ratio, max_rows=params.max_rows, tear=params.tear,
+                             min_faces=params.min_faces, min_gap=params.min_gap)
+    except ValueError as exc:
+        raise InputError(path, f"cannot close the holed body: {exc}") from None
+    W = camera.width
+    pv = np.where(closed.pix >= 0, closed.pix // W, -1).astype(np.int32)
+    pu = np.where(closed.pix >= 0, closed.pix % W, -1).astype(np.int32)
+    write_ply(out / "interpolated.ply", closed.V, closed.F,
+              vertex={"interpolated": closed.interpolated.astype(np.uint8), "side": closed.side,
+                      "pix_v": pv, "pix_u": pu})
+    shutil.copyfile(d / "camera.json", out / "camera.json")
+    write_json(out / "interpolate.json", {**closed.stats, "holed_vertices": int(len(holed.V)),
+                                          "interpolated_vertices": int(closed.interpolated.sum()),
+                                          "params": vars(params)})
+    if params.preview:
+        from stages.common.preview import render_views
+
+        cols = np.where(closed.interpolated[:, None], [[220, 60, 50]], [[200, 200, 200]]).astype(np.uint8)
+        write_png(out / "interpolated.png", render_views(closed.V, closed.F, cols))

@@ -1,0 +1,1 @@
+"""Stage ``stitch``: front/back depth maps -> the holed body (paper §3.2)."""

@@ -1,0 +1,223 @@
+"""Tests of the interpolate stage: closed, manifold, consistently oriented, right genus."""
+from __future__ import annotations
+
+import glob
+import os
+
+import numpy as np
+import pytest
+
+from pipeline.camera import Camera
+from pipeline.errors import InputError
+from pipeline.io import read_json, read_ply, write_json, write_ply
+from pipeline.stage import Inputs, Sample
+from stages.interpolate.bridge import closed_manifold_report, close_holed, harmonic_fill, split_pinches
+from stages.interpolate.stage import InterpolateParams, holed_to_maps, run as run_interpolate
+from stages.stitch.grid_mesh import grid_faces
+from stages.stitch.stage import StitchParams, run as run_stitch, stitch
+from tests.test_stitch import blobs_maps, sphere_maps, torus_maps, write_depth_folder
+
+
+def close(cam, zf, zb, sp=StitchParams(), **kw):
+    h = stitch(zf, zb, cam, sp)
+    m = holed_to_maps(h.V, h.F, h.side, h.pix // cam.width, h.pix % cam.width, (cam.height, cam.width))
+    return close_holed(m.height_front, m.height_back, m.faces_front, m.faces_back, cam, **kw)
+
+
+def topology(V, F):
+    """(closed & oriented, vertex-manifold, components, list of per-component genus, volume)."""
+    import trimesh
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    rep = closed_manifold_report(F)
+    ok = rep["unpaired"] == 0 and rep["repeated"] == 0
+    tm = trimesh.Trimesh(V, F, process=False)
+    ok = ok and tm.is_watertight and tm.is_winding_consistent
+    n = len(V)
+    g = coo_matrix((np.ones(3 * len(F)), (F.ravel(), F[:, [1, 2, 0]].ravel())), shape=(n, n))
+    nc, lab = connected_components(g, directed=False)
+    genus = []
+    for c in range(nc):
+        fc = F[lab[F[:, 0]] == c]
+        nv = len(np.unique(fc))
+        ne = len(fc) * 3 // 2
+        genus.append((2 - (nv - ne + len(fc))) // 2)
+    # vertex-manifold: around each vertex its faces form one fan (faces = incident edges count)
+    e = np.sort(np.concatenate([F[:, [0, 1]], F[:, [1, 2]], F[:, [2, 0]]]), axis=1)
+    ue = np.unique(e, axis=0)
+    deg_e = np.bincount(ue.ravel(), minlength=n)
+    deg_f = np.bincount(F.ravel(), minlength=n)
+    vman = bool(np.all(deg_e == deg_f))                 # closed fan: as many edges as faces (one cycle)
+    return ok, vman, nc, genus, float(tm.volume)
+
+
+def test_sphere_closed_within_two_percent_hausdorff():
+    import trimesh
+
+    R = 80.0
+    cam, zf, zb = sphere_maps(180, R)
+    c = close(cam, zf + 4.0, zb - 9.0)               # free offsets on both maps
+    ok, vman, nc, genus, vol = topology(c.V, c.F)
+    assert ok and vman and nc == 1 and genus == [0] and vol > 0
+    # put the sphere's centre back where the front says it is (the front keeps its frame)
+    V = c.V - [0.0, 0.0, 4.0]
+    d_mesh = np.abs(np.linalg.norm(V, axis=1) - R).max()
+    rng = np.random.default_rng(0)
+    S = rng.normal(size=(1500, 3))
+    S = R * S / np.linalg.norm(S, axis=1, keepdims=True)
+    _, d_s, _ = trimesh.proximity.closest_point(trimesh.Trimesh(V, c.F, process=False), S)
+    assert max(d_mesh, d_s.max()) < 0.02 * R
+    # the set p: strip rows are flagged, the surfaces are not (nothing was filled here)
+    assert c.interpolated[c.side == 2].all() and not c.interpolated[c.side == 0].any()
+    assert c.stats["boundary_loops"] == 1 and c.rows >= 1
+
+
+def test_torus_has_genus_one():
+    cam, zf, zb = torus_maps()
+    c = close(cam, zf, zb + 2.0)
+    ok, vman, nc, genus, vol = topology(c.V, c.F)
+    assert ok and vman and nc == 1 and genus == [1] and vol > 0
+    assert c.stats["boundary_loops"] == 2
+
+
+def test_two_blobs_give_two_closed_components():
+    cam, zf, zb = blobs_maps()
+    x, _ = cam.pixel_xy()
+    c = close(cam, zf, zb + np.where(x < 0, 3.0, -5.0))
+    ok, vman, nc, genus, vol = topology(c.V, c.F)
+    assert ok and vman and nc == 2 and genus == [0, 0] and vol > 0
+
+
+def slab(mask, thick=6.0):
+    zf = np.where(mask, thick / 2, np.nan)
+    return zf, -zf
+
+
+def test_one_pixel_necks_and_pinches():
+    n = 40
+    cam = Camera(width=n, height=n)
+    m = np.zeros((n, n), bool)
+    m[5:15, 5:15] = True
+    m[5:15, 25:35] = True
+    m[10, 15:25] = True                 # a one-pixel-wide neck: no area, it vanishes
+    m[20:31, 5:15] = True               # two blocks whose only common point is the pixel (30, 15):
+    m[30:38, 16:24] = True              # its triangles form two fans (a pinch vertex)
+    m[30, 15] = True
+    zf, zb = slab(m)
+    c = close(cam, zf, zb, StitchParams(min_faces=5), min_faces=5)
+    ok, vman, nc, genus, vol = topology(c.V, c.F)
+    assert ok and vman and all(g == 0 for g in genus) and vol > 0
+    assert nc == 4                     # the neck carries no triangle; the pinch is split
+    assert c.stats["pinch_copies"] >= 1
+
+
+def test_concave_contour_and_inner_hole_with_a_step():
+    n = 60
+    cam = Camera(width=n, height=n)
+    m = np.zeros((n, n), bool)
+    m[5:55, 5:55] = True
+    m[20:40, 30:55] = False             # a deep concave notch (a "C")
+    m[10:16, 10:16] = False             # an inner hole: genus 1
+    zf, zb = slab(m, 10.0)
+    zf[25:35, 5:20] += 30.0             # an "arm" in front of the body: a depth step, cut by stitch
+    c = close(cam, zf, zb)
+    ok, vman, nc, genus, vol = topology(c.V, c.F)
+    assert ok and vman and nc == 1 and genus == [1] and vol > 0
+    assert c.stats["tear_vertices"] > 0 and c.interpolated[c.side == 3].all()
+
+
+def test_discarded_back_points_are_filled_and_flagged():
+    cam, zf, zb = sphere_maps(100, 40.0)
+    zb = zb.copy()
+    zb[45:55, 45:55] = zf[45:55, 45:55] + 5.0        # back in front of front: discarded by stitch
+    c = close(cam, zf, zb, StitchParams(align="top"))
+    ok, vman, nc, genus, vol = topology(c.V, c.F)
+    assert ok and vman and genus == [0]
+    assert c.stats["filled_back"] >= 100
+    filled = c.interpolated & (c.side == 1)
+    assert filled.sum() == c.stats["filled_back"]
+    front_z = np.full(100 * 100, np.nan)
+    front_z[c.pix[c.side == 0]] = c.V[c.side == 0, 2]
+    assert np.all(c.V[filled, 2] <= front_z[c.pix[filled]] + 1e-9)   # filled back stays behind the front
+
+
+def test_harmonic_fill_reproduces_linear_functions():
+    n = 20
+    mask = np.ones((n, n), bool)
+    T = grid_faces(mask)
+    v, u = np.mgrid[0:n, 0:n]
+    lin = 2.0 * u - 0.5 * v + 3.0
+    known = np.ones((n, n), bool)
+    known[5:12, 6:15] = False
+    out = harmonic_fill(np.where(known, lin, np.nan), known, T, np.zeros((n, n)))
+    assert np.allclose(out, lin, atol=1e-8)
+
+
+def test_split_pinches_counts_copies():
+    m = np.zeros((12, 12), bool)
+    m[1:6, 1:5] = True                   # rows 1..5, columns 1..4
+    m[5:10, 6:10] = True                 # rows 5..9, columns 6..9
+    m[5, 5] = True                       # the one pixel both blocks' triangles use: two fans
+    T = grid_faces(m)
+    Tc, copy_of = split_pinches(T)
+    assert len(copy_of) == len(np.unique(T)) + 1
+    assert np.array_equal(copy_of[Tc], T)
+
+
+def test_failures_are_clear():
+    cam = Camera(width=10, height=10)
+    z = np.full((10, 10), np.nan)
+    z[2:4, 2:4] = 1.0
+    with pytest.raises(ValueError, match="no piece of the silhouette"):
+        close_holed(z, z - 1, np.zeros((0, 3), int), np.zeros((0, 3), int), cam)
+    with pytest.raises(ValueError, match=r"must be \(10, 10\) like the camera"):
+        close_holed(z[:5], z[:5], np.zeros((0, 3), int), np.zeros((0, 3), int), cam)
+    with pytest.raises(ValueError, match="join a front and a back vertex"):
+        holed_to_maps(np.zeros((3, 3)), np.array([[0, 1, 2]]), np.array([0, 0, 1]), np.array([0, 0, 1]),
+                      np.array([0, 1, 0]), (4, 4))
+
+
+def test_stage_pipeline_and_bad_holed(tmp_path):
+    cam, zf, zb = torus_maps(80, 24.0, 10.0)
+    d = write_depth_folder(tmp_path / "depth", cam, zf, zb)
+    s_out, i_out = tmp_path / "stitch", tmp_path / "interp"
+    s_out.mkdir()
+    i_out.mkdir()
+    sample = Sample("t", "s")
+    run_stitch(Inputs(sample, {"depth": d}), StitchParams(), s_out)
+    run_interpolate(Inputs(sample, {"stitch": s_out}), InterpolateParams(), i_out)
+    m = read_ply(i_out / "interpolated.ply")
+    assert m.vertex["interpolated"].dtype == np.uint8 and m.vertex["interpolated"].any()
+    ok, vman, nc, genus, vol = topology(m.V, m.F)
+    assert ok and genus == [1]
+    js = read_json(i_out / "interpolate.json")
+    assert js["boundary_loops"] == 2 and js["vertices"] == len(m.V) and js["rows"] >= 1
+    assert (s_out / "holed.png").stat().st_size > 0 and (i_out / "interpolated.png").stat().st_size > 0
+    # a holed.ply without the pixel properties
+    bad = tmp_path / "bad"
+    bad.mkdir()
+    write_ply(bad / "holed.ply", m.V, m.F)
+    write_json(bad / "camera.json", cam.to_json())
+    with pytest.raises(InputError, match=r"holed.ply.*pix_v"):
+        run_interpolate(Inputs(sample, {"stitch": bad}), InterpolateParams(preview=False), tmp_path / "x")
+
+
+MESHES = sorted(p for p in glob.glob(os.path.join(os.path.dirname(__file__), "..", "data", "synthetic", "meshes",
+                                                  "*.ply")) if not p.endswith("_body.ply"))
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(not MESHES, reason="no synthetic meshes")
+@pytest.mark.parametrize("path", MESHES, ids=[os.path.basename(p) for p in MESHES])
+def test_every_synthetic_person_closes(path):
+    from pipeline.io import load_mesh
+    from stages.common.render import Renderer
+
+    m = load_mesh(path)
+    cam = Camera.look_from_front(256, 256, m.V.min(0), m.V.max(0))
+    r = Renderer(m.V, m.F).render(cam)
+    c = close(cam, r.depth_front.astype(float) + 0.1, r.depth_back.astype(float) - 0.3)
+    ok, vman, nc, genus, vol = topology(c.V, c.F)
+    assert ok and vman and vol > 0
+    assert nc >= 1 and sum(genus) == c.stats["boundary_loops"] - nc
