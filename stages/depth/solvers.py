@@ -1,0 +1,206 @@
+"""Linear solvers for the IRLS systems of bilateral normal integration.
+
+Each IRLS iteration of :mod:`stages.depth.bini` solves ``L z = rhs`` where ``L`` is a weighted
+graph Laplacian of the pixel grid (plus a diagonal for the depth prior): symmetric positive
+semi-definite, one constant null vector per mask component without a prior, and the *same
+sparsity pattern* at every iteration; only the edge weights change. A solver object is created
+once per integration and sees the systems in order, so it may keep state between them.
+
+Solvers (``make_solver(name)``):
+
+``cg-jacobi``
+    The published behaviour (Cao et al. 2022): Jacobi-preconditioned conjugate gradients, warm
+    started from the previous IRLS iterate, ``rtol = 1e-3``, at most 5000 iterations. The
+    baseline.
+``amg``  (the default)
+    Conjugate gradients preconditioned by one symmetric V-cycle of smoothed-aggregation
+    algebraic multigrid (pyamg; symmetric Gauss-Seidel smoothing, so the preconditioner is
+    symmetric and CG applies). The hierarchy (aggregates, prolongators) is built once, on the
+    first system; for later systems only the Galerkin coarse operators ``P^T L P`` are
+    recomputed through the kept prolongators (``refresh="galerkin"``), which is several times
+    cheaper than a new set-up and keeps the preconditioner matched to the current weights.
+    When a solve needs more than ``rebuild_after`` CG iterations the hierarchy is rebuilt.
+    Warm started from the previous iterate, same ``rtol`` as the baseline.
+``direct``
+    Sparse LU (scipy ``spsolve``) of ``L + eps I`` with ``eps = 1e-12 * mean(diag L)`` (the
+    shift only fixes the free constants). Slow; the reference for tests on small problems.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+import scipy.sparse as sp
+
+SOLVERS = ("amg", "cg-jacobi", "direct")
+DEFAULT_SOLVER = "amg"
+
+
+def pcg(A: sp.csr_matrix, b: np.ndarray, x0: np.ndarray, precond, rtol: float, maxiter: int) -> tuple[np.ndarray, int]:
+    """Preconditioned conjugate gradients, stopped at ``||b - A x|| <= rtol ||b||``.
+
+    Parameters
+    ----------
+    A : (n, n) sparse, symmetric positive semi-definite
+    b : (n,) float64, in the range of ``A``
+    x0 : (n,) float64 start
+    precond : callable ``r -> M r`` (symmetric positive definite) or None
+    rtol : float
+    maxiter : int
+
+    Returns
+    -------
+    x : (n,) float64
+    iterations : int
+    """
+    x = np.array(x0, dtype=np.float64, copy=True)
+    r = b - A @ x
+    thr = rtol * float(np.linalg.norm(b))
+    if float(np.linalg.norm(r)) <= thr:
+        return x, 0
+    z = precond(r) if precond is not None else r.copy()
+    p = z.copy()
+    rz = float(r @ z)
+    it = 0
+    for it in range(1, maxiter + 1):
+        Ap = A @ p
+        pAp = float(p @ Ap)
+        if pAp <= 0.0:
+            break
+        alpha = rz / pAp
+        x += alpha * p
+        r -= alpha * Ap
+        if float(np.linalg.norm(r)) <= thr:
+            break
+        z = precond(r) if precond is not None else r
+        rz_new = float(r @ z)
+        p *= rz_new / rz
+        p += z
+        rz = rz_new
+    return x, it
+
+
+@dataclass
+class CGJacobi:
+    """Jacobi-preconditioned CG per system; see the module docstring."""
+
+    rtol: float = 1e-3
+    maxiter: int = 5000
+    name: str = "cg-jacobi"
+    setups: int = 0
+
+    def solve(self, L: sp.csr_matrix, rhs: np.ndarray, x0: np.ndarray) -> tuple[np.ndarray, int]:
+        d = 1.0 / np.maximum(L.diagonal(), 1e-5)
+        return pcg(L, rhs, x0, lambda r: d * r, self.rtol, self.maxiter)
+
+
+@dataclass
+class Direct:
+    """Sparse LU of the shifted system; see the module docstring."""
+
+    name: str = "direct"
+    setups: int = 0
+
+    def solve(self, L: sp.csr_matrix, rhs: np.ndarray, x0: np.ndarray) -> tuple[np.ndarray, int]:
+        from scipy.sparse.linalg import spsolve
+
+        eps = 1e-12 * float(np.mean(L.diagonal()))
+        self.setups += 1
+        return np.asarray(spsolve((L + eps * sp.identity(L.shape[0], format="csr")).tocsc(), rhs)), 1
+
+
+@dataclass
+class AMGCG:
+    """Smoothed-aggregation-AMG-preconditioned CG with set-up reuse; see the module docstring.
+
+    The preconditioner is one V-cycle with one symmetric Gauss-Seidel sweep (forward then
+    backward) before and after each coarse correction (backward then forward), so it is
+    symmetric positive definite and CG applies; the coarsest level (at most ``max_coarse``
+    unknowns) is solved with a dense pseudo-inverse (the coarse operator is singular where a
+    component has no prior).
+
+    Parameters
+    ----------
+    rtol : float             CG stop, relative to ``||rhs||``
+    maxiter : int            CG iteration limit per system
+    refresh : "galerkin", "none" or "rebuild"
+        What happens to the hierarchy between systems: recompute the coarse operators through the
+        kept prolongators, keep it as it is (a stale but valid preconditioner), or a new set-up.
+    rebuild_after : int      a solve that needed more CG iterations triggers a new set-up
+    max_coarse : int         size of the coarsest level
+    """
+
+    rtol: float = 1e-3
+    maxiter: int = 500
+    refresh: str = "galerkin"
+    rebuild_after: int = 25
+    max_coarse: int = 100
+    name: str = "amg"
+    setups: int = 0
+    _A: list = field(default_factory=list, repr=False)
+    _P: list = field(default_factory=list, repr=False)
+    _R: list = field(default_factory=list, repr=False)
+    _coarse_inv: object = field(default=None, repr=False)
+    _stale: bool = field(default=True, repr=False)
+
+    def _setup(self, L: sp.csr_matrix) -> None:
+        import pyamg
+
+        ml = pyamg.smoothed_aggregation_solver(
+            L, B=np.ones((L.shape[0], 1)), symmetry="hermitian", strength="symmetric",
+            max_coarse=self.max_coarse, coarse_solver="pinv", keep=False)
+        self._P = [sp.csr_matrix(lvl.P) for lvl in ml.levels[:-1]]
+        self._R = [sp.csr_matrix(lvl.R) for lvl in ml.levels[:-1]]
+        self._galerkin(L)
+        self.setups += 1
+        self._stale = False
+
+    def _galerkin(self, L: sp.csr_matrix) -> None:
+        A = [sp.csr_matrix(L)]
+        for P, R in zip(self._P, self._R):
+            A.append((R @ A[-1] @ P).tocsr())
+        for a in A:
+            a.sort_indices()
+            a.indptr = a.indptr.astype(np.int32)
+            a.indices = a.indices.astype(np.int32)
+        self._A = A
+        self._coarse_inv = np.linalg.pinv(A[-1].toarray(), hermitian=True)
+
+    def _vcycle(self, b: np.ndarray, lvl: int = 0) -> np.ndarray:
+        from pyamg import amg_core
+
+        A = self._A[lvl]
+        if lvl == len(self._A) - 1:
+            return self._coarse_inv @ b
+        n = A.shape[0]
+        x = np.zeros(n)
+        amg_core.gauss_seidel(A.indptr, A.indices, A.data, x, b, 0, n, 1)
+        amg_core.gauss_seidel(A.indptr, A.indices, A.data, x, b, n - 1, -1, -1)
+        r = b - A @ x
+        x += self._P[lvl] @ self._vcycle(self._R[lvl] @ r, lvl + 1)
+        amg_core.gauss_seidel(A.indptr, A.indices, A.data, x, b, n - 1, -1, -1)
+        amg_core.gauss_seidel(A.indptr, A.indices, A.data, x, b, 0, n, 1)
+        return x
+
+    def solve(self, L: sp.csr_matrix, rhs: np.ndarray, x0: np.ndarray) -> tuple[np.ndarray, int]:
+        if self._stale or self.refresh == "rebuild":
+            self._setup(L)
+        elif self.refresh == "galerkin":
+            self._galerkin(L)
+        else:
+            self._A[0] = self._A[0] if self._A[0] is L else L
+        x, it = pcg(L, rhs, x0, self._vcycle, self.rtol, self.maxiter)
+        if it > self.rebuild_after:
+            self._stale = True
+        return x, it
+
+
+def make_solver(name: str, rtol: float = 1e-3, **options):
+    """A fresh solver object by name (one of :data:`SOLVERS`); ``options`` go to its constructor."""
+    if name == "cg-jacobi":
+        return CGJacobi(rtol=rtol, **options)
+    if name == "amg":
+        return AMGCG(rtol=rtol, **options)
+    if name == "direct":
+        return Direct(**options)
+    raise ValueError(f"solver must be one of {SOLVERS}, got {name!r}")

@@ -1,0 +1,142 @@
+"""Stage ``depth``: front and back normal maps -> depth maps by bilateral normal integration.
+
+Reads from the ``normals`` folder: ``normal_front.exr``, ``normal_back.exr`` (channel "RGB",
+camera frame), ``mask_front.png``, ``mask_back.png``, ``camera.json``; with ``prior_weight > 0``
+also ``prior_front.exr`` / ``prior_back.exr`` (channel "Z", the body-model depth in the depth
+conventions, NaN where there is none).
+
+Writes ``depth_front.exr``, ``depth_back.exr`` (channel "Z", NaN outside the valid pixels;
+orthographic: camera-frame z, the back surface's z is in the front camera frame too, see
+:mod:`stages.depth.views`; perspective: distance along the axis), ``weights_front.exr``,
+``weights_back.exr`` (channels "wu", "wv"), a PNG preview of each EXR, ``camera.json`` (copied
+through) and ``log.json`` (iterations, energies, solver, seconds, the offset rule and the
+counts of repaired input).
+
+Offsets: each map is integrated on its own, so each has a free offset per mask component; the
+rule that fixes it (:data:`stages.depth.bini.OFFSET_RULE`) is written in ``log.json``. The
+stitch stage aligns front and back.
+"""
+from __future__ import annotations
+
+import shutil
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Literal
+
+import numpy as np
+
+from pipeline import io
+from pipeline.camera import Camera
+from pipeline.errors import InputError
+from pipeline.stage import Inputs, stage
+
+from .bini import OFFSET_RULE, BilateralIntegrator
+from .solvers import DEFAULT_SOLVER
+from .views import integrate_back
+
+
+@dataclass(frozen=True)
+class DepthParams:
+    """The ``depth:`` section of params.yaml.
+
+    k : sigmoid sharpness of the bilateral weights (0 = plain least squares)
+    max_iter, tol : IRLS limit and relative-energy stop
+    solver : "amg" (fast default), "cg-jacobi" (published baseline) or "direct" (small inputs)
+    rtol : relative residual of each linear solve
+    prior_weight : weight of the prior depth term (reads prior_*.exr when > 0)
+    nonpositive : "clamp" normals that face away from the camera (counted in log.json) or "raise"
+    clamp_nz : the facing component a clamped normal gets
+    """
+
+    k: float = 2.0
+    max_iter: int = 100
+    tol: float = 1e-4
+    solver: Literal["amg", "cg-jacobi", "direct"] = DEFAULT_SOLVER
+    rtol: float = 1e-3
+    prior_weight: float = 0.0
+    nonpositive: Literal["clamp", "raise"] = "clamp"
+    clamp_nz: float = 0.1
+
+
+def _read_side(d: Path, side: str, cam: Camera) -> tuple[np.ndarray, np.ndarray]:
+    npath, mpath = d / f"normal_{side}.exr", d / f"mask_{side}.png"
+    normals, _ = io.read_normal_map(npath)
+    mask = io.read_mask(mpath)
+    shape = (cam.height, cam.width)
+    if normals.shape != shape + (3,):
+        raise InputError(npath, f"normal map must be {shape + (3,)} like camera.json, got {normals.shape}")
+    if mask.shape != shape:
+        raise InputError(mpath, f"mask must be {shape} like camera.json, got {mask.shape}")
+    if not mask.any():
+        raise InputError(mpath, "mask must contain at least one pixel, got an empty mask")
+    inside = normals[mask]
+    if not np.all(np.isfinite(inside)) or np.any(np.linalg.norm(inside, axis=1) < 1e-6):
+        raise InputError(npath, "normals must be finite and non-zero inside the mask, got NaN/inf or zero vectors")
+    return normals, mask
+
+
+def _preview_depth(depth: np.ndarray) -> np.ndarray:
+    ok = np.isfinite(depth)
+    img = np.zeros(depth.shape, np.uint8)
+    if ok.any():
+        lo, hi = np.percentile(depth[ok], [1, 99])
+        img[ok] = np.clip(40 + 215 * (depth[ok] - lo) / max(hi - lo, 1e-12), 0, 255).astype(np.uint8)
+    return img
+
+
+def _preview_weights(wu: np.ndarray, wv: np.ndarray) -> np.ndarray:
+    ok = np.isfinite(wu)
+    img = np.zeros(wu.shape + (3,), np.uint8)
+    img[ok, 0] = (255 * wu[ok]).astype(np.uint8)
+    img[ok, 1] = (255 * wv[ok]).astype(np.uint8)
+    img[ok, 2] = 128
+    return img
+
+
+@stage(name="depth", after=("normals",), params=DepthParams,
+       outputs=("depth_front.exr", "depth_back.exr", "weights_front.exr", "weights_back.exr",
+                "depth_front.png", "depth_back.png", "weights_front.png", "weights_back.png",
+                "camera.json", "log.json"))
+def run(inputs: Inputs, params: DepthParams, out: Path) -> None:
+    """Integrate the front and back normal maps into depth maps (bilateral normal integration)."""
+    d = inputs["normals"]
+    cam = Camera.load(d / "camera.json")
+    K = cam.Kmat if cam.projection == "perspective" else None
+    log = {"solver": params.solver, "k": params.k, "max_iter": params.max_iter, "tol": params.tol,
+           "rtol": params.rtol, "projection": cam.projection, "offset_rule": OFFSET_RULE,
+           "back_map": ("integrated from a virtual camera behind (u mirrored, n_x and n_z negated), depth mapped "
+                        "back to the front camera frame" if K is None else
+                        "negated normals integrated with the same K (same rays, far surface)"),
+           "prior_weight": params.prior_weight, "sides": {}}
+    total = time.perf_counter()
+    for side in ("front", "back"):
+        normals, mask = _read_side(d, side, cam)
+        prior = None
+        if params.prior_weight > 0:
+            prior = io.read_exr_channel(d / f"prior_{side}.exr", "Z")
+        kw = dict(k=params.k, max_iter=params.max_iter, tol=params.tol, solver=params.solver, rtol=params.rtol,
+                  prior=prior, prior_weight=params.prior_weight, nonpositive=params.nonpositive,
+                  clamp_nz=params.clamp_nz)
+        t0 = time.perf_counter()
+        try:
+            if side == "front":
+                res = BilateralIntegrator(mask, pixel_size=cam.pixel_size, K=K).integrate(normals, **kw)
+            else:
+                res = integrate_back(normals, mask, pixel_size=cam.pixel_size, K=K, **kw)
+        except ValueError as exc:
+            raise InputError(d / f"normal_{side}.exr", str(exc)) from None
+        seconds = time.perf_counter() - t0
+        io.write_exr(out / f"depth_{side}.exr", {"Z": res.depth.astype(np.float32)})
+        io.write_exr(out / f"weights_{side}.exr", {"wu": res.w_u.astype(np.float32), "wv": res.w_v.astype(np.float32)})
+        io.write_png(out / f"depth_{side}.png", _preview_depth(res.depth))
+        io.write_png(out / f"weights_{side}.png", _preview_weights(res.w_u, res.w_v))
+        log["sides"][side] = {
+            "pixels": int(mask.sum()), "valid_pixels": int(res.valid.sum()), "iterations": res.iterations,
+            "converged": res.converged, "energies": res.energies.tolist(),
+            "linear_iterations": res.linear_iterations.tolist(), "setups": res.setups, "seconds": seconds,
+            "components": res.n_components, "renormalised_normals": res.n_renormalised,
+            "clamped_normals": res.n_clamped, "isolated_pixels_dropped": res.n_isolated}
+    log["seconds"] = time.perf_counter() - total
+    shutil.copyfile(d / "camera.json", out / "camera.json")
+    io.write_json(out / "log.json", log)

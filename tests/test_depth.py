@@ -1,0 +1,248 @@
+"""Tests of the depth stage kernels: bilateral normal integration (paper eq. 3)."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from stages.depth import (BilateralIntegrator, bilateral_integration, integrate_back, make_solver)
+from stages.depth.reference import bini_reference
+from stages.depth.solvers import pcg
+
+
+# --------------------------------------------------------------------------- analytic inputs
+def sphere_ortho(H=64, W=64, R=1.0, cap=0.85, back=False):
+    """Orthographic sphere of radius R centred at the origin, pixel size 2.2 R / W; a cap of the disc."""
+    s = 2.2 * R / W
+    v, u = np.mgrid[0:H, 0:W].astype(float)
+    x = (u - (W - 1) / 2) * s
+    y = -(v - (H - 1) / 2) * s
+    r2 = x ** 2 + y ** 2
+    mask = r2 < (cap * R) ** 2
+    z = np.sqrt(np.clip(R ** 2 - r2, 0, None)) * (-1 if back else 1)
+    n = np.dstack([x, y, z]) / R
+    n[~mask] = 0
+    return n, mask, np.where(mask, z, np.nan), s
+
+
+def sphere_persp(H=64, W=64, R=1.0, D=3.0, f=60.0, cap=0.85):
+    """Perspective sphere centred at (0, 0, -D); returns normals, mask, distance along axis, K."""
+    K = np.array([[f, 0, (W - 1) / 2], [0, f, (H - 1) / 2], [0, 0, 1.0]])
+    v, u = np.mgrid[0:H, 0:W].astype(float)
+    r = np.dstack([(u - K[0, 2]) / f, -(v - K[1, 2]) / f, -np.ones_like(u)])
+    c = np.array([0, 0, -D])
+    a = (r * r).sum(-1)
+    bq = -2 * (r @ c)
+    cq = c @ c - R ** 2
+    disc = bq ** 2 - 4 * a * cq
+    hit = disc > 0
+    t = np.where(hit, (-bq - np.sqrt(np.clip(disc, 0, None))) / (2 * a), np.nan)
+    P = t[..., None] * r
+    n = (P - c) / R
+    # the cap: points whose normal is within acos(...) of facing the eye
+    facing = -(n * r / np.linalg.norm(r, axis=-1, keepdims=True)).sum(-1)
+    mask = hit & (facing > np.sqrt(1 - cap ** 2))
+    n = np.where(mask[..., None], n, 0)
+    return n, mask, np.where(mask, t, np.nan), K
+
+
+def plane_normals(H, W, a, b):
+    """Normals of z = a x + b y (x right, y up): n ~ (-a, -b, 1)."""
+    n = np.array([-a, -b, 1.0]) / np.sqrt(a * a + b * b + 1)
+    return np.broadcast_to(n, (H, W, 3)).copy()
+
+
+def aligned_error(est, gt, mask):
+    """Mean |est - gt| after removing the mean offset, over the mask."""
+    d = est[mask] - gt[mask]
+    return np.mean(np.abs(d - d.mean()))
+
+
+# --------------------------------------------------------------------------- accuracy
+@pytest.mark.parametrize("solver", ["amg", "cg-jacobi"])
+def test_sphere_cap_orthographic(solver):
+    n, mask, z, s = sphere_ortho()
+    res = bilateral_integration(n, mask, pixel_size=s, solver=solver, rtol=1e-8)
+    err = aligned_error(res.depth, z, mask) / np.ptp(z[mask])
+    assert err < 5e-3
+    assert np.all(np.isfinite(res.depth[mask])) and np.all(np.isnan(res.depth[~mask]))
+    assert res.iterations >= 1 and len(res.energies) == res.iterations + 1
+    assert abs(np.mean(res.depth[mask])) < 1e-9  # offset rule: zero mean per component
+
+
+@pytest.mark.parametrize("solver", ["amg", "cg-jacobi"])
+def test_sphere_cap_perspective(solver):
+    n, mask, d, K = sphere_persp()
+    res = bilateral_integration(n, mask, K=K, solver=solver, rtol=1e-8)
+    s = np.median(d[mask] / res.depth[mask])
+    rel = np.abs(s * res.depth[mask] - d[mask]) / d[mask]
+    assert rel.mean() < 5e-3
+    # also relative to the depth variation of the cap, which is ~0.7 R here
+    assert np.mean(np.abs(s * res.depth[mask] - d[mask])) / np.ptp(d[mask]) < 2e-2
+    # the orthographic model on the same normals is clearly worse: the perspective terms matter
+    ortho = bilateral_integration(n, mask, pixel_size=3.0 / K[0, 0], solver=solver, rtol=1e-8)
+    zo = -ortho.depth
+    so = np.median(d[mask] - zo[mask])
+    assert np.mean(np.abs(zo[mask] + so - d[mask])) > 3 * np.mean(np.abs(s * res.depth[mask] - d[mask]))
+
+
+@pytest.mark.parametrize("solver", ["amg", "cg-jacobi", "direct"])
+def test_tilted_plane_exact(solver):
+    H, W, a, b = 20, 30, 0.4, -0.25
+    n = plane_normals(H, W, a, b)
+    mask = np.ones((H, W), bool)
+    mask[5:9, 10:14] = False  # a hole
+    res = bilateral_integration(n, mask, pixel_size=0.1, solver=solver, rtol=1e-12)
+    v, u = np.mgrid[0:H, 0:W]
+    gt = a * u * 0.1 + b * (-v * 0.1)
+    assert aligned_error(res.depth, gt, mask) < 1e-8 * np.ptp(gt)
+    assert res.energies[-1] < 1e-12
+
+
+def ramp_scene(H=48, W=48, slope=0.8):
+    """A base plane z = 0 with a ramp z = slope * (u - u0) (pixel units) raised from it."""
+    mask = np.ones((H, W), bool)
+    v, u = np.mgrid[0:H, 0:W]
+    ramp = (v >= H // 4) & (v < 3 * H // 4) & (u >= W // 4) & (u < 3 * W // 4)
+    z = np.where(ramp, slope * (u - W // 4), 0.0)
+    n = np.where(ramp[..., None], plane_normals(H, W, slope, 0.0), plane_normals(H, W, 0.0, 0.0))
+    return n, mask, z, ramp
+
+
+def test_k0_is_plain_least_squares():
+    n, mask, z, ramp = ramp_scene()
+    smooth = bilateral_integration(n, mask, k=0.0, solver="direct", max_iter=100)
+    # k = 0: w = 1/2 everywhere; the second solve repeats the first, so the energy stops at once
+    assert np.allclose(smooth.w_u[mask], 0.5) and np.allclose(smooth.w_v[mask], 0.5)
+    assert smooth.iterations == 2 and smooth.converged
+    sharp = bilateral_integration(n, mask, k=2.0, solver="direct", max_iter=100)
+    assert not np.allclose(sharp.w_u[mask], 0.5)
+
+
+def test_matches_slow_reference():
+    n, mask, _, s = sphere_ortho(H=14, W=14, cap=0.9)
+    # add a crease so the weights move away from 1/2
+    n2, _, _ = ramp_scene(14, 14, 0.5)[:3]
+    n = np.where(mask[..., None] & (np.arange(14)[None, :, None] > 7), n2, n)
+    ref = bini_reference(n, mask, pixel_size=s, k=2.0, iterations=6)
+    for solver in ("direct", "amg", "cg-jacobi"):
+        res = bilateral_integration(n, mask, pixel_size=s, k=2.0, max_iter=6, tol=0.0, solver=solver, rtol=1e-12)
+        assert res.iterations == 6
+        assert np.nanmax(np.abs(res.depth - ref)) < 1e-6 * np.nanmax(np.abs(ref)), solver
+
+
+def test_fast_solver_matches_direct_solve_on_one_system():
+    n, mask, z, ramp = ramp_scene(40, 40)
+    integ = BilateralIntegrator(mask)
+    res_d = integ.integrate(n, solver="direct", max_iter=3, tol=0)
+    res_a = integ.integrate(n, solver="amg", max_iter=3, tol=0, rtol=1e-10)
+    assert np.nanmax(np.abs(res_d.depth - res_a.depth)) < 1e-6 * np.nanmax(np.abs(res_d.depth))
+    # and the PCG itself on a singular graph Laplacian with a consistent right-hand side
+    import scipy.sparse as sp
+    m = 30
+    D = sp.diags([np.ones(m - 1), -np.ones(m)], [1, 0], shape=(m - 1, m))
+    L = (D.T @ D).tocsr()
+    b = L @ np.random.default_rng(0).normal(size=m)
+    x, it = pcg(L, b, np.zeros(m), None, 1e-12, 1000)
+    assert np.linalg.norm(L @ x - b) < 1e-10 * np.linalg.norm(b) and it <= m
+
+
+def test_amg_reuses_its_setup():
+    n, mask, _, s = sphere_ortho(96, 96)
+    solver = make_solver("amg")
+    res = bilateral_integration(n, mask, pixel_size=s, solver="amg", max_iter=10, tol=0)
+    assert res.setups < res.iterations
+    assert solver.name == "amg"
+
+
+def test_two_components_each_integrated_with_zero_mean():
+    n, mask, z, s = sphere_ortho(40, 80, cap=0.3)
+    n2 = n.copy()
+    mask2 = mask.copy()
+    mask2[:, :40] = False
+    n_left, m_left, z_left, _ = sphere_ortho(40, 40, cap=0.9, R=0.5)
+    mask2[:, :40] = m_left
+    n2[:, :40] = n_left
+    res = bilateral_integration(n2, mask2, pixel_size=s)
+    assert res.n_components == 2
+    for m in (mask2 & (np.arange(80) < 40), mask2 & (np.arange(80) >= 40)):
+        assert abs(np.mean(res.depth[m])) < 1e-9
+
+
+def test_prior_fixes_offsets_and_isolated_pixels():
+    n, mask, z, s = sphere_ortho(40, 40)
+    mask = mask.copy()
+    mask[0, 0] = True          # an isolated pixel
+    n = n.copy()
+    n[0, 0] = [0, 0, 1]
+    prior = np.where(mask, z + 5.0, np.nan)
+    prior[0, 0] = 7.0
+    res = bilateral_integration(n, mask, pixel_size=s, prior=prior, prior_weight=1e-3, solver="direct")
+    inside = mask.copy()
+    inside[0, 0] = False
+    assert abs(np.mean(res.depth[inside] - (z[inside] + 5.0))) < 1e-2
+    assert res.depth[0, 0] == pytest.approx(7.0) and res.n_isolated == 0
+    # without the prior the isolated pixel has no depth information: NaN, counted, not valid
+    res0 = bilateral_integration(n, mask, pixel_size=s)
+    assert np.isnan(res0.depth[0, 0]) and res0.n_isolated == 1 and not res0.valid[0, 0]
+    assert np.all(np.isfinite(res0.depth[inside]))
+
+
+# --------------------------------------------------------------------------- back map
+def test_back_map_in_front_frame():
+    nb, mask, zb, s = sphere_ortho(48, 40, back=True)
+    nf, _, zf, _ = sphere_ortho(48, 40)
+    assert np.all(nb[mask][:, 2] < 0)
+    res = integrate_back(nb, mask, pixel_size=s, rtol=1e-8)
+    assert aligned_error(res.depth, zb, mask) / np.ptp(zb[mask]) < 5e-3
+    front = bilateral_integration(nf, mask, pixel_size=s, rtol=1e-8)
+    # the back surface comes out as the mirror image of the front one: z_back = -z_front
+    assert np.nanmax(np.abs(res.depth + front.depth)) < 1e-3 * np.ptp(zf[mask])
+    # identical to integrating the negated normals directly in the front frame (energy unchanged)
+    neg = bilateral_integration(-nb, mask, pixel_size=s, solver="direct")
+    back_d = integrate_back(nb, mask, pixel_size=s, solver="direct")
+    assert np.nanmax(np.abs(neg.depth - back_d.depth)) < 1e-8
+    assert np.nanmax(np.abs(neg.w_u - back_d.w_u)) < 1e-8 and np.nanmax(np.abs(neg.w_v - back_d.w_v)) < 1e-8
+
+
+# --------------------------------------------------------------------------- bad input
+def test_nonpositive_nz_raises_or_is_clamped():
+    n, mask, z, s = sphere_ortho(32, 32)
+    n = n.copy()
+    n[16, 16] = [0.6, 0.0, -0.8]
+    with pytest.raises(ValueError, match="n_z <= 0"):
+        bilateral_integration(n, mask, pixel_size=s)
+    res = bilateral_integration(n, mask, pixel_size=s, nonpositive="clamp")
+    assert res.n_clamped == 1 and np.all(np.isfinite(res.depth[mask]))
+
+
+def test_non_unit_normals_are_renormalised():
+    n, mask, z, s = sphere_ortho(32, 32)
+    a = bilateral_integration(n, mask, pixel_size=s, solver="direct")
+    b = bilateral_integration(n * 3.0, mask, pixel_size=s, solver="direct")
+    assert b.n_renormalised == mask.sum() and a.n_renormalised == 0
+    assert np.nanmax(np.abs(a.depth - b.depth)) < 1e-9
+
+
+def test_bad_arrays_raise():
+    n, mask, z, s = sphere_ortho(16, 16)
+    with pytest.raises(ValueError, match="empty mask"):
+        bilateral_integration(n, np.zeros_like(mask))
+    with pytest.raises(ValueError, match=r"normal_map must be \(16, 16, 3\) float, got \(16, 16\) uint8"):
+        bilateral_integration(np.zeros((16, 16), np.uint8), mask)
+    bad = n.copy()
+    bad[8, 8] = np.nan
+    with pytest.raises(ValueError, match="finite"):
+        bilateral_integration(bad, mask)
+    bad[8, 8] = 0
+    with pytest.raises(ValueError, match="non-zero"):
+        bilateral_integration(bad, mask)
+    only_isolated = np.zeros((16, 16), bool)
+    only_isolated[2, 2] = only_isolated[5, 5] = True
+    with pytest.raises(ValueError, match="isolated"):
+        bilateral_integration(plane_normals(16, 16, 0, 0), only_isolated)
+    with pytest.raises(ValueError, match="solver must be one of"):
+        bilateral_integration(n, mask, solver="nope")
+    with pytest.raises(ValueError, match="pixel_size"):
+        bilateral_integration(n, mask, pixel_size=0.0)
+    with pytest.raises(ValueError, match="K must be"):
+        bilateral_integration(n, mask, K=np.eye(2))

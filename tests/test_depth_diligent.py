@@ -1,0 +1,22 @@
+"""Bilateral integration on a real DiLiGenT object (skipped where ../shared/data is absent)."""
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+CANDIDATES = [ROOT.parent / "shared/data/diligent", Path("/work/shared/data/diligent")]
+DATA = next((p for p in CANDIDATES if p.is_dir()), None)
+
+
+@pytest.mark.skipif(DATA is None, reason="DiLiGenT data not found at ../shared/data/diligent")
+def test_pot2_made_near_published():
+    from bench.integration import load_diligent, made_scaled
+    from stages.depth import bilateral_integration
+    n, m, K, gt = load_diligent(DATA / "pot2")
+    r = bilateral_integration(n, m, K=K, k=2.0, max_iter=100, tol=1e-4)
+    made = made_scaled(r.depth, gt, m)
+    assert made < 0.220 * 1.03, made          # published 0.220 mm (k=2, 100 iterations, tol 1e-4)
+    assert r.converged and np.all(np.isfinite(r.depth[m]))
