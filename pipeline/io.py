@@ -34,6 +34,7 @@ def _tmp_beside(path: Path) -> Path:
 
 
 def _commit(tmp: Path, path: Path) -> None:
+    os.chmod(tmp, 0o644)  # mkstemp makes 0600; artifacts are meant to be shared and served
     os.replace(tmp, path)
 
 
