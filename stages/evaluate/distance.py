@@ -1,0 +1,315 @@
+"""Exact point-to-triangle-mesh distances, vectorised, with a slow reference (DESIGN §5.8).
+
+Point-to-triangle distance (Ericson, *Real-Time Collision Detection*, 5.1.5): the closest point
+of a triangle ABC to P lies in one of 7 Voronoi regions -- a vertex, an edge, or the face::
+
+                C
+               / \\        region of C | of edge CA | of edge BC
+              /   \\
+             / face\\
+            A-------B     region of A | of edge AB | of B
+
+:func:`closest_points_on_triangles` evaluates it for many (point, triangle) pairs at once;
+:func:`point_mesh_distance` finds the nearest triangle of each point exactly, using a k-d tree
+of triangle centroids to keep the candidate pairs few (see its notes);
+:func:`point_mesh_distance_reference` is the slow, obviously-correct version for tests.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+
+# --------------------------------------------------------------------------- validation
+def _check_points(P: np.ndarray, name: str = "P") -> np.ndarray:
+    P = np.asarray(P)
+    if P.ndim != 2 or P.shape[1] != 3 or not np.issubdtype(P.dtype, np.number):
+        raise ValueError(f"{name} must be (n, 3) float, got {P.shape} {P.dtype}")
+    if not np.all(np.isfinite(P)):
+        raise ValueError(f"{name} must be finite")
+    return P.astype(np.float64)
+
+
+def _check_mesh(V: np.ndarray, F: np.ndarray, name: str = "mesh") -> tuple[np.ndarray, np.ndarray]:
+    V = _check_points(V, f"{name} V")
+    F = np.asarray(F)
+    if F.ndim != 2 or F.shape[1] != 3 or not np.issubdtype(F.dtype, np.integer):
+        raise ValueError(f"{name} F must be (m, 3) int, got {F.shape} {F.dtype}")
+    if len(V) == 0 or len(F) == 0:
+        raise ValueError(f"{name} must have vertices and faces, got {len(V)} vertices, {len(F)} faces")
+    if F.min() < 0 or F.max() >= len(V):
+        raise ValueError(f"{name} F indexes vertices 0..{len(V) - 1}, got indices {F.min()}..{F.max()}")
+    return V, F.astype(np.int64)
+
+
+# --------------------------------------------------------------------------- point-triangle
+def _dot(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    return np.einsum("ij,ij->i", a, b)
+
+
+def closest_points_on_triangles(P: np.ndarray, A: np.ndarray, B: np.ndarray, C: np.ndarray) -> np.ndarray:
+    """Closest point of triangle (A[i], B[i], C[i]) to P[i], for every i at once.
+
+    Ericson's Voronoi-region test (see the module docstring), vectorised: every region's
+    answer is computed and the first region (in Ericson's order) that contains P wins.
+    Degenerate triangles (zero area) are handled apart: the nearest point of their 3 edges.
+
+    Parameters
+    ----------
+    P, A, B, C : (k, 3) float64
+
+    Returns
+    -------
+    (k, 3) float64
+    """
+    ab, ac, ap = B - A, C - A, P - A
+    bp, cp = P - B, P - C
+    d1, d2 = _dot(ab, ap), _dot(ac, ap)
+    d3, d4 = _dot(ab, bp), _dot(ac, bp)
+    d5, d6 = _dot(ab, cp), _dot(ac, cp)
+    va = d3 * d6 - d5 * d4
+    vb = d5 * d2 - d1 * d6
+    vc = d1 * d4 - d3 * d2
+
+    def safe_div(num: np.ndarray, den: np.ndarray) -> np.ndarray:
+        return np.divide(num, den, out=np.zeros_like(num), where=den != 0)
+
+    # face interior (the fallback when no other region holds P)
+    s = va + vb + vc
+    v = safe_div(vb, s)
+    w = safe_div(vc, s)
+    Q = A + ab * v[:, None] + ac * w[:, None]
+    # regions from the last to the first, so that the earliest matching region is written last
+    bc_edge = (va <= 0) & (d4 - d3 >= 0) & (d5 - d6 >= 0)
+    t = safe_div(d4 - d3, (d4 - d3) + (d5 - d6))
+    Q = np.where(bc_edge[:, None], B + (C - B) * t[:, None], Q)
+    ac_edge = (vb <= 0) & (d2 >= 0) & (d6 <= 0)
+    t = safe_div(d2, d2 - d6)
+    Q = np.where(ac_edge[:, None], A + ac * t[:, None], Q)
+    c_vert = (d6 >= 0) & (d5 <= d6)
+    Q = np.where(c_vert[:, None], C, Q)
+    ab_edge = (vc <= 0) & (d1 >= 0) & (d3 <= 0)
+    t = safe_div(d1, d1 - d3)
+    Q = np.where(ab_edge[:, None], A + ab * t[:, None], Q)
+    b_vert = (d3 >= 0) & (d4 <= d3)
+    Q = np.where(b_vert[:, None], B, Q)
+    a_vert = (d1 <= 0) & (d2 <= 0)
+    Q = np.where(a_vert[:, None], A, Q)
+    # zero-area triangles (a collapsed edge, collinear corners): the nearest of the 3 edges,
+    # since the region tests above divide 0 by 0 there
+    n = np.cross(ab, ac)
+    scale = np.maximum(_dot(ab, ab), _dot(ac, ac))
+    flat = _dot(n, n) <= 1e-24 * scale * scale
+    if flat.any():
+        p, a, b, c = P[flat], A[flat], B[flat], C[flat]
+        cands = np.stack([_closest_on_segments(p, a, b), _closest_on_segments(p, b, c),
+                          _closest_on_segments(p, c, a)])                    # (3, k, 3)
+        best = np.argmin(((cands - p[None]) ** 2).sum(-1), axis=0)
+        Q[flat] = cands[best, np.arange(len(p))]
+    return Q
+
+
+def _closest_on_segments(P: np.ndarray, A: np.ndarray, B: np.ndarray) -> np.ndarray:
+    """(k, 3) closest points of segments A[i]B[i] to P[i] (a point when A[i] == B[i])."""
+    ab = B - A
+    L = _dot(ab, ab)
+    t = np.clip(np.divide(_dot(P - A, ab), L, out=np.zeros_like(L), where=L > 0), 0.0, 1.0)
+    return A + ab * t[:, None]
+
+
+@dataclass(frozen=True)
+class ClosestPoints:
+    """Nearest surface points of a set of query points.
+
+    Attributes
+    ----------
+    distance : (n,) float64   Euclidean distance to the surface
+    point : (n, 3) float64    closest point on the surface
+    face : (n,) int64         the triangle it lies on
+    """
+
+    distance: np.ndarray
+    point: np.ndarray
+    face: np.ndarray
+
+
+def _pair_update(P: np.ndarray, T: np.ndarray, pi: np.ndarray, fi: np.ndarray,
+                 best_d2: np.ndarray, best_f: np.ndarray, chunk: int = 1 << 19) -> None:
+    """Lower ``best_d2`` / ``best_f`` in place with the pairs (point pi[j], triangle fi[j]).
+
+    ``T`` is (m, 3, 3): the corners of every triangle. ``pi`` must be non-decreasing (pairs
+    grouped by point), so that each chunk reduces its groups with ``reduceat``, not a sort.
+    """
+    for s in range(0, len(pi), chunk):
+        p, f = pi[s:s + chunk], fi[s:s + chunk]
+        Pp, Tf = P[p], T[f]
+        Q = closest_points_on_triangles(Pp, Tf[:, 0], Tf[:, 1], Tf[:, 2])
+        d2 = _dot(Pp - Q, Pp - Q)
+        starts = np.flatnonzero(np.r_[True, p[1:] != p[:-1]])
+        mins = np.minimum.reduceat(d2, starts)
+        seg_len = np.diff(np.r_[starts, len(p)])
+        pos = np.where(d2 == np.repeat(mins, seg_len), np.arange(len(p)), len(p))
+        first = np.minimum.reduceat(pos, starts)
+        pp = p[starts]
+        better = mins < best_d2[pp]
+        best_d2[pp[better]] = mins[better]
+        best_f[pp[better]] = f[first[better]]
+
+
+def _radius(T: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Centroids (m, 3) and radii (m,) -- largest centroid-corner distance -- of triangles (m, 3, 3)."""
+    c = T.mean(axis=1)
+    return c, np.sqrt(((T - c[:, None, :]) ** 2).sum(-1).max(axis=1))
+
+
+def split_long_triangles(T: np.ndarray, r_max: float, max_rounds: int = 64) -> tuple[np.ndarray, np.ndarray]:
+    """Bisect triangles at the midpoint of their longest edge until every radius is <= r_max.
+
+    The pieces cover exactly the same points as their parent, so the distance to a parent is
+    the smallest distance to its pieces; used only to make the candidate search tight.
+
+    Parameters
+    ----------
+    T : (m, 3, 3) float64 triangle corners
+    r_max : float
+
+    Returns
+    -------
+    pieces : (m', 3, 3) float64
+    parent : (m',) int64, the index in T each piece came from
+    """
+    out_T, out_p = [], []
+    cur, par = T, np.arange(len(T))
+    for _ in range(int(max_rounds)):
+        _, r = _radius(cur)
+        ok = r <= r_max
+        out_T.append(cur[ok])
+        out_p.append(par[ok])
+        cur, par = cur[~ok], par[~ok]
+        if not len(cur):
+            break
+        # rotate the corners so that the longest edge is (0, 1), then cut it at its midpoint
+        e = np.stack([((cur[:, 1] - cur[:, 0]) ** 2).sum(-1), ((cur[:, 2] - cur[:, 1]) ** 2).sum(-1),
+                      ((cur[:, 0] - cur[:, 2]) ** 2).sum(-1)], axis=1)
+        k = np.argmax(e, axis=1)
+        order = (np.arange(3)[None, :] + k[:, None]) % 3
+        R = np.take_along_axis(cur, order[:, :, None], axis=1)
+        mid = 0.5 * (R[:, 0] + R[:, 1])
+        cur = np.concatenate([np.stack([R[:, 0], mid, R[:, 2]], 1), np.stack([mid, R[:, 1], R[:, 2]], 1)])
+        par = np.concatenate([par, par])
+    else:  # pieces still too big after max_rounds: keep them, the search stays exact (see below)
+        out_T.append(cur)
+        out_p.append(par)
+    return np.concatenate(out_T), np.concatenate(out_p)
+
+
+def point_mesh_distance(P: np.ndarray, V: np.ndarray, F: np.ndarray, k_start: int = 16,
+                        block: int = 8192) -> ClosestPoints:
+    """Exact distance from each point to a triangle mesh (the nearest triangle, not vertex).
+
+    Notes
+    -----
+    Long triangles are first cut into pieces of radius <= ``r`` (:func:`split_long_triangles`,
+    ``r`` = twice the median radius), and the pieces put in buckets of radius (r, r/2, ...,
+    r/16). In a bucket whose largest radius is ``R``, the ``k`` pieces with the nearest
+    centroids to a point p first give an upper bound ``u`` of its distance; a piece f that can
+    be nearest has its centroid within ``d* + r_f <= u + R`` of p, so once the k-th nearest
+    centroid is farther than ``u + R`` every candidate of the bucket has been seen; otherwise
+    k grows fourfold for that point. The k-d tree
+    queries are vectorised (no per-point Python lists) and the number of candidates grows only
+    like ``(u + r)^2 - u^2`` over the area of a piece, small even for points far from the
+    surface. The result equals the brute force of :func:`point_mesh_distance_reference`.
+
+    Parameters
+    ----------
+    P : (n, 3) float64   query points
+    V : (nv, 3) float64
+    F : (m, 3) int64
+    k_start : int        first number of neighbours queried
+    block : int          points per block (bounds the memory)
+
+    Returns
+    -------
+    ClosestPoints
+    """
+    from scipy.spatial import cKDTree
+
+    P = _check_points(P)
+    V, F = _check_mesh(V, F)
+    n, m = len(P), len(F)
+    T = V[F]
+    best_d2 = np.full(n, np.inf)
+    best_f = np.zeros(n, np.int64)
+    if n == 0:
+        return ClosestPoints(np.zeros(0), np.zeros((0, 3)), np.zeros(0, np.int64))
+    if n * m <= 1 << 15:  # small problem: every pair
+        _pair_update(P, T, np.repeat(np.arange(n), m), np.tile(np.arange(m), n), best_d2, best_f)
+        parent = np.arange(m)
+    else:
+        _, rad = _radius(T)
+        r = max(2.0 * float(np.median(rad)), 1e-12)
+        pieces, parent = split_long_triangles(T, r)
+        while len(pieces) > 8 * m + 100_000:  # keep the pieces few: coarser cut
+            r *= 2.0
+            pieces, parent = split_long_triangles(T, r)
+        cen, prad = _radius(pieces)
+        # buckets of piece radius (r, r/2, ..., <= r/16): each bound is u + its own largest radius
+        level = np.clip(np.floor(np.log2(np.maximum(prad, 1e-300) / r)), -4, 0).astype(np.int64)
+        for lv in np.unique(level):
+            ids = np.flatnonzero(level == lv)
+            rb = float(prad[ids].max())
+            tree = cKDTree(cen[ids])
+            mb = len(ids)
+            for s in range(0, n, block):
+                todo = np.arange(s, min(n, s + block))
+                k = min(int(k_start), mb)
+                while len(todo):
+                    dist, idx = tree.query(P[todo], k=k)
+                    dist, idx = dist.reshape(len(todo), k), ids[idx.reshape(len(todo), k)]
+                    first = ~np.isfinite(best_d2[todo])
+                    if first.any():  # no bound yet: every neighbour of those points
+                        t0 = todo[first]
+                        _pair_update(P, pieces, np.repeat(t0, k), idx[first].ravel(), best_d2, best_f)
+                    keep = dist <= (np.sqrt(best_d2[todo]) + rb)[:, None]
+                    rows = np.nonzero(keep)[0]
+                    if len(rows):
+                        _pair_update(P, pieces, todo[rows], idx[keep], best_d2, best_f)
+                    if k >= mb:
+                        break
+                    todo = todo[dist[:, -1] <= np.sqrt(best_d2[todo]) + rb]
+                    k = min(4 * k, mb)
+    face = parent[best_f]
+    Q = closest_points_on_triangles(P, T[face, 0], T[face, 1], T[face, 2])
+    return ClosestPoints(np.linalg.norm(P - Q, axis=1), Q, face)
+
+
+def _closest_on_segment(p: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    ab = b - a
+    L = float(ab @ ab)
+    t = 0.0 if L == 0 else min(1.0, max(0.0, float((p - a) @ ab) / L))
+    return a + t * ab
+
+
+def closest_point_on_triangle_reference(p: np.ndarray, a: np.ndarray, b: np.ndarray, c: np.ndarray) -> np.ndarray:
+    """Slow reference for one triangle: the projection onto its plane if it falls inside,
+    else the nearest of the closest points on its three edges."""
+    n = np.cross(b - a, c - a)
+    nn = float(n @ n)
+    cands = [_closest_on_segment(p, a, b), _closest_on_segment(p, b, c), _closest_on_segment(p, c, a)]
+    if nn > 0:
+        q = p - (float((p - a) @ n) / nn) * n
+        inside = all(float(np.cross(e1 - e0, q - e0) @ n) >= 0 for e0, e1 in ((a, b), (b, c), (c, a)))
+        if inside:
+            cands.append(q)
+    return min(cands, key=lambda q: float((p - q) @ (p - q)))
+
+
+def point_mesh_distance_reference(P: np.ndarray, V: np.ndarray, F: np.ndarray) -> np.ndarray:
+    """Brute force, one (point, triangle) pair at a time in Python: (n,) float64 distances."""
+    P = _check_points(P)
+    V, F = _check_mesh(V, F)
+    out = np.empty(len(P))
+    for i, p in enumerate(P):
+        out[i] = min(float(np.linalg.norm(p - closest_point_on_triangle_reference(p, *V[f]))) for f in F)
+    return out

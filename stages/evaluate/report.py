@@ -1,0 +1,266 @@
+"""The per-dataset report: tables, a bar plot, pictures and an ``index.html`` that shows them.
+
+``build_report(dataset, entries, out_dir)`` reads the ``metrics.json`` of every evaluated
+sample (``entry["dirs"]["evaluate"]``) and writes into ``out_dir``::
+
+    summary.csv      one row per (sample, variant): chamfer_cm, p2s_cm, s2p_cm, normal
+    summary.md       mean and median per variant, shaped like the paper's Table 1
+                     (rows Chamfer / P2S / Normal, columns the variants), and the stage times
+    metrics.json     flat {"<variant>_<metric>_<mean|median>": value, ...} for `dvc metrics show`
+    bars.png         per-sample bars of every metric, one colour per variant
+    samples/<name>/  views.png and error.png of each sample (copied)
+    index.html       all of the above on one page
+
+A run with ``registration: icp`` says "ICP-registered" in every title and table caption.
+"""
+from __future__ import annotations
+
+import csv
+import html
+import shutil
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from pipeline.io import read_json, write_json
+
+METRICS = (("chamfer_cm", "Chamfer (cm)"), ("p2s_cm", "P2S (cm)"), ("normal", "Normal"))
+VARIANT_ORDER = ("ours", "linear", "direct", "poisson")
+PICTURES = ("views.png", "error.png")
+
+
+def _load(entries: list[dict]) -> tuple[list[dict], list[str]]:
+    """(metrics of the evaluated samples, names of the samples without metrics)."""
+    rows, missing = [], []
+    for e in entries:
+        d = e.get("dirs", {}).get("evaluate")
+        path = Path(d) / "metrics.json" if d is not None else None
+        if path is None or not path.is_file():
+            missing.append(str(e["sample"]))
+            continue
+        m = read_json(path)
+        m["_dir"] = Path(d)
+        m["_entry"] = e
+        rows.append(m)
+    return rows, missing
+
+
+def _variants(rows: list[dict]) -> list[str]:
+    seen: list[str] = []
+    for m in rows:
+        for v in m.get("variants", {}):
+            if v not in seen:
+                seen.append(v)
+    return sorted(seen, key=lambda v: (VARIANT_ORDER.index(v) if v in VARIANT_ORDER else 99, v))
+
+
+def _registration(rows: list[dict]) -> str:
+    regs = {m.get("protocol", {}).get("registration", "none") for m in rows if m.get("variants")}
+    return regs.pop() if len(regs) == 1 else ("mixed" if regs else "none")
+
+
+def _stats(rows: list[dict], variants: list[str]) -> dict[str, dict[str, dict[str, float]]]:
+    """{variant: {metric: {"mean", "median", "n"}}} over the samples that have the variant."""
+    out: dict[str, dict[str, dict[str, float]]] = {}
+    for v in variants:
+        out[v] = {}
+        for key, _ in METRICS:
+            x = np.array([float(m["variants"][v][key]) for m in rows if v in m.get("variants", {})
+                          and m["variants"][v].get(key) is not None], float)
+            x = x[np.isfinite(x)]
+            out[v][key] = {"mean": float(x.mean()) if len(x) else float("nan"),
+                           "median": float(np.median(x)) if len(x) else float("nan"), "n": int(len(x))}
+    return out
+
+
+def _stage_times(rows: list[dict]) -> dict[str, dict[str, float]]:
+    """Mean wall time and largest peak memory of every stage over the samples."""
+    acc: dict[str, dict[str, list[float]]] = {}
+    for m in rows:
+        times = dict(m.get("stage_times", {}))
+        meta = m["_dir"] / "meta.json"  # the evaluate stage's own, written by the runner
+        if meta.is_file():
+            mm = read_json(meta)
+            if isinstance(mm, dict):
+                times["evaluate"] = {k: float(mm[k]) for k in ("wall_s", "peak_mb") if isinstance(mm.get(k), (int, float))}
+        for stage, t in times.items():
+            a = acc.setdefault(stage, {"wall_s": [], "peak_mb": []})
+            for k in ("wall_s", "peak_mb"):
+                if k in t:
+                    a[k].append(float(t[k]))
+    return {s: {"wall_s_mean": float(np.mean(a["wall_s"])) if a["wall_s"] else float("nan"),
+                "peak_mb_max": float(np.max(a["peak_mb"])) if a["peak_mb"] else float("nan"),
+                "samples": len(a["wall_s"])} for s, a in acc.items()}
+
+
+def _fmt(x: float, key: str) -> str:
+    if not np.isfinite(x):
+        return "-"
+    return f"{x:.4f}" if key == "normal" else f"{x:.3f}"
+
+
+def summary_table(stats: dict, variants: list[str]) -> list[list[str]]:
+    """Table 1 shape with mean and median side by side: header row + one row per metric."""
+    head = [""] + [f"{v} {s}" for v in variants for s in ("mean", "median")]
+    body = [[label] + [_fmt(stats[v][key][s], key) for v in variants for s in ("mean", "median")]
+            for key, label in METRICS]
+    return [head] + body
+
+
+def _markdown(table: list[list[str]]) -> str:
+    lines = ["| " + " | ".join(table[0]) + " |", "|" + "|".join(["---"] + ["---:"] * (len(table[0]) - 1)) + "|"]
+    lines += ["| " + " | ".join(r) + " |" for r in table[1:]]
+    return "\n".join(lines)
+
+
+def _bar_plot(path: Path, rows: list[dict], variants: list[str], title: str) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    names = [m["sample"] for m in rows if m.get("variants")]
+    n = max(1, len(names))
+    width = min(40.0, max(6.0, 0.35 * n * max(1, len(variants)) + 2.0))
+    fig, axes = plt.subplots(len(METRICS), 1, figsize=(width, 2.6 * len(METRICS)), squeeze=False)
+    bw = 0.8 / max(1, len(variants))
+    x = np.arange(len(names))
+    for ax, (key, label) in zip(axes[:, 0], METRICS):
+        for k, v in enumerate(variants):
+            y = [float(m["variants"][v][key]) if v in m["variants"] else np.nan for m in rows if m.get("variants")]
+            ax.bar(x + (k - (len(variants) - 1) / 2) * bw, y, bw, label=v)
+        ax.set_ylabel(label)
+        ax.set_xticks(x)
+        ax.set_xticklabels(names, rotation=60 if n > 6 else 0, ha="right" if n > 6 else "center", fontsize=7)
+        ax.grid(axis="y", alpha=0.3)
+    axes[0, 0].legend(ncol=len(variants), fontsize=8, loc="upper right")
+    axes[0, 0].set_title(title)
+    fig.tight_layout()
+    fig.savefig(path, dpi=90)
+    plt.close(fig)
+
+
+def _html_table(table: list[list[str]]) -> str:
+    out = ["<table>", "<tr>" + "".join(f"<th>{html.escape(c)}</th>" for c in table[0]) + "</tr>"]
+    out += ["<tr>" + "".join(f"<td>{html.escape(c)}</td>" for c in r) + "</tr>" for r in table[1:]]
+    out.append("</table>")
+    return "\n".join(out)
+
+
+def build_report(dataset: str, entries: list[dict], out_dir: Path) -> str:
+    """Write the report of one dataset run into ``out_dir`` and return the summary table.
+
+    Parameters
+    ----------
+    dataset : str
+        The dataset spec (``synthetic``, ``cape``, ...), used in the titles.
+    entries : list of {"sample": name, "dirs": {stage_name: Path}}
+        The artifact folders of each sample; ``dirs["evaluate"]`` holds its ``metrics.json``.
+        Samples without one (failed, or not evaluated) are listed as such.
+    out_dir : Path
+        The folder to write into (created if needed).
+
+    Returns
+    -------
+    str
+        The mean / median table in Markdown, with a caption line naming the dataset, the
+        number of samples and the registration.
+    """
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    rows, missing = _load(entries)
+    scored = [m for m in rows if m.get("variants")]
+    no_gt = [m["sample"] for m in rows if not m.get("variants")]
+    variants = _variants(rows)
+    reg = _registration(rows)
+    reg_label = {"none": "no registration (camera frame -> scan frame)",
+                 "icp": "ICP-registered (rigid ICP onto the scan before measuring)"}.get(reg, f"registration: {reg}")
+    proto = scored[0].get("protocol", {}) if scored else {}
+    stats = _stats(scored, variants)
+    table = summary_table(stats, variants)
+    caption = (f"{dataset}: {len(scored)} samples, {reg_label}; {proto.get('n_samples', '?')} samples per mesh, "
+               f"seed {proto.get('seed', '?')}, normal images {proto.get('image_size', '?')}px x 4 views")
+    md_table = _markdown(table)
+    times = _stage_times(rows)
+
+    # summary.csv
+    with open(out_dir / "summary.csv", "w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(["sample", "variant", "chamfer_cm", "p2s_cm", "s2p_cm", "normal", "registration"])
+        for m in scored:
+            for v in variants:
+                if v in m["variants"]:
+                    e = m["variants"][v]
+                    w.writerow([m["sample"], v] + [e.get(k, "") for k in ("chamfer_cm", "p2s_cm", "s2p_cm", "normal")]
+                               + [e.get("registration", reg)])
+
+    # metrics.json (flat)
+    flat: dict[str, Any] = {"samples": len(scored), "registration": reg}
+    for v in variants:
+        for key, _ in METRICS:
+            for s in ("mean", "median"):
+                flat[f"{v}_{key}_{s}"] = stats[v][key][s]
+    write_json(out_dir / "metrics.json", flat)
+
+    # summary.md
+    time_table = [["stage", "mean wall (s)", "max peak (MB)", "samples"]] + [
+        [s, f"{t['wall_s_mean']:.2f}", f"{t['peak_mb_max']:.0f}", str(t["samples"])] for s, t in times.items()]
+    md = [f"# Evaluation: {dataset}", "", caption, "", md_table, ""]
+    if times:
+        md += ["## Stage times", "", _markdown(time_table), ""]
+    if missing:
+        md += [f"Not evaluated (failed or missing): {', '.join(missing)}", ""]
+    if no_gt:
+        md += [f"No ground truth: {', '.join(no_gt)}", ""]
+    (out_dir / "summary.md").write_text("\n".join(md))
+
+    # pictures
+    if scored:
+        _bar_plot(out_dir / "bars.png", scored, variants, f"{dataset} per sample" +
+                  (" (ICP-registered)" if reg == "icp" else ""))
+    sample_pics: dict[str, list[str]] = {}
+    for m in rows:
+        pics = []
+        for name in PICTURES:
+            src = m["_dir"] / name
+            if src.is_file():
+                dst = out_dir / "samples" / m["sample"] / name
+                dst.parent.mkdir(parents=True, exist_ok=True)
+                shutil.copyfile(src, dst)
+                pics.append(f"samples/{m['sample']}/{name}")
+        sample_pics[m["sample"]] = pics
+
+    # index.html
+    esc = html.escape
+    h = ["<!DOCTYPE html>", "<html lang=\"en\">", "<head>", "<meta charset=\"utf-8\">",
+         f"<title>Evaluation: {esc(dataset)}</title>",
+         "<style>body{font-family:sans-serif;margin:2em}table{border-collapse:collapse;margin:1em 0}"
+         "td,th{border:1px solid #bbb;padding:3px 8px;text-align:right}th{background:#eee}"
+         "img{max-width:100%;border:1px solid #ddd}</style>", "</head>", "<body>",
+         f"<h1>Evaluation: {esc(dataset)}</h1>", f"<p>{esc(caption)}</p>",
+         "<h2>Mean and median per variant</h2>", _html_table(table),
+         "<p><a href=\"summary.csv\">summary.csv</a> &middot; <a href=\"summary.md\">summary.md</a> &middot; "
+         "<a href=\"metrics.json\">metrics.json</a></p>"]
+    if times:
+        h += ["<h2>Stage times</h2>", _html_table(time_table)]
+    if scored:
+        h += ["<h2>Per sample</h2>", "<img src=\"bars.png\" alt=\"per-sample bar plot\">"]
+    if missing:
+        h.append(f"<p>Not evaluated (failed or missing): {esc(', '.join(missing))}</p>")
+    for m in rows:
+        name = m["sample"]
+        h.append(f"<h3 id=\"{esc(name)}\">{esc(name)}</h3>")
+        if m.get("variants"):
+            rows_t = [["variant", "Chamfer (cm)", "P2S (cm)", "Normal", "vertices"]] + [
+                [v, _fmt(m["variants"][v]["chamfer_cm"], "c"), _fmt(m["variants"][v]["p2s_cm"], "p"),
+                 _fmt(m["variants"][v]["normal"], "normal"), str(m["variants"][v].get("vertices", ""))]
+                for v in variants if v in m["variants"]]
+            h.append(_html_table(rows_t))
+        else:
+            h.append("<p>No ground truth for this sample.</p>")
+        for p in sample_pics.get(name, []):
+            h.append(f"<p><img src=\"{esc(p)}\" alt=\"{esc(name)} {esc(Path(p).stem)}\"></p>")
+    h += ["</body>", "</html>", ""]
+    (out_dir / "index.html").write_text("\n".join(h))
+    return f"{caption}\n\n{md_table}\n"

@@ -1,0 +1,156 @@
+"""Stage ``evaluate``: every reconstruction variant against the ground-truth scan (DESIGN §4).
+
+::
+
+    prepare/gt.ply           (scan, world frame, metres)  ----------------------+
+    prepare/camera.json      world_to_camera                                    |
+    complete/<v>/complete.ply (camera frame) --Camera.to_world--> world frame --+--> metrics
+                                              [--ICP--> only if registration: icp, and labelled]
+
+    metrics.json    per variant: chamfer_cm, p2s_cm, s2p_cm, normal (+ the protocol: seed,
+                    sample count, image size, views, registration) and the time and peak
+                    memory of every upstream stage (their meta.json)
+    p2s_<v>.npy     (n_gt,) float32 cm: each scan vertex -> the variant's surface
+    rec2gt_<v>.npy  (n_v,) float32 cm: each variant vertex -> the scan's surface
+    views.png       normal images (the ones the Normal metric compares): rows ground truth and
+                    the variants, columns front / right / back / left
+    error.png       the variants coloured by their distance to the scan, and the scan coloured
+                    by its distance (P2S) to each variant, front and back (pyvista off-screen)
+
+Samples without a scan (``images:`` datasets) get a ``metrics.json`` with no variants and the
+stage times only.
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Literal
+
+import numpy as np
+
+from pipeline.camera import Camera
+from pipeline.errors import ConfigError, InputError
+from pipeline.io import load_mesh, read_json, read_ply, write_json, write_png
+from pipeline.stage import Inputs, stage
+
+from . import metrics as M
+
+VARIANTS = ("ours", "linear", "direct", "poisson")
+UPSTREAM = ("prepare", "normals", "depth", "stitch", "interpolate", "complete")
+
+
+@dataclass(frozen=True)
+class EvaluateParams:
+    """The ``evaluate:`` section of params.yaml."""
+
+    n_samples: int = 1000                                # area-uniform samples per mesh (protocol: 1000)
+    seed: int = 0                                        # seed of those samples (reported)
+    image_size: int = 512                                # normal images, per view (protocol: 512)
+    variants: tuple[str, ...] = VARIANTS                 # complete/<variant>/complete.ply to evaluate
+    registration: Literal["none", "icp"] = "none"        # icp: rigid ICP onto the scan first (labelled)
+    icp_iterations: int = 30
+    pictures: bool = True                                # views.png and error.png
+    error_max_cm: float = 5.0                            # top of the colour scale of error.png
+
+
+def _read_mesh(path: Path) -> tuple[np.ndarray, np.ndarray]:
+    if not path.is_file():
+        raise InputError(path, "mesh file not found")
+    if path.suffix.lower() == ".ply":
+        m = read_ply(path)
+    else:
+        m = load_mesh(path)
+    if len(m.F) == 0:
+        raise InputError(path, f"mesh has no triangles ({len(m.V)} vertices)")
+    return m.V, m.F
+
+
+def stage_times(dirs: dict[str, Path]) -> dict[str, dict[str, float]]:
+    """``{stage: {"wall_s", "peak_mb"}}`` from the ``meta.json`` of every input folder that has one."""
+    out: dict[str, dict[str, float]] = {}
+    for name, d in dirs.items():
+        meta = Path(d) / "meta.json"
+        if meta.is_file():
+            m = read_json(meta)
+            if isinstance(m, dict):
+                out[name] = {k: float(m[k]) for k in ("wall_s", "peak_mb") if isinstance(m.get(k), (int, float))}
+    return out
+
+
+def _check(params: EvaluateParams) -> None:
+    if params.n_samples < 1:
+        raise ConfigError(f"evaluate.n_samples must be >= 1, got {params.n_samples}")
+    if params.image_size < 8:
+        raise ConfigError(f"evaluate.image_size must be >= 8, got {params.image_size}")
+    if not params.variants:
+        raise ConfigError("evaluate.variants must name at least one variant")
+    if not params.error_max_cm > 0:
+        raise ConfigError(f"evaluate.error_max_cm must be > 0, got {params.error_max_cm}")
+
+
+@stage(name="evaluate", after=UPSTREAM, params=EvaluateParams, outputs=("metrics.json",))
+def run(inputs: Inputs, params: EvaluateParams, out: Path) -> None:
+    """Chamfer, P2S and normal error of every variant against the scan, with pictures."""
+    _check(params)
+    t0 = time.perf_counter()
+    sample = inputs.sample
+    prep = Path(inputs["prepare"])
+    complete = Path(inputs["complete"])
+    result: dict = {"sample": sample.name, "dataset": sample.dataset,
+                    "protocol": {"n_samples": params.n_samples, "seed": params.seed, "image_size": params.image_size,
+                                 "views": list(M.VIEW_NAMES), "registration": params.registration, "units": "cm",
+                                 "normal": "mean over pixels of 4 views of sum_c (I_rec - I_gt)^2, I = (n+1)/2"},
+                    "variants": {}, "missing_variants": [],
+                    "stage_times": stage_times({k: Path(v) for k, v in inputs.dirs.items()})}
+    gt_path = prep / "gt.ply"
+    if not gt_path.is_file():
+        result["ground_truth"] = False
+        result["evaluate_s"] = time.perf_counter() - t0
+        write_json(out / "metrics.json", result)
+        return
+    result["ground_truth"] = True
+    cam = Camera.load(prep / "camera.json")
+    Vg, Fg = _read_mesh(gt_path)
+    extra = dict(sample.extra)
+    cams = M.view_cameras(Vg.min(0), Vg.max(0), size=params.image_size, up=extra.get("up", "z"),
+                          front=extra.get("front", "-y"), yaw_deg=float(extra.get("yaw_deg", 0.0)))
+    img_gt = M.normal_images(Vg, Fg, cams)
+    rows = [("ground truth", img_gt)]
+    err_meshes = []
+    for v in params.variants:
+        path = complete / v / "complete.ply"
+        if not path.is_file():
+            result["missing_variants"].append(v)
+            continue
+        Vc, Fr = _read_mesh(path)
+        Vr = cam.to_world(Vc)
+        entry: dict = {}
+        if params.registration == "icp":
+            T = M.icp_rigid(Vr, Vg, Fg, iterations=params.icp_iterations, seed=params.seed)
+            Vr = Vr @ T[:3, :3].T + T[:3, 3]
+            entry["icp_transform"] = T.tolist()
+        d = M.surface_distances(Vg, Fg, Vr, Fr, n_samples=params.n_samples, seed=params.seed)
+        img = M.normal_images(Vr, Fr, cams)
+        p2s_v = M.point_mesh_distance(Vg, Vr, Fr).distance * 100.0
+        rec_v = M.point_mesh_distance(Vr, Vg, Fg).distance * 100.0
+        np.save(out / f"p2s_{v}.npy", p2s_v.astype(np.float32))
+        np.save(out / f"rec2gt_{v}.npy", rec_v.astype(np.float32))
+        entry.update(chamfer_cm=100.0 * d.chamfer, p2s_cm=100.0 * d.p2s, s2p_cm=100.0 * d.s2p,
+                     normal=M.normal_image_error(img, img_gt), vertices=int(len(Vr)), faces=int(len(Fr)),
+                     registration=params.registration)
+        result["variants"][v] = entry
+        rows.append((v, img))
+        err_meshes.append((v, Vr, Fr, rec_v, p2s_v))
+    if not result["variants"]:
+        raise InputError(complete, f"no variant to evaluate: expected <variant>/complete.ply for one of "
+                                   f"{list(params.variants)}, found none")
+    if params.pictures:
+        from . import pictures
+
+        label = " (ICP-registered)" if params.registration == "icp" else ""
+        write_png(out / "views.png", pictures.views_grid(rows, M.VIEW_NAMES, title=f"{sample.name}{label}"))
+        write_png(out / "error.png", pictures.error_maps(Vg, Fg, err_meshes, (cams[0], cams[2]),
+                                                         clim_cm=params.error_max_cm, title_suffix=label))
+    result["evaluate_s"] = time.perf_counter() - t0
+    write_json(out / "metrics.json", result)

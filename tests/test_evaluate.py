@@ -1,0 +1,247 @@
+"""Evaluation kernels (DESIGN §4) and the ``evaluate`` stage wrapper."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import trimesh
+
+from pipeline.camera import Camera
+from pipeline.errors import InputError
+from pipeline.io import read_json, read_png, write_json, write_ply
+from pipeline.stage import Inputs, Sample
+from stages.evaluate import metrics as M
+from stages.evaluate.stage import EvaluateParams, run
+
+
+def plate(n: int = 8, size: float = 2.0):
+    """A flat square grid in the plane z = 0 (open mesh)."""
+    g = np.linspace(-size / 2, size / 2, n + 1)
+    X, Y = np.meshgrid(g, g)
+    V = np.stack([X.ravel(), Y.ravel(), np.zeros(X.size)], axis=1)
+    idx = np.arange((n + 1) ** 2).reshape(n + 1, n + 1)
+    a, b, c, d = idx[:-1, :-1].ravel(), idx[:-1, 1:].ravel(), idx[1:, :-1].ravel(), idx[1:, 1:].ravel()
+    F = np.concatenate([np.stack([a, b, d], 1), np.stack([a, d, c], 1)])
+    return V, F
+
+
+def person_box():
+    """A box 0.4 x 0.2 x 1.7 m standing on z = 0 (anny frame: +Z up, facing -Y)."""
+    m = trimesh.creation.box(extents=(0.4, 0.2, 1.7))
+    V = np.asarray(m.vertices, float) + [0.0, 0.0, 0.85]
+    return V, np.asarray(m.faces)
+
+
+# --------------------------------------------------------------------------- closest points
+def test_closest_points_match_reference_including_degenerate_triangles():
+    rng = np.random.default_rng(3)
+    k = 300
+    A, B, C = rng.normal(size=(3, k, 3))
+    B[:20] = A[:20]                       # an edge collapsed
+    C[20:40] = A[20:40] + 2 * (B[20:40] - A[20:40])  # collinear
+    B[40:50] = A[40:50]; C[40:50] = A[40:50]         # a point
+    P = rng.normal(size=(k, 3)) * 2
+    Q = M.closest_points_on_triangles(P, A, B, C)
+    R = np.array([M.closest_point_on_triangle_reference(P[i], A[i], B[i], C[i]) for i in range(k)])
+    dq, dr = np.linalg.norm(P - Q, axis=1), np.linalg.norm(P - R, axis=1)
+    np.testing.assert_allclose(dq, dr, atol=1e-12)
+
+
+@pytest.mark.parametrize("subdiv, n_points", [(1, 50), (2, 1000)])  # brute-force path, k-d tree path
+def test_point_mesh_distance_equals_brute_force(subdiv, n_points):
+    m = trimesh.creation.icosphere(subdiv)
+    V, F = np.asarray(m.vertices), np.asarray(m.faces)
+    # add a long sliver and a far-away triangle so the radius buckets are exercised
+    V = np.vstack([V, [[-3, 0, 1.5], [3, 0.01, 1.5], [0, 0, 1.6], [5, 5, 5], [5.1, 5, 5], [5, 5.1, 5]]])
+    F = np.vstack([F, [[len(V) - 6, len(V) - 5, len(V) - 4], [len(V) - 3, len(V) - 2, len(V) - 1]]])
+    rng = np.random.default_rng(0)
+    P = rng.normal(size=(n_points, 3)) * 1.5
+    assert (n_points * len(F) > (1 << 15)) == (subdiv == 2)
+    cp = M.point_mesh_distance(P, V, F)
+    sub = np.arange(0, n_points, max(1, n_points // 25))
+    ref = M.point_mesh_distance_reference(P[sub], V, F)
+    np.testing.assert_allclose(cp.distance[sub], ref, atol=1e-12)
+    # the closest point lies on the reported face at the reported distance
+    np.testing.assert_allclose(np.linalg.norm(P - cp.point, axis=1), cp.distance, atol=1e-12)
+    for i in sub[:10]:
+        q = M.closest_point_on_triangle_reference(P[i], *V[F[cp.face[i]]])
+        assert np.linalg.norm(q - cp.point[i]) < 1e-9
+
+
+def test_point_mesh_distance_to_a_plane_is_the_height():
+    V, F = plate(4)
+    P = np.array([[0.1, 0.2, 0.3], [0.0, 0.0, -0.05], [2.0, 0.0, 0.0]])
+    d = M.point_mesh_distance(P, V, F).distance
+    np.testing.assert_allclose(d, [0.3, 0.05, 1.0], atol=1e-12)
+
+
+# --------------------------------------------------------------------------- sampling
+def test_sample_surface_is_seeded_on_the_surface_and_area_uniform():
+    V = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [3, 0, 0], [3, 3, 0]], float)
+    F = np.array([[0, 1, 2], [1, 3, 4]])  # areas 0.5 and 3 -> probabilities 1/7, 6/7
+    P1, f1 = M.sample_surface(V, F, 20000, seed=5)
+    P2, f2 = M.sample_surface(V, F, 20000, seed=5)
+    np.testing.assert_array_equal(P1, P2)
+    assert not np.array_equal(P1, M.sample_surface(V, F, 20000, seed=6)[0])
+    assert abs(np.mean(f1 == 0) - 1 / 7) < 0.01
+    assert M.point_mesh_distance(P1[:500], V, F).distance.max() < 1e-12
+    # uniform inside a triangle: the mean of the samples on face 0 is its centroid
+    np.testing.assert_allclose(P1[f1 == 0].mean(0), V[F[0]].mean(0), atol=0.01)
+
+
+# --------------------------------------------------------------------------- Chamfer / P2S
+def test_identical_meshes_give_zero():
+    V, F = person_box()
+    d = M.surface_distances(V, F, V, F, n_samples=1000, seed=0)
+    assert d.p2s < 1e-12 and d.s2p < 1e-12 and d.chamfer < 1e-12
+    assert (d.n_samples, d.seed) == (1000, 0)
+
+
+def test_plate_shifted_by_1cm_gives_1cm():
+    V, F = plate(8)
+    d = M.surface_distances(V, F, V + [0, 0, 0.01], F, n_samples=1000, seed=1)
+    assert abs(d.p2s * 100 - 1.0) < 1e-9
+    assert abs(d.chamfer * 100 - 1.0) < 1e-9
+
+
+def test_sphere_grown_by_1cm_gives_about_1cm():
+    m = trimesh.creation.icosphere(5, radius=0.3)
+    V, F = np.asarray(m.vertices), np.asarray(m.faces)
+    V2 = V * (0.31 / 0.3)
+    d = M.surface_distances(V, F, V2, F, n_samples=1000, seed=0)
+    assert 0.97 < d.p2s * 100 < 1.03
+    assert 0.97 < d.chamfer * 100 < 1.03
+
+
+def test_kernels_reject_bad_arrays():
+    V, F = person_box()
+    with pytest.raises(ValueError, match=r"must be \(n, 3\) float, got \(8, 2\)"):
+        M.surface_distances(V[:, :2], F, V, F)
+    with pytest.raises(ValueError, match="indexes vertices"):
+        M.point_mesh_distance(V, V, F + 100)
+    with pytest.raises(ValueError, match="positive number of samples"):
+        M.sample_surface(V, F, 0)
+    with pytest.raises(ValueError, match="one shape"):
+        M.normal_image_error(np.zeros((4, 8, 8, 3)), np.zeros((4, 8, 9, 3)))
+    with pytest.raises(ValueError, match=r"\(views, H, W, 3\) or \(H, W, 3\) float, got \(8, 8\) uint8"):
+        M.normal_image_error(np.zeros((8, 8), np.uint8), np.zeros((8, 8), np.uint8))
+
+
+# --------------------------------------------------------------------------- normal error
+def test_view_cameras_share_the_box_and_turn_by_90_degrees():
+    V, F = person_box()
+    cams = M.view_cameras(V.min(0), V.max(0), size=64)
+    assert len(cams) == 4 and all(c.width == c.height == 64 and c.projection == "orthographic" for c in cams)
+    z = [c.T[2, :3] for c in cams]           # camera z (towards the viewer) in world coordinates
+    np.testing.assert_allclose(z[0], [0, -1, 0], atol=1e-12)   # the person faces -Y
+    for a, b in zip(z, z[1:]):
+        assert abs(a @ b) < 1e-12
+    np.testing.assert_allclose(z[2], -z[0], atol=1e-12)
+
+
+def test_normal_error_is_zero_for_itself_and_large_for_a_rotated_copy():
+    V, F = person_box()
+    cams = M.view_cameras(V.min(0), V.max(0), size=64)
+    gt = M.normal_images(V, F, cams)
+    assert gt.shape == (4, 64, 64, 3) and gt.min() >= 0 and gt.max() <= 1
+    assert M.normal_image_error(gt, gt) == 0.0
+    c = V.mean(0)
+    Rz = np.array([[0, -1, 0], [1, 0, 0], [0, 0, 1]], float)   # 90 degrees about the vertical
+    rot = M.normal_images((V - c) @ Rz.T + c, F, cams)
+    e = M.normal_image_error(rot, gt)
+    small = M.normal_image_error(M.normal_images(V + [0.002, 0, 0], F, cams), gt)
+    assert e > 0.05 and e > 20 * small
+
+
+# --------------------------------------------------------------------------- ICP
+def test_icp_recovers_a_small_rigid_motion():
+    m = trimesh.creation.capsule(height=1.2, radius=0.2, count=[16, 16])
+    V = np.asarray(m.vertices) * [1.0, 0.6, 1.0]
+    F = np.asarray(m.faces)
+    a = np.deg2rad(4.0)
+    R = np.array([[np.cos(a), -np.sin(a), 0], [np.sin(a), np.cos(a), 0], [0, 0, 1]])
+    Vm = V @ R.T + [0.02, -0.01, 0.015]
+    T = M.icp_rigid(Vm, V, F, iterations=40, n_points=400, seed=0)
+    Va = Vm @ T[:3, :3].T + T[:3, 3]
+    before = M.surface_distances(V, F, Vm, F, 500, 0).chamfer
+    after = M.surface_distances(V, F, Va, F, 500, 0).chamfer
+    assert after < 0.05 * before
+
+
+# --------------------------------------------------------------------------- stage
+def _artifacts(tmp_path, variants=("ours", "linear", "direct"), shift=0.01):
+    V, F = person_box()
+    prep = tmp_path / "prepare"
+    comp = tmp_path / "complete"
+    prep.mkdir()
+    cam = Camera.look_from_front(64, 64, V.min(0), V.max(0))
+    write_ply(prep / "gt.ply", V, F, float64=True)
+    write_json(prep / "camera.json", cam.to_json())
+    write_json(prep / "meta.json", {"stage": "prepare", "wall_s": 1.25, "peak_mb": 321.0})
+    for k, v in enumerate(variants):
+        (comp / v).mkdir(parents=True)
+        # variant k: the scan pushed k * shift towards the viewer (-Y), written in the camera frame
+        write_ply(comp / v / "complete.ply", cam.to_camera(V + [0, -k * shift, 0]), F, float64=True)
+    return V, F, {"prepare": prep, "complete": comp}
+
+
+def test_stage_measures_variants_in_the_scan_frame(tmp_path):
+    V, F, dirs = _artifacts(tmp_path)
+    out = tmp_path / "evaluate"
+    out.mkdir()
+    run(Inputs(Sample("synthetic", "box"), dirs), EvaluateParams(image_size=64, n_samples=500), out)
+    m = read_json(out / "metrics.json")
+    assert m["ground_truth"] is True
+    assert m["protocol"]["n_samples"] == 500 and m["protocol"]["seed"] == 0
+    assert m["protocol"]["registration"] == "none"
+    assert set(m["variants"]) == {"ours", "linear", "direct"} and m["missing_variants"] == ["poisson"]
+    ours, lin, direct = (m["variants"][v] for v in ("ours", "linear", "direct"))
+    assert ours["chamfer_cm"] < 1e-4 and ours["p2s_cm"] < 1e-4 and ours["normal"] < 1e-9
+    assert 0.1 < lin["p2s_cm"] <= 1.0 + 1e-6 and lin["normal"] > 0
+    assert direct["chamfer_cm"] > lin["chamfer_cm"]
+    assert m["stage_times"]["prepare"] == {"wall_s": 1.25, "peak_mb": 321.0}
+    p2s = np.load(out / "p2s_linear.npy")
+    assert p2s.shape == (len(V),) and p2s.dtype == np.float32
+    np.testing.assert_allclose(np.load(out / "p2s_ours.npy"), 0, atol=1e-4)
+    assert read_png(out / "views.png").shape[2] == 3
+    assert read_png(out / "error.png").ndim == 3
+
+
+def test_stage_with_icp_labels_its_numbers(tmp_path):
+    _, _, dirs = _artifacts(tmp_path, variants=("ours", "linear"), shift=0.02)
+    out = tmp_path / "evaluate"
+    out.mkdir()
+    run(Inputs(Sample("synthetic", "box"), dirs),
+        EvaluateParams(image_size=32, n_samples=300, registration="icp", pictures=False), out)
+    m = read_json(out / "metrics.json")
+    assert m["protocol"]["registration"] == "icp"
+    assert all(e["registration"] == "icp" and "icp_transform" in e for e in m["variants"].values())
+    assert m["variants"]["linear"]["p2s_cm"] < 0.5   # a rigid shift is registered away
+    assert not (out / "views.png").exists()
+
+
+def test_stage_without_scan_or_variants(tmp_path):
+    prep, comp = tmp_path / "prepare", tmp_path / "complete"
+    prep.mkdir(), comp.mkdir()
+    write_json(prep / "camera.json", Camera(8, 8).to_json())
+    out = tmp_path / "e1"
+    out.mkdir()
+    run(Inputs(Sample("images:x", "img"), {"prepare": prep, "complete": comp}), EvaluateParams(), out)
+    m = read_json(out / "metrics.json")
+    assert m["ground_truth"] is False and m["variants"] == {}
+    V, F = person_box()
+    write_ply(prep / "gt.ply", V, F)
+    out2 = tmp_path / "e2"
+    out2.mkdir()
+    with pytest.raises(InputError, match="no variant to evaluate") as ei:
+        run(Inputs(Sample("synthetic", "box"), {"prepare": prep, "complete": comp}),
+            EvaluateParams(image_size=16, pictures=False), out2)
+    assert ei.value.path == str(comp)
+
+
+def test_split_long_triangles_covers_the_parent():
+    T = np.array([[[0, 0, 0], [4, 0, 0], [0, 0.1, 0]], [[0, 0, 1], [0.1, 0, 1], [0, 0.1, 1]]], float)
+    pieces, parent = M.split_long_triangles(T, 0.2)
+    _, r = M._radius(pieces)
+    assert r.max() <= 0.2 and np.all(parent[pieces[:, 0, 2] == 1] == 1) and (parent == 0).sum() > 8
+    area = lambda X: 0.5 * np.linalg.norm(np.cross(X[:, 1] - X[:, 0], X[:, 2] - X[:, 0]), axis=1)  # noqa: E731
+    np.testing.assert_allclose(np.bincount(parent, weights=area(pieces)), area(T), rtol=1e-12)

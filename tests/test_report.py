@@ -1,0 +1,108 @@
+"""The per-dataset report: tables, flat metrics, pictures and a valid index.html."""
+from __future__ import annotations
+
+import csv
+import json
+from html.parser import HTMLParser
+
+import numpy as np
+import pytest
+
+from pipeline.io import write_json, write_png
+from stages.evaluate.report import build_report
+
+NUMBERS = {  # sample -> variant -> (chamfer, p2s, normal)
+    "a": {"ours": (1.0, 2.0, 0.01), "poisson": (3.0, 4.0, 0.05)},
+    "b": {"ours": (2.0, 3.0, 0.02), "poisson": (5.0, 5.0, 0.07)},
+    "c": {"ours": (6.0, 7.0, 0.06), "poisson": (4.0, 6.0, 0.03)},
+}
+
+
+class _Links(HTMLParser):
+    def __init__(self):
+        super().__init__()
+        self.stack, self.links, self.errors = [], [], []
+
+    VOID = {"meta", "img", "br", "hr", "link", "input"}
+
+    def handle_starttag(self, tag, attrs):
+        a = dict(attrs)
+        if tag == "img":
+            self.links.append(a.get("src"))
+            if not a.get("alt"):
+                self.errors.append("img without alt")
+        if tag == "a":
+            self.links.append(a.get("href"))
+        if tag not in self.VOID:
+            self.stack.append(tag)
+
+    def handle_endtag(self, tag):
+        if not self.stack or self.stack[-1] != tag:
+            self.errors.append(f"unbalanced </{tag}> (open: {self.stack[-3:]})")
+        else:
+            self.stack.pop()
+
+
+def _entries(tmp_path, registration="none"):
+    entries = []
+    for name, variants in NUMBERS.items():
+        d = tmp_path / "cache" / name / "evaluate"
+        d.mkdir(parents=True)
+        write_json(d / "metrics.json", {
+            "sample": name, "dataset": "synthetic", "ground_truth": True,
+            "protocol": {"n_samples": 1000, "seed": 0, "image_size": 512, "registration": registration},
+            "variants": {v: {"chamfer_cm": c, "p2s_cm": p, "s2p_cm": 2 * c - p, "normal": n, "vertices": 10,
+                             "registration": registration} for v, (c, p, n) in variants.items()},
+            "stage_times": {"prepare": {"wall_s": 1.0, "peak_mb": 100.0}, "depth": {"wall_s": 3.0, "peak_mb": 500.0}}})
+        write_json(d / "meta.json", {"stage": "evaluate", "wall_s": 2.0, "peak_mb": 50.0})
+        write_png(d / "views.png", np.full((8, 8, 3), 128, np.uint8))
+        write_png(d / "error.png", np.full((8, 8, 3), 64, np.uint8))
+        entries.append({"sample": name, "dirs": {"evaluate": d}})
+    entries.append({"sample": "failed", "dirs": {"prepare": tmp_path / "nowhere"}})
+    return entries
+
+
+def test_report_tables_and_flat_metrics(tmp_path):
+    out = tmp_path / "report"
+    text = build_report("synthetic", _entries(tmp_path), out)
+    for f in ("summary.csv", "summary.md", "metrics.json", "bars.png", "index.html"):
+        assert (out / f).is_file(), f
+    rows = list(csv.DictReader(open(out / "summary.csv")))
+    assert len(rows) == 6 and {r["variant"] for r in rows} == {"ours", "poisson"}
+    flat = json.loads((out / "metrics.json").read_text())
+    assert all(not isinstance(v, (dict, list)) for v in flat.values())
+    assert flat["samples"] == 3 and flat["registration"] == "none"
+    assert flat["ours_chamfer_cm_mean"] == pytest.approx(3.0)
+    assert flat["ours_chamfer_cm_median"] == pytest.approx(2.0)
+    assert flat["poisson_p2s_cm_median"] == pytest.approx(5.0)
+    assert flat["poisson_normal_mean"] == pytest.approx(0.05)
+    # Table 1 shape: rows Chamfer / P2S / Normal, the variants as columns, mean and median side by side
+    lines = [ln for ln in text.splitlines() if ln.startswith("|")]
+    assert lines[0].split("|")[2:6] == [" ours mean ", " ours median ", " poisson mean ", " poisson median "]
+    assert [ln.split("|")[1].strip() for ln in lines[2:]] == ["Chamfer (cm)", "P2S (cm)", "Normal"]
+    assert "3.000" in lines[2] and "2.000" in lines[2]
+    md = (out / "summary.md").read_text()
+    assert "no registration" in md and "failed" in md and "| depth | 3.00 | 500 | 3 |" in md
+    assert "| evaluate | 2.00 | 50 | 3 |" in md
+
+
+def test_index_html_is_valid_and_every_link_exists(tmp_path):
+    out = tmp_path / "report"
+    build_report("synthetic", _entries(tmp_path), out)
+    p = _Links()
+    p.feed((out / "index.html").read_text())
+    p.close()
+    assert p.errors == [] and p.stack == []
+    imgs = [x for x in p.links if x.endswith(".png")]
+    assert "bars.png" in imgs and len(imgs) == 1 + 2 * 3
+    for link in p.links:
+        assert (out / link).is_file(), link
+
+
+def test_icp_runs_are_labelled(tmp_path):
+    out = tmp_path / "report"
+    text = build_report("cape", _entries(tmp_path, registration="icp"), out)
+    assert "ICP-registered" in text
+    assert "ICP-registered" in (out / "summary.md").read_text()
+    assert "ICP-registered" in (out / "index.html").read_text()
+    assert json.loads((out / "metrics.json").read_text())["registration"] == "icp"
