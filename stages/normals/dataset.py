@@ -1,0 +1,266 @@
+"""Training samples of the normal network, rendered on the fly from scan + body-prior meshes.
+
+A *person* is a ground-truth scan (clothed, watertight, metres, anny frame: +Z up, facing -Y)
+with its body prior (the naked body-model fit). One training sample is one random view::
+
+    scan  --Renderer-->  normal_front, normal_back, mask   (targets)
+      |                  shade(light, albedo)  -> RGB image (input)
+    body  --Renderer-->  normal_front, normal_back          (input: the prior of eq. 1)
+            same camera: Camera.look_from_front(S, S, scan bounds, yaw)
+
+Augmentation (per sample, drawn from a generator seeded by ``(seed, step)``, so a resumed run
+sees exactly the batches it would have seen): rotation about the vertical axis (``yaw``), scale
+and shift of the framing, light direction, grey albedo or a jitter of the scan's vertex colours.
+
+Arrays of one sample (float32, (C, H, W) channel-first like torch; see :func:`render_sample`):
+``input`` (9, S, S) = RGB in [-1, 1] with background 0, body front normals, body back normals;
+``target_front``, ``target_back`` (3, S, S) camera-frame unit normals (zeros outside);
+``mask`` (1, S, S) in {0, 1}.
+"""
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from pipeline.camera import Camera
+from pipeline.errors import InputError
+
+
+@dataclass(frozen=True)
+class Person:
+    """A scan with its body prior (paths to mesh files)."""
+
+    name: str
+    scan: str
+    body: str
+    up: str = "z"          # the frame of the meshes (``dataset.json`` of a ``meshes:`` folder)
+    front: str = "-y"
+    scale: float = 1.0     # multiplies coordinates into metres
+
+
+@dataclass(frozen=True)
+class Augment:
+    """Ranges of the training augmentation (all uniform).
+
+    yaw_deg : rotation about the vertical axis in [-yaw_deg, yaw_deg] degrees.
+    scale : framing scale factor range (>1 = person smaller in the frame).
+    shift : image-centre shift, as a fraction of the frame size, in [-shift, shift].
+    light_spread : the light direction is (x, y, 1) normalised, x, y in [-spread, spread].
+    albedo : grey albedo range (used when the scan has no vertex colours).
+    """
+
+    yaw_deg: float = 180.0
+    scale: tuple[float, float] = (0.9, 1.15)
+    shift: float = 0.04
+    light_spread: float = 1.0
+    albedo: tuple[float, float] = (0.45, 0.9)
+
+    @classmethod
+    def none(cls) -> "Augment":
+        return cls(yaw_deg=0.0, scale=(1.0, 1.0), shift=0.0, light_spread=0.0, albedo=(0.7, 0.7))
+
+
+DEFAULT_LIGHT = (0.3, 0.4, 1.0)
+
+
+# --------------------------------------------------------------------------- people
+def people_in_folder(folder: str | Path) -> list[Person]:
+    """``<name>.ply`` + ``<name>_body.ply`` pairs in a folder (the ``meshes:`` layout), sorted by name."""
+    folder = Path(folder)
+    if not folder.is_dir():
+        raise InputError(folder, "expected a folder of <name>.ply scans with <name>_body.ply body priors")
+    out = []
+    for p in sorted(folder.glob("*.ply")):
+        if p.stem.endswith("_body"):
+            continue
+        b = p.with_name(p.stem + "_body.ply")
+        if b.is_file():
+            out.append(Person(p.stem, str(p), str(b)))
+    if not out:
+        raise InputError(folder, "no <name>.ply with a matching <name>_body.ply found")
+    return out
+
+
+def people_from_spec(spec: str) -> list[Person]:
+    """People of a dataset spec: a folder path, or any adapter spec (``synthetic``, ``meshes:PATH``).
+
+    Adapters are read through ``data.adapters.open_dataset(spec).samples()``; samples that share
+    a scan (several views of one person) give one person. Samples without ``scan`` and ``body``
+    files are skipped.
+    """
+    if Path(spec).is_dir():
+        return people_in_folder(spec)
+    from data.adapters import open_dataset
+
+    seen: dict[str, Person] = {}
+    for s in open_dataset(spec).samples():
+        scan, body = s.files.get("scan"), s.files.get("body")
+        if scan and body and scan not in seen:
+            ex = dict(s.extra)
+            seen[scan] = Person(Path(scan).stem, str(scan), str(body), up=str(ex.get("up", "z")),
+                                front=str(ex.get("front", "-y")), scale=float(ex.get("scale", 1.0)))
+    if not seen:
+        raise InputError(spec, "dataset has no samples with both a 'scan' and a 'body' mesh")
+    return sorted(seen.values(), key=lambda p: p.name)
+
+
+def split_people(people: list[Person], n_val: int) -> tuple[list[Person], list[Person]]:
+    """Hold out the last ``n_val`` people (by name) for validation: (train, val)."""
+    if n_val < 0 or n_val >= len(people):
+        raise ValueError(f"n_val must be in [0, {len(people) - 1}] for {len(people)} people, got {n_val}")
+    people = sorted(people, key=lambda p: p.name)
+    return people[:len(people) - n_val], people[len(people) - n_val:]
+
+
+# --------------------------------------------------------------------------- rendering
+def _load(path: str) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+    """(V, F, colours or None); PLY through the project's reader (keeps colours), else trimesh."""
+    from pipeline.io import load_mesh, read_ply
+
+    if path.lower().endswith(".ply"):
+        try:
+            m = read_ply(path)
+            if len(m.F) and len(m.V) and m.F.max() < len(m.V):
+                return m.V, m.F, m.colors
+        except InputError:
+            pass
+    m = load_mesh(path)
+    return m.V, m.F, None
+
+
+class MeshPair:
+    """The renderers (BVHs built once) of one person's scan and body."""
+
+    def __init__(self, scan: tuple, body: tuple, up: str = "z", front: str = "-y", scale: float = 1.0):
+        from stages.common.render import Renderer
+
+        Vs, Fs, Cs = scan
+        Vb, Fb, _ = body
+        Vs, Vb = np.asarray(Vs, np.float64) * scale, np.asarray(Vb, np.float64) * scale
+        self.scan = Renderer(Vs, Fs, Cs)
+        self.body = Renderer(Vb, Fb)
+        self.bmin, self.bmax = Vs.min(0), Vs.max(0)
+        self.up, self.front = up, front
+        self.has_colors = Cs is not None
+
+    @classmethod
+    def from_person(cls, p: Person) -> "MeshPair":
+        return cls(_load(p.scan), _load(p.body), p.up, p.front, p.scale)
+
+
+def view_camera(pair: MeshPair, size: int, yaw_deg: float = 0.0, scale: float = 1.0,
+                shift: tuple[float, float] = (0.0, 0.0)) -> Camera:
+    """The orthographic training camera: ``look_from_front`` on the scan's box, then scaled/shifted."""
+    cam = Camera.look_from_front(size, size, pair.bmin, pair.bmax, yaw_deg=yaw_deg, up=pair.up, front=pair.front)
+    ext = cam.pixel_size * size
+    return dataclasses.replace(cam, pixel_size=cam.pixel_size * scale,
+                               center=(shift[0] * ext, shift[1] * ext))
+
+
+def render_sample(pair: MeshPair, camera: Camera, light=DEFAULT_LIGHT, albedo: float = 0.7,
+                  color_gain: float | None = None) -> dict[str, np.ndarray]:
+    """One training sample (module docstring) through ``camera``; also ``image`` (S, S, 3) uint8."""
+    from stages.common.render import shade
+
+    rs = pair.scan.render(camera)
+    rb = pair.body.render(camera)
+    colors = None
+    if rs.color is not None and color_gain is not None:
+        colors = np.clip(rs.color.astype(np.float32) * color_gain, 0, 255).astype(np.uint8)
+    image = shade(rs, light=light, albedo=albedo, colors=colors)
+    return dict(sample_arrays(image, rs.mask, rb.normal_front, rb.normal_back),
+                target_front=np.ascontiguousarray(rs.normal_front.transpose(2, 0, 1), np.float32),
+                target_back=np.ascontiguousarray(rs.normal_back.transpose(2, 0, 1), np.float32),
+                image=image)
+
+
+def sample_arrays(image: np.ndarray, mask: np.ndarray, body_front: np.ndarray,
+                  body_back: np.ndarray) -> dict[str, np.ndarray]:
+    """The network input of eq. (1) from an image, its mask and the body prior's normal renders.
+
+    Parameters
+    ----------
+    image : (H, W, 3) uint8
+    mask : (H, W) bool
+    body_front, body_back : (H, W, 3) float32 (zeros off the body)
+
+    Returns
+    -------
+    ``input`` (9, H, W) float32 and ``mask`` (1, H, W) float32.
+    """
+    m = mask.astype(np.float32)
+    rgb = (image.astype(np.float32) / 127.5 - 1.0) * m[..., None]
+    x = np.concatenate([rgb, body_front.astype(np.float32), body_back.astype(np.float32)], axis=2)
+    return {"input": np.ascontiguousarray(x.transpose(2, 0, 1)), "mask": m[None]}
+
+
+class NormalDataset:
+    """Random augmented views of a list of people, rendered on the fly at ``size`` x ``size``.
+
+    Parameters
+    ----------
+    people : list[Person] (loaded lazily) or list[MeshPair] (already loaded)
+    size : int
+        Square render size (a multiple of the network's ``2 ** n_down``).
+    augment : Augment
+    """
+
+    def __init__(self, people: list, size: int, augment: Augment = Augment()):
+        if not people:
+            raise ValueError("NormalDataset needs at least one person")
+        self.people = list(people)
+        self.size = int(size)
+        self.augment = augment
+        self._pairs: dict[int, MeshPair] = {}
+
+    def __len__(self) -> int:
+        return len(self.people)
+
+    def pair(self, i: int) -> MeshPair:
+        p = self.people[i]
+        if isinstance(p, MeshPair):
+            return p
+        if i not in self._pairs:
+            self._pairs[i] = MeshPair.from_person(p)
+        return self._pairs[i]
+
+    def random_sample(self, i: int, rng: np.random.Generator) -> dict[str, np.ndarray]:
+        """An augmented view of person ``i`` (draws from ``rng`` in a fixed order)."""
+        a = self.augment
+        yaw = rng.uniform(-a.yaw_deg, a.yaw_deg)
+        scale = rng.uniform(*a.scale)
+        shift = tuple(rng.uniform(-a.shift, a.shift, 2))
+        lxy = rng.uniform(-a.light_spread, a.light_spread, 2)
+        albedo = rng.uniform(*a.albedo)
+        gain = rng.uniform(0.7, 1.2)
+        pair = self.pair(i)
+        cam = view_camera(pair, self.size, yaw, scale, shift)
+        return render_sample(pair, cam, light=(lxy[0], lxy[1], 1.0), albedo=albedo,
+                             color_gain=gain if pair.has_colors else None)
+
+    def batch(self, step: int, batch_size: int, seed: int) -> dict[str, np.ndarray]:
+        """The batch of training step ``step``: a function of (seed, step) only.
+
+        Returns a dict of stacked arrays (B, C, S, S) float32 (``input``, ``target_front``,
+        ``target_back``, ``mask``) and ``image`` (B, S, S, 3) uint8.
+        """
+        rng = np.random.default_rng([int(seed), int(step)])
+        idx = rng.integers(0, len(self.people), batch_size)
+        samples = [self.random_sample(int(i), rng) for i in idx]
+        return {k: np.stack([s[k] for s in samples]) for k in samples[0]}
+
+    def fixed_views(self, yaws: tuple[float, ...] = (0.0,), light=DEFAULT_LIGHT) -> list[dict[str, np.ndarray]]:
+        """Unaugmented views (evaluation): every person at every yaw, default light, albedo 0.7."""
+        out = []
+        for i in range(len(self.people)):
+            pair = self.pair(i)
+            for yaw in yaws:
+                s = render_sample(pair, view_camera(pair, self.size, yaw), light=light, albedo=0.7,
+                                  color_gain=1.0 if pair.has_colors else None)
+                s["yaw"] = np.float32(yaw)
+                s["person"] = i
+                out.append(s)
+        return out

@@ -1,0 +1,331 @@
+"""The normal network of paper §3.2 (eq. 1-2): generator, losses, checkpoints, data, training, inference.
+
+All on tiny analytic meshes (capsules: a "clothed" scan and a thinner "body") at 32-64 px.
+"""
+from __future__ import annotations
+
+import csv
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+torch = pytest.importorskip("torch")
+
+from pipeline.errors import InputError  # noqa: E402
+from stages.normals import checkpoint as ckpt  # noqa: E402
+from stages.normals.dataset import Augment, MeshPair, NormalDataset, people_in_folder  # noqa: E402
+from stages.normals.losses import (VGGPerceptual, angular_error_deg, generator_loss, load_vgg19_features,  # noqa: E402
+                                   LossWeights, masked_l1, vgg19_features)
+from stages.normals.network import GlobalGenerator, MultiscaleDiscriminator, NetConfig  # noqa: E402
+
+TINY = NetConfig(ngf=8, n_down=2, n_blocks=1)
+
+
+@pytest.fixture(autouse=True, scope="module")
+def one_thread():
+    """Tiny networks run fastest on one thread (and do not fight other processes for cores)."""
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
+def _capsules():
+    import trimesh
+
+    scan = trimesh.creation.capsule(height=1.2, radius=0.3, count=[24, 24])
+    scan.vertices[:, 1] *= 0.7                      # flatter front-to-back, like a person
+    scan.vertices[:, 0] += 0.05 * np.sin(6 * scan.vertices[:, 2])   # some "cloth" relief
+    body = trimesh.creation.capsule(height=1.1, radius=0.22, count=[24, 24])
+    body.vertices[:, 1] *= 0.7
+    return (np.asarray(scan.vertices), np.asarray(scan.faces), None), (np.asarray(body.vertices), np.asarray(body.faces), None)
+
+
+@pytest.fixture(scope="module")
+def pair():
+    s, b = _capsules()
+    return MeshPair(s, b)
+
+
+@pytest.fixture(scope="module")
+def mesh_folder(tmp_path_factory):
+    from pipeline.io import write_ply
+
+    d = tmp_path_factory.mktemp("people")
+    (Vs, Fs, _), (Vb, Fb, _) = _capsules()
+    for k, name in enumerate(("anna", "bert", "cleo")):
+        write_ply(d / f"{name}.ply", Vs * (1 + 0.05 * k), Fs)
+        write_ply(d / f"{name}_body.ply", Vb * (1 + 0.05 * k), Fb)
+    return d
+
+
+# --------------------------------------------------------------------------- network
+def test_generator_outputs_unit_normals_and_mask_logits():
+    net = GlobalGenerator(TINY)
+    out = net(torch.randn(2, 9, 32, 48))
+    assert out["front"].shape == (2, 3, 32, 48) and out["back"].shape == (2, 3, 32, 48)
+    assert out["mask_logits"].shape == (2, 2, 32, 48)
+    for k in ("front", "back"):
+        assert torch.allclose(out[k].norm(dim=1), torch.ones(2, 32, 48), atol=1e-5)
+
+
+def test_generator_has_pix2pixhd_structure():
+    net = GlobalGenerator(NetConfig(ngf=4, n_down=3, n_blocks=2))
+    convs = [m for m in net.modules() if isinstance(m, torch.nn.Conv2d)]
+    strided = [m for m in convs if m.stride == (2, 2)]
+    ups = [m for m in net.modules() if isinstance(m, torch.nn.ConvTranspose2d)]
+    assert len(strided) == 3 and len(ups) == 3
+    assert convs[0].kernel_size == (7, 7) and convs[-1].kernel_size == (7, 7)
+    assert sum(isinstance(m, torch.nn.InstanceNorm2d) for m in net.modules()) == 1 + 3 + 2 * 2 + 3
+
+
+def test_generator_rejects_bad_input():
+    net = GlobalGenerator(TINY)
+    with pytest.raises(ValueError, match=r"\(B, 9, H, W\)"):
+        net(torch.zeros(1, 3, 32, 32))
+    with pytest.raises(ValueError, match="multiples of 4"):
+        net(torch.zeros(1, 9, 30, 32))
+    with pytest.raises(ValueError, match="ngf"):
+        NetConfig(ngf=0)
+    with pytest.raises(ValueError, match="unknown network config keys"):
+        NetConfig.from_dict({"ngf": 8, "width": 3})
+
+
+def test_multiscale_discriminator_runs():
+    d = MultiscaleDiscriminator(ndf=4, n_layers=2, num_d=2)
+    out = d(torch.randn(1, 15, 32, 32))
+    assert len(out) == 2 and len(out[0]) == 4 and out[0][-1].shape[1] == 1
+    assert out[1][-1].shape[-1] < out[0][-1].shape[-1]
+
+
+# --------------------------------------------------------------------------- losses
+def test_masked_l1_and_angular_error():
+    a = torch.zeros(1, 3, 4, 4)
+    a[:, 2] = 1
+    b = torch.zeros(1, 3, 4, 4)
+    b[:, 0] = 1
+    m = torch.zeros(1, 1, 4, 4)
+    m[..., :2, :] = 1
+    assert float(masked_l1(a, a, m)) == 0.0
+    assert float(masked_l1(a, b, m)) == pytest.approx(2.0)
+    an, bn = a[0].permute(1, 2, 0).numpy(), b[0].permute(1, 2, 0).numpy()
+    assert angular_error_deg(an, bn, m[0, 0].numpy() > 0) == pytest.approx(90.0)
+    assert angular_error_deg(an, an, m[0, 0].numpy() > 0) == pytest.approx(0.0, abs=1e-6)
+    with pytest.raises(ValueError, match="pred and target"):
+        angular_error_deg(an, bn[:2], m[0, 0].numpy() > 0)
+
+
+TORCHVISION_VGG19_CONVS = (0, 2, 5, 7, 10, 12, 14, 16, 19, 21, 23, 25, 28, 30, 32, 34)
+
+
+def test_vgg19_loads_a_torchvision_layout_state_dict(tmp_path):
+    feats = vgg19_features()
+    assert len(feats) == 37
+    keys = {f"features.{i}.{w}" for i in TORCHVISION_VGG19_CONVS for w in ("weight", "bias")}
+    sd = {f"features.{k}": v for k, v in feats.state_dict().items()}
+    assert set(sd) == keys
+    assert sd["features.34.weight"].shape == (512, 512, 3, 3) and sd["features.0.weight"].shape == (64, 3, 3, 3)
+    sd["classifier.0.weight"] = torch.zeros(2, 2)               # full vgg19 state dicts carry these too
+    torch.save(sd, tmp_path / "vgg19.pth")
+    loaded = load_vgg19_features(tmp_path / "vgg19.pth")
+    assert torch.equal(loaded[34].weight, feats[34].weight)
+    loss = VGGPerceptual(loaded)
+    x = torch.rand(1, 3, 32, 32) * 2 - 1
+    assert float(loss(x, x)) == 0.0
+    assert float(loss(x, -x)) > 0.0
+    bad = dict(sd)
+    bad["features.5.weight"] = torch.zeros(3, 3, 3, 3)
+    torch.save(bad, tmp_path / "bad.pth")
+    with pytest.raises(InputError, match="bad.pth.*VGG-19"):
+        load_vgg19_features(tmp_path / "bad.pth")
+    (tmp_path / "junk.pth").write_bytes(b"not a torch file")
+    with pytest.raises(InputError, match="junk.pth"):
+        load_vgg19_features(tmp_path / "junk.pth")
+
+
+# --------------------------------------------------------------------------- data
+def test_dataset_renders_inputs_and_targets(pair):
+    ds = NormalDataset([pair], 48)
+    b = ds.batch(step=3, batch_size=2, seed=0)
+    assert b["input"].shape == (2, 9, 48, 48) and b["mask"].shape == (2, 1, 48, 48)
+    m = b["mask"][:, 0] > 0
+    assert m.any()
+    tf, tb = b["target_front"], b["target_back"]
+    np.testing.assert_allclose(np.linalg.norm(tf, axis=1)[m], 1.0, atol=1e-4)
+    assert (tf[:, 2][m] > 0).mean() > 0.95 and (tb[:, 2][m] < 0).mean() > 0.95    # DESIGN §2
+    assert np.all(b["input"][:, :3][~np.broadcast_to(m[:, None], (2, 3, 48, 48))] == 0)   # background 0
+    body = np.abs(b["input"][:, 3:6]).sum(1) > 0
+    assert body.any() and not np.any(body & ~m)        # the thinner body lies inside the scan
+    again = ds.batch(step=3, batch_size=2, seed=0)
+    assert all(np.array_equal(b[k], again[k]) for k in b)   # the batch is a function of (seed, step)
+    other = ds.batch(step=4, batch_size=2, seed=0)
+    assert not np.array_equal(b["input"], other["input"])
+
+
+def test_people_in_folder(mesh_folder, tmp_path):
+    ps = people_in_folder(mesh_folder)
+    assert [p.name for p in ps] == ["anna", "bert", "cleo"]
+    assert ps[0].body.endswith("anna_body.ply")
+    with pytest.raises(InputError, match="_body.ply"):
+        people_in_folder(tmp_path)
+
+
+# --------------------------------------------------------------------------- training
+def test_tiny_network_overfits_two_samples(pair):
+    torch.manual_seed(0)
+    ds = NormalDataset([pair], 64, Augment(yaw_deg=90.0))
+    b = ds.batch(0, 2, seed=1)
+    tb = {k: torch.from_numpy(v) for k, v in b.items() if k != "image"}
+    net = GlobalGenerator(NetConfig(ngf=8, n_down=2, n_blocks=2, prior_skip=False))
+    opt = torch.optim.Adam(net.parameters(), lr=1e-2)
+    losses = []
+    for _ in range(100):
+        loss, _ = generator_loss(net(tb["input"]), tb, LossWeights())
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        losses.append(float(loss.detach()))
+    assert losses[-1] < losses[0] / 10, (losses[0], losses[-1])
+
+
+def _cfg(tmp_path, **kw):
+    from stages.normals.train import TrainConfig
+
+    base = dict(out=str(tmp_path), size=32, ngf=4, n_down=2, n_blocks=1, batch=2, steps=4, lr=1e-3, seed=3,
+                log_every=1, grid_every=2, ckpt_every=2, val_yaws=(0.0,), threads=1)
+    base.update(kw)
+    return TrainConfig(**base)
+
+
+def test_training_resumes_to_the_same_step_and_weights(pair, tmp_path):
+    from stages.normals.train import train
+
+    people = ([pair], [pair])
+    full = train(_cfg(tmp_path / "full"), people=people, quiet=True)
+    part = train(_cfg(tmp_path / "part"), people=people, quiet=True, until=2)
+    assert ckpt.load_checkpoint(part).step == 2
+    resumed = train(_cfg(tmp_path / "part"), resume=True, people=people, quiet=True)
+    a, b = ckpt.load_checkpoint(full), ckpt.load_checkpoint(resumed)
+    assert a.step == b.step == 4
+    for k in a.model:
+        assert torch.equal(a.model[k], b.model[k]), k
+    assert a.optimizer["state"][0]["step"] == b.optimizer["state"][0]["step"]
+    with open(tmp_path / "part" / "log.csv") as f:
+        steps = [int(r["step"]) for r in csv.DictReader(f)]
+    assert steps == [1, 2, 3, 4]
+    assert (tmp_path / "part" / "grids" / "step_000004.png").is_file()
+    assert "off" in b.meta["perceptual"]                     # no --vgg: said in the metadata
+
+
+def test_training_with_gan_and_vgg(pair, tmp_path):
+    from stages.normals.train import train
+
+    torch.save({f"features.{k}": v for k, v in vgg19_features().state_dict().items()}, tmp_path / "vgg.pth")
+    ck = train(_cfg(tmp_path / "run", steps=2, gan=True, vgg=str(tmp_path / "vgg.pth")), people=([pair], []),
+               quiet=True)
+    c = ckpt.load_checkpoint(ck)
+    assert c.disc is not None and c.meta["gan"] is True and c.meta["perceptual"].startswith("on")
+    with open(tmp_path / "run" / "log.csv") as f:
+        rows = list(csv.DictReader(f))
+    assert float(rows[-1]["l_disc"]) > 0 and float(rows[-1]["l_perceptual"]) > 0
+
+
+def test_cli_trains_on_a_mesh_folder_and_evaluates(mesh_folder, tmp_path):
+    from stages.normals.train import evaluate, main
+
+    out = tmp_path / "cli"
+    assert main(["--data", str(mesh_folder), "--out", str(out), "--size", "32", "--ngf", "4", "--n-down", "2",
+                 "--n-blocks", "1", "--steps", "2", "--batch", "1", "--val-yaws", "0", "--threads", "1"]) == 0
+    assert (out / "last.pt").is_file() and (out / "log.csv").is_file() and (out / "config.json").is_file()
+    c = ckpt.load_checkpoint(out / "last.pt")
+    assert c.meta["val_people"] == ["cleo"] and "cleo" not in c.meta["train_people"]
+    recs = evaluate(str(out / "last.pt"), str(mesh_folder), yaws=(0.0,))   # trained people are left out
+    assert all(r["case"].startswith(f"{mesh_folder}: 1 people") for r in recs)
+    by = {r["method"]: r for r in recs}
+    assert by["oracle"]["front_deg"] == pytest.approx(0.0, abs=1e-3)
+    assert by["oracle @ S/2"]["front_deg"] > 0.0
+    assert 0 < by["body prior"]["front_deg"] < 90 and 0 < by["network"]["back_deg"] < 180
+
+
+# --------------------------------------------------------------------------- checkpoints
+def test_checkpoint_round_trip(tmp_path):
+    torch.manual_seed(1)
+    net = GlobalGenerator(TINY)
+    opt = torch.optim.Adam(net.parameters())
+    net(torch.randn(1, 9, 16, 16))["front"].sum().backward()
+    opt.step()
+    p = ckpt.save_checkpoint(tmp_path / "c.pt", net, step=7, optimizer=opt, meta={"size": 16, "note": "x"})
+    c = ckpt.load_checkpoint(p)
+    assert c.step == 7 and c.config == TINY and c.meta == {"size": 16, "note": "x"}
+    again = c.build()
+    x = torch.randn(1, 9, 16, 16)
+    net.eval()
+    assert torch.equal(net(x)["front"], again(x)["front"])
+    opt2 = torch.optim.Adam(again.parameters())
+    opt2.load_state_dict(c.optimizer)
+    assert torch.equal(opt2.state_dict()["state"][0]["exp_avg"], opt.state_dict()["state"][0]["exp_avg"])
+    assert not list(tmp_path.glob(".*part"))                 # no temporary file left behind
+
+
+def test_corrupt_or_mismatched_checkpoint_is_a_clear_error(tmp_path):
+    net = GlobalGenerator(TINY)
+    p = ckpt.save_checkpoint(tmp_path / "good.pt", net)
+    data = p.read_bytes()
+    (tmp_path / "trunc.pt").write_bytes(data[: len(data) // 2])
+    with pytest.raises(InputError, match=r"trunc\.pt.*not a readable normals checkpoint"):
+        ckpt.load_checkpoint(tmp_path / "trunc.pt")
+    with pytest.raises(InputError, match=r"missing\.pt.*not found"):
+        ckpt.load_checkpoint(tmp_path / "missing.pt")
+    torch.save({"weights": torch.zeros(2)}, tmp_path / "other.pt")
+    with pytest.raises(InputError, match=r"other\.pt.*not a normals checkpoint"):
+        ckpt.load_checkpoint(tmp_path / "other.pt")
+    obj = torch.load(p, weights_only=True)
+    obj["config"] = {**obj["config"], "ngf": 16}               # declares another width than its tensors
+    torch.save(obj, tmp_path / "mismatch.pt")
+    c = ckpt.load_checkpoint(tmp_path / "mismatch.pt")
+    with pytest.raises(InputError, match=r"mismatch\.pt.*do not match"):
+        c.build()
+
+
+# --------------------------------------------------------------------------- inference
+def test_predict_normals_gives_unit_normals_inside_the_mask(pair, tmp_path):
+    from stages.common.render import shade
+    from stages.normals.infer import predict_normals
+    from stages.normals.dataset import view_camera
+
+    torch.manual_seed(0)
+    p = ckpt.save_checkpoint(tmp_path / "c.pt", GlobalGenerator(TINY), meta={"size": 32})
+    cam = view_camera(pair, 80)
+    cam = type(cam)(**{**cam.__dict__, "height": 72})        # a non-square image at another resolution
+    rs, rb = pair.scan.render(cam), pair.body.render(cam)
+    f, b = predict_normals(shade(rs), rs.mask, rb.normal_front, rb.normal_back, str(p))
+    assert f.shape == b.shape == (72, 80, 3) and f.dtype == np.float32
+    for n in (f, b):
+        np.testing.assert_allclose(np.linalg.norm(n[rs.mask], axis=1), 1.0, atol=1e-4)
+        assert np.all(n[~rs.mask] == 0)
+    with pytest.raises(ValueError, match=r"image must be \(H, W, 3\) uint8"):
+        predict_normals(shade(rs).astype(np.float32), rs.mask, rb.normal_front, rb.normal_back, str(p))
+    with pytest.raises(ValueError, match="mask must be"):
+        predict_normals(shade(rs), rs.mask[:10], rb.normal_front, rb.normal_back, str(p))
+    with pytest.raises(InputError, match="nope.pt"):
+        predict_normals(shade(rs), rs.mask, rb.normal_front, rb.normal_back, str(tmp_path / "nope.pt"))
+
+
+def test_shipped_checkpoint_loads_and_predicts(pair):
+    from stages.common.render import shade
+    from stages.normals.dataset import view_camera
+    from stages.normals.infer import default_checkpoint, predict_normals
+
+    path = default_checkpoint()
+    if not path.is_file():
+        pytest.skip("no shipped checkpoint yet")
+    assert path.stat().st_size <= 20 * 2 ** 20
+    c = ckpt.load_checkpoint(path)
+    assert c.optimizer is None and c.meta["size"] > 0
+    cam = view_camera(pair, 64)
+    rs, rb = pair.scan.render(cam), pair.body.render(cam)
+    f, b = predict_normals(shade(rs), rs.mask, rb.normal_front, rb.normal_back, "")
+    m = rs.mask
+    np.testing.assert_allclose(np.linalg.norm(f[m], axis=1), 1.0, atol=1e-4)
+    assert (f[m][:, 2] > 0).mean() > 0.9 and (b[m][:, 2] < 0).mean() > 0.9     # trained: front faces the viewer
