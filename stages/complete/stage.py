@@ -1,0 +1,239 @@
+"""The ``complete`` stage: the interpolated body -> completed bodies, one per variant (paper §3.3).
+
+::
+
+    interpolate/interpolated.ply (closed, vertex flag `interpolated` = the set p)
+        |-- L, M (cotangent, eqs. 4-5)  --  k-band reconstruction X_k (eq. 6, exact | fast)
+        |       |-- ours    : delta_p <- (L X_k)_p, anchors = not p, least squares (eq. 7), bulge test
+        |       '-- direct  : x_p <- X_k[p]                       (paper Fig. 8a-b)
+        |-- linear  : the interpolated mesh as it is
+    stitch/holed.ply -- poisson : screened Poisson of the front + back points with normals
+
+    writes <variant>/complete.ply, <variant>/preview.png, spectral.npz, complete.json
+
+Defaults, from ``bench/complete.py`` on the 512^2 synthetic person (95k vertices, 26k filled;
+mean distance of the filled vertices to the true surface, ``linear`` = 1.13 cm):
+``k`` = 200 -- the k sweep of ``ours`` gives 0.98 / 0.65 / 0.41 / 0.38 / 0.53 / 0.80 cm for
+k = 25 / 50 / 100 / 200 / 400 / 1000; the minimum is at 200 (on the band-cut sphere, whose hole
+is much wider relative to the body, smaller k is better still);
+``bulge_threshold`` = 0.5 mean edge lengths -- the edited strip's largest point-to-plane
+distance was 0.19-0.31 edge lengths for every k, the integrated front/back surface's own
+99.9th percentile 0.50, so the test only fires on real spikes;
+``mode`` = "fast" with ``fast_rel_width`` = 0.1 -- 0.002-0.007 cm Chamfer from "exact" at
+k = 100 / 300 in 6-11 s, where exact takes 81 / 199 s;
+``rows`` = "p" -- the square system; the paper's over-determined "ring" rows keep the linear
+crease of the anchors' delta coordinates and were worse than ``linear`` on the band-cut sphere.
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Literal, Optional
+
+import numpy as np
+
+from pipeline.errors import InputError
+from pipeline.io import read_ply, write_json, write_ply, write_png
+from pipeline.stage import Inputs, stage
+
+from . import harmonics as H
+from .editing import complete_region
+from .laplacian import check_mesh, cotan_laplacian, is_watertight_manifold, mean_edge_length, surface_area, vertex_normals
+from .poisson import oriented_points, screened_poisson
+
+VARIANTS = ("ours", "linear", "direct", "poisson")
+
+
+@dataclass(frozen=True)
+class CompleteParams:
+    """The ``complete:`` section of params.yaml.
+
+    variants : which of ours / linear / direct / poisson to write.
+    k : number of manifold harmonics of the band-limited reconstruction (eq. 6).
+    mode : "exact" (band-by-band shift-invert eigenvectors), "fast" (Chebyshev filter of the
+        shift-inverted operator) or "fast_plain" (Chebyshev filter of M^-1 L, no factorisation).
+    band : eigenpairs per shift-invert call in exact mode.
+    fast_rel_width : transition width of the fast filter, relative to the cutoff eigenvalue.
+    fast_damping : "jackson" or "lanczos" damping of the fast filter.
+    rows : "p" (square system) or "ring" (the paper's over-determined least squares).
+    bulge_threshold : point-to-plane threshold of the bulge test in mean edge lengths (0 = off).
+    poisson_depth, poisson_trim, poisson_scale : screened Poisson octree depth, density-quantile
+        trim (0 keeps it closed) and box scale.
+    preview : write previews.
+    """
+
+    variants: tuple[str, ...] = VARIANTS
+    k: int = 200
+    mode: Literal["exact", "fast", "fast_plain"] = "fast"
+    band: int = 200
+    fast_rel_width: float = 0.1
+    fast_damping: Literal["jackson", "lanczos"] = "jackson"
+    rows: Literal["p", "ring"] = "p"
+    bulge_threshold: float = 0.5
+    poisson_depth: int = 10
+    poisson_trim: float = 0.0
+    poisson_scale: float = 1.5
+    preview: bool = True
+
+
+@dataclass(frozen=True)
+class Spectral:
+    """The band-limited reconstruction shared by ``ours`` and ``direct``.
+
+    Xk : (n, 3) float64; eigenvalues : (k,) (exact; empty in fast mode); coefficients : (k, 3)
+    spectral coefficients (exact) or (d + 1,) Chebyshev coefficients (fast); info : dict.
+    """
+
+    Xk: np.ndarray
+    eigenvalues: np.ndarray
+    coefficients: np.ndarray
+    seconds: float
+    info: dict = field(default_factory=dict)
+
+
+@dataclass(frozen=True)
+class Variant:
+    """One completed mesh: V (n, 3), F (m, 3), region (n,) bool or None, reset (r,) int64, seconds."""
+
+    V: np.ndarray
+    F: np.ndarray
+    region: Optional[np.ndarray]
+    reset: np.ndarray
+    seconds: float
+
+
+def band_limit(V, L, M, k: int, mode: str, area: float, band: int = 200, rel_width: float = 0.1,
+               damping: str = "jackson") -> Spectral:
+    """k-band reconstruction of the coordinates ``V`` (n, 3) in the given mode (eq. 6)."""
+    t0 = time.perf_counter()
+    if mode == "exact":
+        h = H.manifold_harmonics(L, M, k, band=band)
+        C = H.project(h.basis, M, V)
+        Xk = H.reconstruct(h.basis, C)
+        return Spectral(Xk, h.eigenvalues, C, time.perf_counter() - t0, {"bands": h.bands})
+    if mode in ("fast", "fast_plain"):
+        fn = H.band_limit_shift_invert if mode == "fast" else H.band_limit_fast
+        f = fn(L, M, V, k, area, rel_width=rel_width, damping=damping)
+        return Spectral(f.X, np.zeros(0), f.coefficients, time.perf_counter() - t0,
+                        {"cutoff": f.cutoff, "lambda_max": f.lambda_max, "degree": f.degree, "damping": damping})
+    raise ValueError(f"mode must be 'exact', 'fast' or 'fast_plain', got {mode!r}")
+
+
+def complete_variants(V: np.ndarray, F: np.ndarray, region: np.ndarray, params: CompleteParams,
+                      holed: tuple[np.ndarray, np.ndarray] | None = None) -> tuple[dict[str, Variant], Spectral | None]:
+    """Every requested variant from one interpolated mesh (no I/O).
+
+    Parameters
+    ----------
+    V : (n, 3) float64, F : (m, 3) int64   closed interpolated mesh
+    region : (n,) bool                      the set p
+    holed : (V, F) of the front + back surfaces for ``poisson``; None takes the non-p vertices
+        of the closed mesh with its normals
+    """
+    V, F = check_mesh(V, F)
+    region = np.asarray(region, dtype=bool)
+    bad = [v for v in params.variants if v not in VARIANTS]
+    if bad or not params.variants:
+        raise ValueError(f"variants must be a non-empty subset of {VARIANTS}, got {params.variants}")
+    out: dict[str, Variant] = {}
+    spec = None
+    if {"ours", "direct"} & set(params.variants):
+        L, M = cotan_laplacian(V, F)
+        spec = band_limit(V, L, M, params.k, params.mode, surface_area(V, F), params.band,
+                          params.fast_rel_width, params.fast_damping)
+    for name in params.variants:
+        t0 = time.perf_counter()
+        if name == "linear":
+            out[name] = Variant(V.copy(), F, region, np.zeros(0, np.int64), 0.0)
+        elif name == "direct":
+            Y = V.copy()
+            Y[region] = spec.Xk[region]
+            out[name] = Variant(Y, F, region, np.zeros(0, np.int64), time.perf_counter() - t0 + spec.seconds)
+        elif name == "ours":
+            thr = params.bulge_threshold * mean_edge_length(V, F) if params.bulge_threshold > 0 else None
+            r = complete_region(V, F, L, region, spec.Xk, thr, params.rows)
+            out[name] = Variant(r.V, F, region, r.reset, time.perf_counter() - t0 + spec.seconds)
+        elif name == "poisson":
+            if holed is not None:
+                P, N = oriented_points(*holed)
+            else:
+                P, N = V[~region], vertex_normals(V, F)[~region]
+            res = screened_poisson(P, N, depth=params.poisson_depth, trim_quantile=params.poisson_trim,
+                                   scale=params.poisson_scale)
+            out[name] = Variant(res.V, res.F, None, np.zeros(0, np.int64), time.perf_counter() - t0)
+    return out, spec
+
+
+def _colors(var: Variant, ref_points: np.ndarray, spacing: float) -> np.ndarray:
+    """Grey, with the completed region orange (for poisson: vertices far from every input point)."""
+    if var.region is not None:
+        done = var.region.copy()
+    else:
+        from scipy.spatial import cKDTree
+
+        done = cKDTree(ref_points).query(var.V)[0] > 2.0 * spacing
+    c = np.full((len(var.V), 3), 200, np.uint8)
+    c[done] = (235, 140, 40)
+    if len(var.reset):
+        c[var.reset] = (200, 30, 30)
+    return c
+
+
+@stage(name="complete", after=("stitch", "interpolate"), params=CompleteParams,
+       outputs=("spectral.npz", "complete.json"))
+def run(inputs: Inputs, params: CompleteParams, out: Path) -> None:
+    """Manifold-harmonic completion of the interpolated body, and its baselines."""
+    path = inputs["interpolate"] / "interpolated.ply"
+    mesh = read_ply(path)
+    if "interpolated" not in mesh.vertex:
+        raise InputError(path, f"expected a vertex property 'interpolated', got {sorted(mesh.vertex)}")
+    region = np.asarray(mesh.vertex["interpolated"]) > 0
+    if not region.any() or region.all():
+        raise InputError(path, f"'interpolated' must flag some but not all vertices, got {int(region.sum())} of {len(region)}")
+    try:
+        check_mesh(mesh.V, mesh.F)
+    except ValueError as exc:
+        raise InputError(path, str(exc)) from None
+    if not is_watertight_manifold(mesh.F, len(mesh.V)):
+        raise InputError(path, "expected a closed, consistently oriented 2-manifold, got boundary or non-manifold edges")
+    holed = None
+    if "poisson" in params.variants:
+        hp = inputs["stitch"] / "holed.ply"
+        hm = read_ply(hp)
+        if len(hm.F) == 0:
+            raise InputError(hp, f"expected front + back triangles, got {len(hm.V)} vertices and no faces")
+        holed = (hm.V, hm.F)
+    variants, spec = complete_variants(mesh.V, mesh.F, region, params, holed)
+    spacing = mean_edge_length(mesh.V, mesh.F)
+    log = {"k": params.k, "mode": params.mode, "rows": params.rows, "mean_edge": spacing,
+           "bulge_threshold_rel": params.bulge_threshold,
+           "bulge_threshold": params.bulge_threshold * spacing if params.bulge_threshold > 0 else None,
+           "vertices": int(len(mesh.V)), "interpolated": int(region.sum()), "variants": {}}
+    if spec is not None:
+        log["spectral_seconds"] = spec.seconds
+        log["spectral"] = spec.info
+        np.savez_compressed(out / "spectral.npz", k=params.k, mode=params.mode, eigenvalues=spec.eigenvalues,
+                            coefficients=spec.coefficients, **{k: v for k, v in spec.info.items() if k != "damping"})
+    else:
+        np.savez_compressed(out / "spectral.npz", k=params.k, mode="none", eigenvalues=np.zeros(0),
+                            coefficients=np.zeros((0, 3)))
+    diag = float(np.linalg.norm(mesh.V.max(0) - mesh.V.min(0)))
+    render = None
+    if params.preview:
+        from stages.common.preview import render_views as render
+    for name, var in variants.items():
+        d = out / name
+        d.mkdir()
+        vert = {"interpolated": var.region.astype(np.uint8)} if var.region is not None else None
+        write_ply(d / "complete.ply", var.V, var.F, vertex=vert, float64=True)
+        entry = {"variant": name, "k": params.k if name in ("ours", "direct") else None,
+                 "seconds": var.seconds, "vertices": int(len(var.V)), "faces": int(len(var.F)),
+                 "watertight_manifold": bool(is_watertight_manifold(var.F, len(var.V)))}
+        if name == "ours":
+            entry.update(threshold=log["bulge_threshold"], reset=int(len(var.reset)), reset_vertices=var.reset.tolist(),
+                         max_anchor_move_rel=float(np.abs(var.V[~region] - mesh.V[~region]).max() / diag))
+        log["variants"][name] = entry
+        if render is not None:
+            write_png(d / "preview.png", render(var.V, var.F, _colors(var, mesh.V[~region], spacing)))
+    write_json(out / "complete.json", log)

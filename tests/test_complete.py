@@ -1,0 +1,250 @@
+"""Kernels of the ``complete`` stage: Laplacian, manifold harmonics, editing, bulge test, Poisson."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import scipy.sparse as sp
+import trimesh
+
+from stages.complete import harmonics as H
+from stages.complete.editing import (LaplacianEditor, bulge_reset, complete_region, edit_dense_reference,
+                                     plane_distance)
+from stages.complete.laplacian import (check_mesh, cotan_laplacian, is_watertight_manifold, mean_edge_length,
+                                       surface_area, vertex_normals)
+from stages.complete.synthetic import band_sphere, person_like
+
+
+def _ico(sub=4):
+    m = trimesh.creation.icosphere(sub)
+    return np.asarray(m.vertices, np.float64), np.asarray(m.faces, np.int64)
+
+
+def _bumpy(sub=3):
+    V, F = _ico(sub)
+    return V * (1 + 0.1 * np.sin(5 * V[:, [0]]) * np.cos(4 * V[:, [1]])), F
+
+
+# ----------------------------------------------------------------------------- Laplacian
+@pytest.mark.parametrize("mesh", ["ico", "band"])
+def test_laplacian_symmetric_zero_rows_mass_positive(mesh):
+    if mesh == "ico":
+        V, F = _ico(2)
+    else:
+        c = band_sphere(32, 16, 0.4)
+        V, F = c.V, c.F
+    L, M = cotan_laplacian(V, F)
+    assert abs(L - L.T).max() == 0
+    assert np.abs(np.asarray(L.sum(axis=1))).max() < 1e-10 * abs(L).max()
+    m = M.diagonal()
+    assert np.all(m > 0) and sp.csr_matrix(M - sp.diags(m)).count_nonzero() == 0
+    assert np.isclose(m.sum(), surface_area(V, F))
+    assert np.all(L.diagonal() > 0)
+    # PSD: x^T L x >= 0 for random x
+    x = np.random.default_rng(0).standard_normal((len(V), 5))
+    assert np.all(np.einsum("ij,ij->j", x, L @ x) > 0)
+
+
+def test_check_mesh_rejects_bad_input():
+    V, F = _ico(1)
+    with pytest.raises(ValueError, match=r"V must be \(n, 3\) float"):
+        check_mesh(V[:, :2], F)
+    with pytest.raises(ValueError, match="F must be"):
+        check_mesh(V, F.astype(float))
+    with pytest.raises(ValueError, match="F indices"):
+        check_mesh(V, F + 1)
+    with pytest.raises(ValueError, match="unreferenced"):
+        check_mesh(np.vstack([V, [[5.0, 5, 5]]]), F)
+    with pytest.raises(ValueError, match="finite"):
+        check_mesh(np.where(np.arange(len(V))[:, None] == 0, np.nan, V), F)
+
+
+def test_watertight_manifold_check():
+    c = band_sphere(32, 16, 0.4)
+    assert is_watertight_manifold(c.F)
+    assert not is_watertight_manifold(c.F[1:])                    # a hole
+    assert not is_watertight_manifold(np.vstack([c.F[:1, ::-1], c.F[1:]]))  # a flipped face
+    n = len(c.V)
+    glued = np.concatenate([c.F, c.F + n])
+    glued[glued == 2 * n - 1] = 0                                  # two spheres sharing one vertex
+    assert not is_watertight_manifold(glued)
+
+
+def test_person_like_is_closed_manifold():
+    c = person_like(size=96, erode=2)
+    assert is_watertight_manifold(c.F, len(c.V))
+    assert 0 < c.interpolated.sum() < len(c.V)
+    assert trimesh.Trimesh(c.V, c.F, process=False).volume > 0     # outward orientation
+
+
+# ----------------------------------------------------------------------------- harmonics
+def test_sphere_eigenvalues_and_multiplicities():
+    V, F = _ico(4)
+    L, M = cotan_laplacian(V, F)
+    h = H.manifold_harmonics(L, M, 25)
+    ex = np.concatenate([[l * (l + 1)] * (2 * l + 1) for l in range(5)])
+    assert abs(h.eigenvalues[0]) < 1e-6
+    assert np.all(np.abs(h.eigenvalues[1:] - ex[1:]) / ex[1:] < 0.01)
+    # multiplicity 2l + 1: the eigenvalues group by their nearest l(l + 1)
+    l_of = np.rint((-1 + np.sqrt(1 + 4 * np.maximum(h.eigenvalues, 0))) / 2).astype(int)
+    assert np.array_equal(np.bincount(l_of), 2 * np.arange(5) + 1)
+
+
+@pytest.mark.parametrize("band", [400, 40])
+def test_harmonics_m_orthonormal(band):
+    V, F = _bumpy(3)
+    L, M = cotan_laplacian(V, F)
+    h = H.manifold_harmonics(L, M, 120, band=band)
+    G = h.basis.T @ (M.diagonal()[:, None] * h.basis)
+    assert np.abs(G - np.eye(120)).max() < 1e-8
+    assert np.all(np.diff(h.eigenvalues) >= -1e-9)
+    res = L @ h.basis - (M.diagonal()[:, None] * h.basis) * h.eigenvalues
+    assert np.abs(res).max() < 1e-6 * h.eigenvalues[-1]
+    assert (h.bands > 1) == (band < 120)
+
+
+def test_band_by_band_equals_single_call():
+    V, F = _ico(3)  # a sphere: clusters of 2l+1 nearly equal eigenvalues must not be split
+    L, M = cotan_laplacian(V, F)
+    a = H.manifold_harmonics(L, M, 150, band=400)
+    b = H.manifold_harmonics(L, M, 150, band=30)
+    assert b.bands > 4
+    assert np.abs(a.eigenvalues - b.eigenvalues).max() < 1e-8 * a.eigenvalues[-1]
+    # same spanned space: projector difference
+    m = M.diagonal()[:, None]
+    Pa, Pb = a.basis @ (a.basis.T * m.T), b.basis @ (b.basis.T * m.T)
+    idx = a.eigenvalues < a.eigenvalues[-1] - 1e-6  # a cluster at the very end may differ in its split
+    assert np.abs(a.basis[:, idx] - Pb @ a.basis[:, idx]).max() < 1e-6
+    assert Pa.shape == Pb.shape
+
+
+def test_project_reconstruct_eq6():
+    V, F = _bumpy(3)
+    L, M = cotan_laplacian(V, F)
+    h = H.manifold_harmonics(L, M, 60)
+    C = np.random.default_rng(1).standard_normal((60, 3))
+    X = H.reconstruct(h.basis, C)                       # a band-limited signal
+    assert np.allclose(H.project(h.basis, M, X), C, atol=1e-9)
+    Xk = H.reconstruct(h.basis, H.project(h.basis, M, V))
+    assert np.allclose(H.reconstruct(h.basis, H.project(h.basis, M, Xk)), Xk, atol=1e-9)  # idempotent
+    with pytest.raises(ValueError, match="basis must be"):
+        H.project(h.basis, M, V[:-1])
+    with pytest.raises(ValueError, match="C must be"):
+        H.reconstruct(h.basis, C[:5])
+
+
+@pytest.mark.parametrize("fn", [H.band_limit_fast, H.band_limit_shift_invert])
+def test_fast_matches_exact(fn):
+    V, F = _bumpy(4)
+    L, M = cotan_laplacian(V, F)
+    k = 100
+    h = H.manifold_harmonics(L, M, k, band=60)
+    Xe = H.reconstruct(h.basis, H.project(h.basis, M, V))
+    f = fn(L, M, V, k, surface_area(V, F), rel_width=0.03)
+    assert h.eigenvalues[-1] < f.cutoff < 1.25 * h.eigenvalues[-1]   # Weyl cutoff just above lambda_k
+    err = np.linalg.norm(f.X - Xe, axis=1).mean()
+    effect = np.linalg.norm(V - Xe, axis=1).mean()
+    assert err < 0.02 * effect
+    coarse = fn(L, M, V, k, surface_area(V, F), rel_width=0.3)
+    assert np.linalg.norm(coarse.X - Xe, axis=1).mean() > err    # the width controls the error
+
+
+def test_filter_response_is_a_step():
+    coef = H.step_coefficients(100.0, 2000.0, 400)
+    lam = np.array([0.0, 20.0, 60.0, 150.0, 400.0, 2000.0])
+    r = H.filter_response(coef, lam, 2000.0)
+    assert np.all(np.abs(r[:3] - 1) < 0.02) and np.all(np.abs(r[3:]) < 0.02)
+    above = H.step_coefficients(100.0, 2000.0, 400, keep="above")
+    assert np.allclose(H.filter_response(above, lam, 2000.0) + r, 1.0)
+
+
+def test_harmonics_argument_errors():
+    V, F = _ico(1)
+    L, M = cotan_laplacian(V, F)
+    with pytest.raises(ValueError, match="k must be an int"):
+        H.manifold_harmonics(L, M, len(V))
+    with pytest.raises(ValueError, match="M must be positive"):
+        H.manifold_harmonics(L, np.zeros(len(V)), 5)
+    with pytest.raises(ValueError, match="M must be diagonal"):
+        H.manifold_harmonics(L, np.ones(3), 5)
+    with pytest.raises(ValueError, match="L must be a square"):
+        H.manifold_harmonics(L.toarray(), M, 5)
+    with pytest.raises(ValueError, match="damping"):
+        H.step_coefficients(1.0, 10.0, 10, damping="gauss")
+    with pytest.raises(ValueError, match="area"):
+        H.weyl_cutoff(0.0, 10)
+
+
+# ----------------------------------------------------------------------------- editing
+@pytest.mark.parametrize("rows", ["p", "ring"])
+def test_editor_matches_dense_reference(rows):
+    c = band_sphere(24, 12, 0.4)
+    L, M = cotan_laplacian(c.V, c.F)
+    delta = L @ c.V + np.random.default_rng(2).normal(0, 1e-3, c.V.shape)
+    fast = LaplacianEditor(L, c.interpolated, rows).solve(delta, c.V)
+    slow = edit_dense_reference(L, c.interpolated, delta, c.V, rows)
+    assert np.abs(fast - slow).max() < 1e-9
+    assert np.array_equal(fast[~c.interpolated], c.V[~c.interpolated])
+
+
+def test_editing_with_own_deltas_is_identity():
+    c = band_sphere(32, 16, 0.4)
+    L, _ = cotan_laplacian(c.V, c.F)
+    r = complete_region(c.V, c.F, L, c.interpolated, c.V, None)     # X_k = X: nothing to change
+    assert np.abs(r.V - c.V).max() < 1e-10
+
+
+def test_complete_region_keeps_anchors_exactly():
+    c = band_sphere(32, 16, 0.4)
+    L, M = cotan_laplacian(c.V, c.F)
+    Xk = H.band_limit_fast(L, M, c.V, 25, surface_area(c.V, c.F)).X
+    r = complete_region(c.V, c.F, L, c.interpolated, Xk, 0.5 * mean_edge_length(c.V, c.F))
+    assert np.array_equal(r.V[~c.interpolated], c.V[~c.interpolated])
+    assert np.abs(r.V[c.interpolated] - c.V[c.interpolated]).max() > 1e-3
+    with pytest.raises(ValueError, match="Xk must be"):
+        complete_region(c.V, c.F, L, c.interpolated, Xk[:-1], None)
+    with pytest.raises(ValueError, match="at least one vertex"):
+        complete_region(c.V, c.F, L, np.zeros(len(c.V), bool), Xk, None)
+    with pytest.raises(ValueError, match="anchor"):
+        complete_region(c.V, c.F, L, np.ones(len(c.V), bool), Xk, None)
+    with pytest.raises(ValueError, match="region must be"):
+        complete_region(c.V, c.F, L, c.interpolated[:-1], Xk, None)
+
+
+def test_bulge_test_resets_spikes_only():
+    c = band_sphere(32, 16, 0.4)
+    e = mean_edge_length(c.V, c.F)
+    p = np.flatnonzero(c.interpolated)
+    V = c.V.copy()
+    N = vertex_normals(V, c.F)
+    spike, small = p[10], p[40]
+    V[spike] += 3 * e * N[spike]
+    V[small] += 0.05 * e * N[small]
+    out, reset, d = bulge_reset(V, c.F, c.interpolated, 0.5 * e)
+    assert spike in reset and small not in reset
+    nb = np.unique(c.F[(c.F == spike).any(axis=1)])
+    nb = nb[nb != spike]
+    assert np.allclose(out[spike], V[nb].mean(axis=0))
+    untouched = np.setdiff1d(np.arange(len(V)), reset)
+    assert np.array_equal(out[untouched], V[untouched])
+    assert np.isclose(d[list(p).index(spike)], plane_distance(V, c.F, np.array([spike]))[0])
+    # a vertex outside the region is never reset, however far it sticks out
+    a = np.flatnonzero(~c.interpolated)[50]
+    V[a] += 5 * e * N[a]
+    _, reset2, _ = bulge_reset(V, c.F, c.interpolated, 0.5 * e)
+    assert a not in reset2
+
+
+# ----------------------------------------------------------------------------- Poisson
+def test_screened_poisson_closes_the_band_sphere():
+    from stages.complete.poisson import oriented_points, screened_poisson
+
+    c = band_sphere(48, 24, 0.4)
+    P, N = oriented_points(c.holed_V, c.holed_F[:, ::-1])        # wrong global orientation is fixed
+    assert np.mean(np.einsum("ij,ij->i", N, P)) > 0.9
+    r = screened_poisson(P, N, depth=6)
+    assert is_watertight_manifold(r.F, len(r.V))
+    assert np.abs(np.linalg.norm(r.V, axis=1) - 1).mean() < 0.05
+    with pytest.raises(ValueError, match="P and N"):
+        screened_poisson(P, N[:-1])
+    with pytest.raises(ValueError, match="trim_quantile"):
+        screened_poisson(P, N, trim_quantile=1.0)
