@@ -245,3 +245,20 @@ def test_split_long_triangles_covers_the_parent():
     assert r.max() <= 0.2 and np.all(parent[pieces[:, 0, 2] == 1] == 1) and (parent == 0).sum() > 8
     area = lambda X: 0.5 * np.linalg.norm(np.cross(X[:, 1] - X[:, 0], X[:, 2] - X[:, 0]), axis=1)  # noqa: E731
     np.testing.assert_allclose(np.bincount(parent, weights=area(pieces)), area(T), rtol=1e-12)
+
+
+def test_ring_distance_is_an_upper_bound_equal_to_exact_almost_everywhere():
+    import trimesh
+
+    from stages.evaluate.distance import point_mesh_distance, ring_distance
+
+    rng = np.random.default_rng(3)
+    m = trimesh.creation.icosphere(subdivisions=3)
+    V = m.vertices * (1.0 + 0.05 * rng.standard_normal((len(m.vertices), 1)))
+    P = rng.standard_normal((3000, 3))
+    P *= (rng.uniform(0.7, 1.3, len(P)) / np.linalg.norm(P, axis=1))[:, None]
+    exact = point_mesh_distance(P, V, m.faces).distance
+    fast = ring_distance(P, V, m.faces)
+    assert np.all(fast >= exact - 1e-12)
+    assert np.mean(np.abs(fast - exact) < 1e-9) > 0.98
+    assert np.max(fast - exact) < 0.05

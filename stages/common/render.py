@@ -267,6 +267,15 @@ class Renderer:
                       face_front=out["front"][2], face_back=out["back"][2], color=out.get("color"))
 
 
+    def normal_image(self, camera: Camera, smooth: bool = True) -> np.ndarray:
+        """The evaluation normal image (DESIGN §4) through ``camera``: (H, W, 3) float32,
+        ``(n + 1) / 2`` inside the mask, 0 outside."""
+        r = self.render(camera, smooth=smooth)
+        img = (r.normal_front + 1.0) * 0.5
+        img[~r.mask] = 0.0
+        return img.astype(np.float32)
+
+
 def render(V: np.ndarray, F: np.ndarray, camera: Camera, smooth: bool = True,
            colors: np.ndarray | None = None) -> Render:
     """One-call form of :class:`Renderer` (builds the BVH, renders once)."""
@@ -363,7 +372,4 @@ def normal_image(V: np.ndarray, F: np.ndarray, camera: Camera, smooth: bool = Tr
     -------
     (H, W, 3) float32, ``(n + 1) / 2`` inside the mask, 0 outside.
     """
-    r = render(V, F, camera, smooth=smooth)
-    img = (r.normal_front + 1.0) * 0.5
-    img[~r.mask] = 0.0
-    return img.astype(np.float32)
+    return Renderer(V, F).normal_image(camera, smooth=smooth)

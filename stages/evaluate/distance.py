@@ -313,3 +313,57 @@ def point_mesh_distance_reference(P: np.ndarray, V: np.ndarray, F: np.ndarray) -
     for i, p in enumerate(P):
         out[i] = min(float(np.linalg.norm(p - closest_point_on_triangle_reference(p, *V[f]))) for f in F)
     return out
+
+
+def ring_distance(P: np.ndarray, V: np.ndarray, F: np.ndarray, k: int = 4) -> np.ndarray:
+    """Fast distance from each point to a mesh through the fans of its ``k`` nearest vertices.
+
+    Only the triangles incident to the ``k`` nearest vertices are tried, so the result is an
+    upper bound of the exact :func:`point_mesh_distance`, equal to it whenever the nearest
+    triangle touches one of those vertices (almost always on a fine mesh; the test measures it).
+    Used for the per-vertex error *pictures* (hundreds of thousands of points); the metrics
+    themselves always use the exact kernel.
+
+    Parameters
+    ----------
+    P : (n, 3) float64
+    V : (nv, 3) float64
+    F : (m, 3) int64
+    k : int   nearest vertices whose fans are searched
+
+    Returns
+    -------
+    (n,) float64
+    """
+    from scipy.spatial import cKDTree
+
+    P = _check_points(P)
+    V, F = _check_mesh(V, F)
+    k = int(max(1, min(k, len(V))))
+    # vertex -> incident faces, padded to the largest valence (-1 = none)
+    vf = np.repeat(np.arange(len(F)), 3)
+    order = np.argsort(F.ravel(), kind="stable")
+    fv = F.ravel()[order]
+    starts = np.searchsorted(fv, np.arange(len(V)))
+    counts = np.bincount(fv, minlength=len(V))
+    deg = int(counts.max())
+    fan = np.full((len(V), deg), -1, np.int64)
+    slot = np.arange(len(fv)) - starts[fv]
+    fan[fv, slot] = vf[order]
+    out = np.full(len(P), np.inf)
+    tree = cKDTree(V)
+    block = max(1, 400_000 // max(1, k * deg))
+    for s in range(0, len(P), block):
+        Pb = P[s:s + block]
+        _, nn = tree.query(Pb, k=k)
+        nn = nn.reshape(len(Pb), k)
+        cand = fan[nn].reshape(len(Pb), -1)  # (b, k * deg)
+        pi, ci = np.nonzero(cand >= 0)
+        fi = cand[pi, ci]
+        T = V[F[fi]]
+        q = closest_points_on_triangles(Pb[pi], T[:, 0], T[:, 1], T[:, 2])
+        d2 = ((Pb[pi] - q) ** 2).sum(1)
+        best = np.full(len(Pb), np.inf)
+        np.minimum.at(best, pi, d2)
+        out[s:s + block] = np.sqrt(best)
+    return out

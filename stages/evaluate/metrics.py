@@ -26,7 +26,7 @@ import numpy as np
 from pipeline.camera import Camera
 
 from .distance import (ClosestPoints, _check_mesh, _check_points, _dot, _radius,  # noqa: F401
-                       closest_point_on_triangle_reference, closest_points_on_triangles, point_mesh_distance,
+                       closest_point_on_triangle_reference, closest_points_on_triangles, point_mesh_distance, ring_distance,
                        point_mesh_distance_reference, split_long_triangles)
 
 VIEW_NAMES = ("front", "right", "back", "left")
@@ -138,11 +138,16 @@ def normal_images(V: np.ndarray, F: np.ndarray, cameras: Sequence[Camera],
                   render: Callable[[np.ndarray, np.ndarray, Camera], np.ndarray] | None = None) -> np.ndarray:
     """Normal images of a mesh through each camera: (len(cameras), H, W, 3) float32 in [0, 1].
 
-    ``render(V, F, camera)`` defaults to :func:`stages.common.render.normal_image`.
+    ``render(V, F, camera)`` defaults to the evaluation normal image of
+    :mod:`stages.common.render` (:func:`~stages.common.render.normal_image`), with the ray-casting
+    structure built once for all the cameras.
     """
-    if render is None:
-        from stages.common.render import normal_image as render
     V, F = _check_mesh(V, F)
+    if render is None:
+        from stages.common.render import Renderer
+
+        r = Renderer(V, F)
+        return np.stack([r.normal_image(cam) for cam in cameras])
     return np.stack([np.asarray(render(V, F, cam), np.float32) for cam in cameras])
 
 

@@ -12,6 +12,9 @@
                     memory of every upstream stage (their meta.json)
     p2s_<v>.npy     (n_gt,) float32 cm: each scan vertex -> the variant's surface
     rec2gt_<v>.npy  (n_v,) float32 cm: each variant vertex -> the scan's surface
+                    (both through the k nearest vertices' fans, distance.ring_distance: an
+                    upper bound of the exact distance, equal to it almost everywhere; for the
+                    pictures only, the metrics use the exact kernel)
     views.png       normal images (the ones the Normal metric compares): rows ground truth and
                     the variants, columns front / right / back / left
     error.png       the variants coloured by their distance to the scan, and the scan coloured
@@ -132,8 +135,10 @@ def run(inputs: Inputs, params: EvaluateParams, out: Path) -> None:
             entry["icp_transform"] = T.tolist()
         d = M.surface_distances(Vg, Fg, Vr, Fr, n_samples=params.n_samples, seed=params.seed)
         img = M.normal_images(Vr, Fr, cams)
-        p2s_v = M.point_mesh_distance(Vg, Vr, Fr).distance * 100.0
-        rec_v = M.point_mesh_distance(Vr, Vg, Fg).distance * 100.0
+        # per-vertex maps for the pictures: the fast fan search (an upper bound, nearly always
+        # exact); the metrics above use the exact kernel
+        p2s_v = M.ring_distance(Vg, Vr, Fr) * 100.0
+        rec_v = M.ring_distance(Vr, Vg, Fg) * 100.0
         np.save(out / f"p2s_{v}.npy", p2s_v.astype(np.float32))
         np.save(out / f"rec2gt_{v}.npy", rec_v.astype(np.float32))
         entry.update(chamfer_cm=100.0 * d.chamfer, p2s_cm=100.0 * d.p2s, s2p_cm=100.0 * d.s2p,
