@@ -14,6 +14,8 @@ from __future__ import annotations
 import numpy as np
 import scipy.sparse as sp
 
+from stages.common.render import vertex_normals  # noqa: F401  (one implementation, shared)
+
 
 def check_mesh(V: np.ndarray, F: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Validate a triangle mesh; return ``V`` as float64 and ``F`` as int64.
@@ -75,17 +77,6 @@ def vertex_adjacency(F: np.ndarray, n: int) -> sp.csr_matrix:
     A = sp.csr_matrix((np.ones(len(i), np.int8), (i, j)), shape=(n, n))
     A.data[:] = 1
     return A
-
-
-def vertex_normals(V: np.ndarray, F: np.ndarray) -> np.ndarray:
-    """Area-weighted unit vertex normals, (n, 3) float64 (zero rows stay zero)."""
-    V = np.asarray(V, dtype=np.float64)
-    fn = np.cross(V[F[:, 1]] - V[F[:, 0]], V[F[:, 2]] - V[F[:, 0]])
-    N = np.zeros_like(V)
-    for c in range(3):
-        np.add.at(N, F[:, c], fn)
-    ln = np.linalg.norm(N, axis=1, keepdims=True)
-    return np.divide(N, ln, out=np.zeros_like(N), where=ln > 0)
 
 
 def mean_edge_length(V: np.ndarray, F: np.ndarray) -> float:
