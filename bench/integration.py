@@ -4,10 +4,20 @@ Cases: the DiLiGenT objects of ``--data`` (default ``../shared/data/diligent``; 
 MADE as the data README computes it: median-ratio scaling, then mean |error| in mm) and the
 front + back normal maps of a synthetic person rendered with ``stages.common.render`` from
 ``data/synthetic/meshes/p00_skirt.ply`` at 256^2, 512^2, 1024^2 (orthographic; the depth error is
-offset-aligned per map: est + median(gt - est), in mm). Prints a table, writes
-``bench/results/integration.json`` and fits time ~ pixels^p per solver on the person.
+offset-aligned per map: est + median(gt - est), in mm), integrated as the depth stage does (one
+integrator for the front map and the negated back map). On the person the default solver is also
+run with ``coarse_to_fine=2`` (method ``amg+c2f``, for information).
 
-    .venv/bin/python -m bench.integration [--data DIR] [--sizes 256,512,1024] [--skip-person]
+Timing: every case is run ``--repeat`` times per solver, interleaved (baseline, default, baseline,
+...), and the best time is kept (other work shares this machine; the load average before and
+after is recorded). BLAS/OpenMP threads default to 1 (``OMP_NUM_THREADS`` etc. set before numpy is
+imported, unless already set: run with ``OMP_NUM_THREADS=2 OPENBLAS_NUM_THREADS=2`` to measure the
+other way; the JSON records the setting). Prints a table, writes ``bench/results/integration.json``
+(records: case, method, pixels, iterations, linear_iterations, seconds, seconds_all, made_mm) and
+fits time ~ pixels^p per solver on the person.
+
+    .venv/bin/python -m bench.integration [--data DIR] [--sizes 256,512,1024] [--repeat 3]
+                                          [--skip-person] [--skip-diligent] [--name integration]
 """
 from __future__ import annotations
 
@@ -26,6 +36,7 @@ from bench.common import print_table, write_results
 
 ROOT = Path(__file__).resolve().parents[1]
 SOLVERS = ("cg-jacobi", "amg")
+PUBLISHED = {"bear": 0.334, "buddha": 1.098, "cat": 0.074, "pot2": 0.220}   # ../shared/data/README.md
 
 
 def load_diligent(obj: Path):
@@ -57,45 +68,84 @@ def person(size: int):
     return render(mesh.V, mesh.F, cam), cam
 
 
+def _loadavg() -> list[float]:
+    try:
+        return [round(x, 2) for x in os.getloadavg()]
+    except OSError:
+        return []
+
+
+def _timed(fn, methods, repeat):
+    """Run fn(method) ``repeat`` times per method, interleaved; -> {method: (best seconds, all, result)}."""
+    out = {}
+    for _ in range(repeat):
+        for m in methods:
+            t = time.perf_counter()
+            r = fn(m)
+            sec = time.perf_counter() - t
+            best, allt, _ = out.get(m, (np.inf, [], None))
+            out[m] = (min(best, sec), allt + [round(sec, 4)], r)
+    return out
+
+
 def main() -> None:
-    from stages.depth import bilateral_integration, integrate_back
+    from stages.depth import BilateralIntegrator, bilateral_integration, integrate_back
     ap = argparse.ArgumentParser()
     ap.add_argument("--data", default=str(ROOT.parent / "shared/data/diligent"))
     ap.add_argument("--sizes", default="256,512,1024")
+    ap.add_argument("--repeat", type=int, default=3)
     ap.add_argument("--skip-person", action="store_true")
+    ap.add_argument("--skip-diligent", action="store_true")
+    ap.add_argument("--name", default="integration", help="results file bench/results/<name>.json")
     args = ap.parse_args()
+    threads = os.environ.get("OMP_NUM_THREADS")
+    load_before = _loadavg()
     rec = []
+    # warm-up (imports of scipy/pyamg parts, first-call costs) outside the timings
+    warm = np.zeros((32, 32, 3))
+    warm[..., 2] = 1.0
+    for s in SOLVERS:
+        bilateral_integration(warm, np.ones((32, 32), bool), solver=s)
     data = Path(args.data)
-    if data.is_dir():
+    if data.is_dir() and not args.skip_diligent:
         for obj in sorted(p for p in data.iterdir() if (p / "normal_map.png").is_file()):
             n, m, K, gt = load_diligent(obj)
-            for solver in SOLVERS:
-                t = time.perf_counter()
-                r = bilateral_integration(n, m, K=K, k=2.0, max_iter=100, tol=1e-4, solver=solver, nonpositive="clamp")
-                rec.append(dict(case=obj.name, method=solver, pixels=int(m.sum()), iterations=r.iterations,
-                                seconds=time.perf_counter() - t, made_mm=made_scaled(r.depth, gt, m),
-                                linear_iterations=int(r.linear_iterations.sum())))
+            runs = _timed(lambda s: bilateral_integration(n, m, K=K, k=2.0, max_iter=100, tol=1e-4, solver=s,
+                                                          nonpositive="clamp"), SOLVERS, max(1, args.repeat - 1))
+            for s, (best, allt, r) in runs.items():
+                rec.append(dict(case=obj.name, method=s, pixels=int(m.sum()), iterations=r.iterations,
+                                linear_iterations=int(r.linear_iterations.sum()), seconds=best, seconds_all=allt,
+                                made_mm=made_scaled(r.depth, gt, m), published_mm=PUBLISHED.get(obj.name)))
                 print(rec[-1], flush=True)
-    else:
+    elif not args.skip_diligent:
         print(f"no DiLiGenT folder at {data}: skipped")
     if not args.skip_person:
         for size in map(int, args.sizes.split(",")):
             R, cam = person(size)
-            for solver in SOLVERS:
-                kw = dict(pixel_size=cam.pixel_size, k=2.0, max_iter=100, tol=1e-4, solver=solver, nonpositive="clamp")
-                t = time.perf_counter()
-                rf = bilateral_integration(R.normal_front, R.mask, **kw)
-                rb = integrate_back(R.normal_back, R.mask, **kw)
-                sec = time.perf_counter() - t
+            methods = SOLVERS + ("amg+c2f",)
+
+            def both(method):
+                solver, c2f = (method.split("+")[0], 2 if method.endswith("c2f") else 0)
+                kw = dict(pixel_size=cam.pixel_size, k=2.0, max_iter=100, tol=1e-4, solver=solver,
+                          nonpositive="clamp", coarse_to_fine=c2f)
+                integ = BilateralIntegrator(R.mask, pixel_size=cam.pixel_size)   # as the depth stage does
+                kw.pop("pixel_size")
+                return integ.integrate(R.normal_front, **kw), integrate_back(R.normal_back, R.mask, integrator=integ, **kw)
+
+            runs = _timed(both, methods, args.repeat if size <= 512 else 1)
+            for s, (best, allt, (rf, rb)) in runs.items():
                 made = 1000 * 0.5 * (made_offset(rf.depth, R.depth_front, R.mask) + made_offset(rb.depth, R.depth_back, R.mask))
-                rec.append(dict(case=f"person{size}", method=solver, pixels=2 * int(R.mask.sum()),
-                                iterations=f"{rf.iterations}+{rb.iterations}", seconds=sec, made_mm=made,
-                                linear_iterations=int(rf.linear_iterations.sum() + rb.linear_iterations.sum())))
+                rec.append(dict(case=f"person{size}", method=s, pixels=2 * int(R.mask.sum()),
+                                iterations=f"{rf.iterations}+{rb.iterations}",
+                                linear_iterations=int(rf.linear_iterations.sum() + rb.linear_iterations.sum()),
+                                seconds=best, seconds_all=allt, made_mm=made))
                 print(rec[-1], flush=True)
-    cols = ("case", "method", "pixels", "iterations", "linear_iterations", "seconds", "made_mm")
-    print_table(rec, cols, title="bilateral normal integration (k=2, max_iter=100, tol=1e-4)")
+    load_after = _loadavg()
+    cols = ("case", "method", "pixels", "iterations", "linear_iterations", "seconds", "made_mm", "published_mm")
+    print_table(rec, cols, title=f"bilateral normal integration (k=2, max_iter=100, tol=1e-4; best of "
+                                 f"{args.repeat}; OMP_NUM_THREADS={threads}; load {load_before} -> {load_after})")
     fits = {}
-    for solver in SOLVERS:
+    for solver in SOLVERS + ("amg+c2f",):
         pr = [r for r in rec if r["case"].startswith("person") and r["method"] == solver]
         if len(pr) >= 2:
             p = np.polyfit(np.log([r["pixels"] for r in pr]), np.log([r["seconds"] for r in pr]), 1)[0]
@@ -104,10 +154,13 @@ def main() -> None:
     speed = {}
     for case in sorted({r["case"] for r in rec}):
         by = {r["method"]: r for r in rec if r["case"] == case}
-        if len(by) == 2:
-            speed[case] = by["cg-jacobi"]["seconds"] / by["amg"]["seconds"]
-            print(f"{case}: amg {speed[case]:.1f}x faster, MADE {by['amg']['made_mm']:.4f} vs {by['cg-jacobi']['made_mm']:.4f}")
-    write_results("integration", rec, extra={"time_exponent": fits, "speedup": speed})
+        if "cg-jacobi" in by and "amg" in by:
+            a, c = by["amg"], by["cg-jacobi"]
+            speed[case] = c["seconds"] / a["seconds"]
+            print(f"{case}: amg {speed[case]:.1f}x faster than cg-jacobi, MADE {a['made_mm']:.4f} vs "
+                  f"{c['made_mm']:.4f} ({100 * (a['made_mm'] / c['made_mm'] - 1):+.1f} %)")
+    write_results(args.name, rec, extra={"time_exponent": fits, "speedup": speed, "omp_num_threads": threads,
+                                             "load_before": load_before, "load_after": load_after})
 
 
 if __name__ == "__main__":

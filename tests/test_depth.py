@@ -246,3 +246,139 @@ def test_bad_arrays_raise():
         bilateral_integration(n, mask, pixel_size=0.0)
     with pytest.raises(ValueError, match="K must be"):
         bilateral_integration(n, mask, K=np.eye(2))
+
+
+# --------------------------------------------------------------------------- discontinuities
+def two_planes(H=24, W=48, step=8.0):
+    """Two fronto-parallel planes side by side: z = 0 for u < W/2, z = step for u >= W/2 (pixel units)."""
+    mask = np.ones((H, W), bool)
+    z = np.where(np.arange(W)[None, :] >= W // 2, step, 0.0) * np.ones((H, 1))
+    return plane_normals(H, W, 0.0, 0.0), mask, z
+
+
+@pytest.mark.parametrize("solver", ["amg", "direct"])
+def test_two_planes_keep_their_step_with_k2_and_merge_with_k0(solver):
+    """A depth step between two parallel planes, which normals alone cannot show.
+
+    Every normal is (0, 0, 1), so the normals say "flat" everywhere; a weak depth prior (the
+    kernel's ECON-style term, weight 3e-2) tells each plane its depth. With k = 0 (w = 1/2, plain
+    least squares) the smoothness term and the prior compromise: the step of 8 pixel units is
+    spread over ~18 pixels into one smooth surface. With k = 2 the first (least-squares) slope is
+    steepest at the step, the bilateral weights turn down the one difference that crosses it
+    (w_u -> 0 for the forward difference on its left, 1 - w_u -> 0 for the backward one on its
+    right), and IRLS cuts the surface there: the step lies in one pixel column and both planes
+    are flat at their own depths. (With a weaker prior, 1e-2, the least-squares slope at the step
+    stays below ~0.2 per pixel, the sigmoid barely moves off 1/2 and k = 2 also gives one smooth
+    surface: the cut needs slopes of order 1.)
+    """
+    n, mask, z = two_planes()
+    H, W = mask.shape
+    h = float(np.ptp(z))
+    kw = dict(pixel_size=1.0, prior=z, prior_weight=3e-2, solver=solver, rtol=1e-10, max_iter=100, tol=1e-8)
+    smooth = bilateral_integration(n, mask, k=0.0, **kw)
+    sharp = bilateral_integration(n, mask, k=2.0, **kw)
+    row_s, row_b = smooth.depth[H // 2], sharp.depth[H // 2]
+    jumps_s, jumps_b = np.diff(row_s), np.diff(row_b)
+    # k = 0: no single pixel step carries a sixth of the jump; 10%-90% of it takes >= 10 pixels
+    assert jumps_s.max() < h / 6
+    rise = np.nonzero((row_s > 0.1 * h) & (row_s < 0.9 * h))[0]
+    assert rise.size >= 10
+    # k = 2: one pixel step carries > 95 % of the jump, at the true place, both planes flat
+    assert jumps_b.max() > 0.95 * h and int(np.argmax(jumps_b)) == W // 2 - 1
+    assert np.max(np.abs(sharp.depth - z)) < 0.05 * h
+    # the weights that did it
+    assert np.all(sharp.w_u[:, W // 2 - 1] < 0.05) and np.all(sharp.w_u[:, W // 2] > 0.95)
+    assert np.allclose(smooth.w_u[mask], 0.5)
+    # ... and the whole k = 0 surface is far from the two planes
+    assert np.max(np.abs(smooth.depth - z)) > 0.3 * h
+    # the same prior with k = 2 but a weaker weight: slopes too gentle for the sigmoid, no cut
+    weak = bilateral_integration(n, mask, k=2.0, **{**kw, "prior_weight": 1e-2})
+    assert np.diff(weak.depth[H // 2]).max() < 0.1 * h
+
+
+def test_perspective_models_differ_only_when_fx_ne_fy():
+    """The reference implementation's perspective coefficients drop the fx / fy factor of the
+    cross terms ("bini"); "exact" keeps it. With fx = fy they coincide; with fx != fy the exact
+    form recovers the sphere better."""
+    n, mask, d, K = sphere_persp(48, 48, f=60.0)
+    a = bilateral_integration(n, mask, K=K, solver="direct", perspective="bini")
+    b = bilateral_integration(n, mask, K=K, solver="direct", perspective="exact")
+    assert np.nanmax(np.abs(a.depth - b.depth)) < 1e-12
+    # stretch the image vertically: fy = 0.6 fx (a non-square pixel)
+    H, W, fx, fy, D, R = 40, 48, 60.0, 36.0, 3.0, 1.0
+    K2 = np.array([[fx, 0, (W - 1) / 2], [0, fy, (H - 1) / 2], [0, 0, 1.0]])
+    v, u = np.mgrid[0:H, 0:W].astype(float)
+    r = np.dstack([(u - K2[0, 2]) / fx, -(v - K2[1, 2]) / fy, -np.ones_like(u)])
+    c = np.array([0, 0, -D])
+    a2 = (r * r).sum(-1)
+    bq = -2 * (r @ c)
+    disc = bq ** 2 - 4 * a2 * (c @ c - R ** 2)
+    hit = disc > 0
+    t = np.where(hit, (-bq - np.sqrt(np.clip(disc, 0, None))) / (2 * a2), np.nan)
+    nn = (t[..., None] * r - c) / R
+    m2 = hit & (-(nn * r / np.linalg.norm(r, axis=-1, keepdims=True)).sum(-1) > 0.5)
+    nn = np.where(m2[..., None], nn, 0)
+    errs = []
+    for model in ("bini", "exact"):
+        res = bilateral_integration(nn, m2, K=K2, solver="direct", perspective=model, k=0.0)
+        s = np.median(t[m2] / res.depth[m2])
+        errs.append(np.mean(np.abs(s * res.depth[m2] - t[m2])) / np.ptp(t[m2]))
+    assert errs[1] < 0.5 * errs[0] and errs[1] < 1e-2, errs
+    with pytest.raises(ValueError, match="perspective must be"):
+        bilateral_integration(n, mask, K=K, perspective="nope")
+
+
+def test_amg_refreshes_its_coarse_levels_when_cg_stalls():
+    """A kept hierarchy is only a preconditioner: when the weights change a lot and CG stalls, the
+    coarse operators are refreshed and the solve still reaches its tolerance."""
+    import scipy.sparse as sp
+    from stages.depth.system import IRLSSystem
+    from stages.depth.grid import pixel_graph
+    rng = np.random.default_rng(1)
+    mask = np.ones((40, 40), bool)
+    g = pixel_graph(mask)
+    c = np.ones(g.n)
+    sysm = IRLSSystem(g, c, c, rng.normal(size=g.n), rng.normal(size=g.n), np.zeros(g.n), np.zeros(g.n))
+    solver = make_solver("amg", rtol=1e-8, rebuild_after=100)
+    L, rhs = sysm.assemble(np.full(2 * g.n, 0.5))
+    solver.solve(L, rhs, np.zeros(g.n))
+    assert solver.setups == 1 and solver.refreshes == 1
+    solver.rebuild_after = 3
+    w = np.where(rng.random(2 * g.n) < 0.5, 0.999, 0.001)       # very different weights, same pattern
+    L, rhs = sysm.assemble(w)
+    x, its = solver.solve(L, rhs, np.zeros(g.n))
+    assert solver.refreshes >= 2
+    assert np.linalg.norm(L @ x - rhs) <= 1e-8 * np.linalg.norm(rhs) * 1.0001
+    # the assembled matrix is the Laplacian of alpha_e = w[p] c^2 + (1 - w[q]) c^2
+    p, q = g.edges_u[:, 0], g.edges_u[:, 1]
+    alpha = w[p] + 1 - w[q]
+    assert np.allclose(L[p, q].A1, -alpha)
+    assert np.allclose(np.asarray(L.sum(axis=1)).ravel(), 0.0, atol=1e-12)
+    assert sp.isspmatrix_csr(L) and L.has_sorted_indices
+
+
+def test_amg_runs_are_reproducible():
+    """pyamg's set-up draws random vectors; the solver seeds it, so two runs agree bit for bit and
+    the caller's global random state is left as it was."""
+    n, mask, z, ramp = ramp_scene(48, 48)
+    np.random.seed(123)
+    before = np.random.get_state()[1].copy()
+    a = bilateral_integration(n, mask, solver="amg")
+    assert np.array_equal(np.random.get_state()[1], before)
+    b = bilateral_integration(n, mask, solver="amg")
+    assert a.iterations == b.iterations and np.array_equal(a.depth, b.depth, equal_nan=True)
+
+
+def test_back_views_agree_and_the_front_integrator_is_reused():
+    nb, mask, zb, s = sphere_ortho(48, 40, back=True)
+    nf, _, zf, _ = sphere_ortho(48, 40)
+    neg = integrate_back(nb, mask, pixel_size=s, solver="direct", view="negate")
+    mir = integrate_back(nb, mask, pixel_size=s, solver="direct", view="mirror")
+    assert np.nanmax(np.abs(neg.depth - mir.depth)) < 1e-8 and np.nanmax(np.abs(neg.w_u - mir.w_u)) < 1e-8
+    integ = BilateralIntegrator(mask, pixel_size=s)
+    front = integ.integrate(nf, solver="amg", rtol=1e-8)
+    back = integrate_back(nb, mask, pixel_size=s, integrator=integ, solver="amg", rtol=1e-8)
+    assert front.setups == 1 and back.setups == 1 and front.n_components == back.n_components
+    assert aligned_error(back.depth, zb, mask) / np.ptp(zb[mask]) < 5e-3
+    with pytest.raises(ValueError, match="view must be"):
+        integrate_back(nb, mask, pixel_size=s, view="sideways")

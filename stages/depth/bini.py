@@ -13,7 +13,12 @@ assumption, re-estimated from the current depth (IRLS)::
     w_u = sigmoid_k((c_u D_u^- z)^2 - (c_u D_u^+ z)^2),    sigmoid_k(x) = 1 / (1 + exp(-k x))
 
 (k = 0 gives w = 1/2 everywhere: the ordinary least-squares integration). The iteration starts at
-w = 1/2 and stops when the relative change of E falls under ``tol`` or after ``max_iter``.
+w = 1/2 (or at the weights of a coarse-to-fine start, below) and stops when the relative change of
+the *stacked-system energy* falls under ``tol`` or after ``max_iter``. That energy is the one the
+BiNI reference implementation watches: ``(A z - b)^T W (A z - b)`` of the stacked one-sided system,
+whose zero rows (a missing neighbour) still contribute ``w b^2``; they do not depend on z but do on
+w, so it stops earlier than E itself would (DiLiGenT bear: 13 instead of 23 iterations, the same
+MADE). ``IntegrationResult.energies`` holds E, ``stop_energies`` the stacked one.
 
 Cameras (conventions of :mod:`pipeline.camera`; normals in the camera frame, x right, y up, z
 towards the viewer; image row v down, column u right)::
@@ -21,16 +26,36 @@ towards the viewer; image row v down, column u right)::
     orthographic, pixel size s:   unknown z = camera-frame z (larger = nearer the viewer)
         z_u = -s n_x / n_z,  z_v = +s n_y / n_z    ->  c_u = c_v = n_z / s,  g_u = -n_x,  g_v = n_y
     perspective, K = [[fx, 0, cx], [0, fy, cy], [0, 0, 1]]: depth d > 0 along the optical axis,
-        unknown z = -log d (larger = nearer, as above); with a = -n_x (u - cx) + n_y (v - cy) fx / fy
-        c_u = fx n_z + a,   c_v = (fy / fx) c_u,   g_u = -n_x,  g_v = n_y
+        unknown z = -log d (larger = nearer, as above), g_u = -n_x,  g_v = n_y, and
+        perspective="exact":  a = -n_x (u - cx) + n_y (v - cy) fx / fy,
+                              c_u = fx n_z + a,   c_v = (fy / fx) c_u
+        perspective="bini" (default, the reference implementation's coefficients):
+                              a = -n_x (u - cx) + n_y (v - cy),
+                              c_u = fx n_z + a,   c_v = fy n_z + a
+
+"exact" follows from n . dP/du = 0 for P(u, v) = d (K^-1 [u, v, 1]) in the camera frame; "bini"
+drops the fx / fy factor of the cross terms, which changes nothing when fx = fy and is a small
+error otherwise (DiLiGenT: fx / fy = 1.0035). It is the default because the published DiLiGenT
+figures come from it: the IRLS path of Jacobi-preconditioned CG at rtol 1e-3 is so sensitive that
+this 0.35 % change of the cross terms moves bear from 0.334 mm to 0.391 mm (the other objects move
+by < 1 %). (The reference's code names its axes differently — x up, y right — and pairs
+``K[0, 2]`` with the row axis; its own K.txt files were written in that order. With the standard
+K.txt of ``../shared/data/diligent`` the standard pairing used here is the right one.)
 
 so ``c * D z = g`` holds exactly on a smooth surface and every residual is a slope (unit free).
 The prior residual is measured in pixels: ``sigma = 1 / s`` (orthographic, prior in the depth
 units) or ``sigma = sqrt(fx fy)`` (perspective, on -log of the prior depth).
 
 Each IRLS system is the weighted graph Laplacian ``sum_e alpha_e (z_q - z_p)^2`` of the pixel
-edges (see :mod:`stages.depth.grid`), ``alpha_e = w[p] c[p]^2 + (1 - w[q]) c[q]^2``, solved by a
-solver of :mod:`stages.depth.solvers`.
+edges (see :mod:`stages.depth.grid`), ``alpha_e = w[p] c[p]^2 + (1 - w[q]) c[q]^2``, assembled on a
+fixed CSR pattern by vectorised gathers (:class:`stages.depth.system.IRLSSystem`) and solved by a solver of
+:mod:`stages.depth.solvers`, warm started from the previous iterate.
+
+Coarse-to-fine (``coarse_to_fine = L > 0``): the problem is first integrated at half resolution
+(recursively, L levels, while the coarse mask keeps >= MIN_COARSE_PIXELS pixels); its unknown and
+its weights, upsampled, are the start (z0 and the first weights) of the fine IRLS. Off by default:
+on the synthetic person it lowers the depth error (512^2: 12.7 -> 9.3 mm) but does not save fine
+iterations, and on DiLiGenT it reaches worse minima for bear and cat.
 
 Free offsets: every 4-connected component of the mask is integrated; a component in which the
 prior is active (``prior_weight > 0`` and a finite prior value) has its offset fixed by the prior;
@@ -49,10 +74,12 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-import scipy.sparse as sp
 
 from .grid import PixelGraph, pixel_graph
+from .system import IRLSSystem
 from .solvers import DEFAULT_SOLVER, make_solver
+
+MIN_COARSE_PIXELS = 2000   # coarse-to-fine stops above this many coarse pixels
 
 OFFSET_RULE = ("each 4-connected mask component is integrated separately; its free offset is fixed by "
                "the depth prior where the prior is active on it, else the component is shifted to zero mean "
@@ -70,7 +97,10 @@ class IntegrationResult:
     w_u, w_v : (H, W) float64   final weights of the forward u / v differences, NaN outside ``valid``
     valid : (H, W) bool         pixels that received a depth (the mask less dropped isolated pixels)
     energies : (iterations + 1,) float64   E before the first solve (z = 0 or z0, w = 1/2), then after
-                                each iteration
+                                each iteration (eq. 3 over the present terms, plus the prior term)
+    stop_energies : (iterations + 1,) float64   the energy the stopping rule watches: that of the
+                                reference implementation's stacked system, which keeps the zero rows
+                                of missing neighbours (their ``w b^2`` depends on w only)
     iterations : int            IRLS iterations run
     converged : bool            stopped on the relative energy change (not on ``max_iter``)
     solver : str
@@ -86,6 +116,7 @@ class IntegrationResult:
     w_v: np.ndarray
     valid: np.ndarray
     energies: np.ndarray
+    stop_energies: np.ndarray
     iterations: int
     converged: bool
     solver: str
@@ -142,14 +173,18 @@ def prepare_normals(normals: np.ndarray, mask: np.ndarray, K: np.ndarray | None 
     if not np.all(np.isfinite(m)):
         bad = int((~np.isfinite(m).all(axis=1)).sum())
         raise ValueError(f"normal_map must be finite inside the mask, got {bad} pixels with NaN/inf")
-    length = np.linalg.norm(m, axis=1)
+    length = np.sqrt(np.einsum("ij,ij->i", m, m))
     if np.any(length < 1e-6):
         raise ValueError(f"normal_map must be non-zero inside the mask, got {int((length < 1e-6).sum())} "
                          f"zero-length normals")
     n_ren = int((np.abs(length - 1.0) > unit_tol).sum())
     m = m / length[:, None]
-    f = _facing(mask, K)[mask]
-    fz = (m * f).sum(axis=1)
+    if K is None:
+        f = np.broadcast_to(np.array([0.0, 0.0, 1.0]), m.shape)
+        fz = m[:, 2].copy()
+    else:
+        f = _facing(mask, K)[mask]
+        fz = np.einsum("ij,ij->i", m, f)
     bad = fz <= 0.0
     n_clamp = int(bad.sum())
     if n_clamp:
@@ -171,32 +206,6 @@ def prepare_normals(normals: np.ndarray, mask: np.ndarray, K: np.ndarray | None 
     return n, n_ren, n_clamp
 
 
-class _Laplacian:
-    """Fixed-pattern assembly of ``sum_e alpha_e (z_q - z_p)^2 + sum_p gamma_p z_p^2`` (its matrix)."""
-
-    def __init__(self, g: PixelGraph):
-        n = g.n
-        E = np.concatenate([g.edges_u, g.edges_v])
-        ne = len(E)
-        p, q = E[:, 0], E[:, 1]
-        e = np.arange(ne)
-        rows = np.concatenate([p, q, p, q, np.arange(n)])
-        cols = np.concatenate([p, q, q, p, np.arange(n)])
-        src = np.concatenate([e, e, e, e, ne + np.arange(n)])
-        sgn = np.concatenate([np.ones(2 * ne), -np.ones(2 * ne), np.ones(n)])
-        key = rows * n + cols
-        uniq, pos = np.unique(key, return_inverse=True)
-        self.T = sp.csr_matrix((sgn, (pos, src)), shape=(len(uniq), ne + n))
-        r, c = uniq // n, uniq % n
-        self.indptr = np.searchsorted(r, np.arange(n + 1)).astype(np.int32)
-        self.indices = c.astype(np.int32)
-        self.n = n
-
-    def matrix(self, alpha: np.ndarray, gamma: np.ndarray) -> sp.csr_matrix:
-        data = self.T @ np.concatenate([alpha, gamma])
-        return sp.csr_matrix((data, self.indices, self.indptr), shape=(self.n, self.n))
-
-
 class BilateralIntegrator:
     """Bilateral normal integration on a fixed mask and camera; reusable for several normal maps.
 
@@ -206,7 +215,11 @@ class BilateralIntegrator:
     pixel_size : float         orthographic pixel size (depth units per pixel); ignored with K
     K : (3, 3) float or None   perspective intrinsics
 
-    See the module docstring for the energy, the conventions and the offset rule.
+    See the module docstring for the energy, the conventions and the offset rule. Several
+    normal maps integrated by the same object (the front and the negated back map of a person:
+    :func:`stages.depth.views.integrate_back` with ``integrator=``) share the pixel graph. (Each
+    integration builds its own multigrid set-up: starting the back map from the front map's
+    hierarchy was measured to cost more CG iterations than the set-up it saves.)
     """
 
     def __init__(self, mask: np.ndarray, pixel_size: float = 1.0, K: np.ndarray | None = None):
@@ -232,9 +245,19 @@ class BilateralIntegrator:
     def integrate(self, normals: np.ndarray, *, k: float = 2.0, max_iter: int = 100, tol: float = 1e-4,
                   solver: str = DEFAULT_SOLVER, rtol: float = 1e-3, prior: np.ndarray | None = None,
                   prior_weight: float = 0.0, nonpositive: str = "raise", clamp_nz: float = 0.1,
-                  z0: np.ndarray | None = None) -> IntegrationResult:
+                  z0: np.ndarray | None = None, perspective: str = "bini",
+                  coarse_to_fine: int = 0) -> IntegrationResult:
         """Integrate one normal map (see :func:`bilateral_integration` for the parameters)."""
+        return self._integrate(normals, k=k, max_iter=max_iter, tol=tol, solver=solver, rtol=rtol, prior=prior,
+                               prior_weight=prior_weight, nonpositive=nonpositive, clamp_nz=clamp_nz, z0=z0,
+                               perspective=perspective, coarse_to_fine=coarse_to_fine)[0]
+
+    def _integrate(self, normals, *, k, max_iter, tol, solver, rtol, prior, prior_weight, nonpositive, clamp_nz,
+                   z0, perspective, coarse_to_fine, w0=None):
+        """:meth:`integrate`, also returning the raw unknown (H, W) before the offset rule."""
         H, W = self.mask.shape
+        if perspective not in ("bini", "exact"):
+            raise ValueError(f"perspective must be 'bini' or 'exact', got {perspective!r}")
         normals = np.asarray(normals)
         if normals.shape != (H, W, 3) or not np.issubdtype(normals.dtype, np.floating):
             raise ValueError(f"normal_map must be ({H}, {W}, 3) float, got {normals.shape} {normals.dtype}")
@@ -243,6 +266,10 @@ class BilateralIntegrator:
         if max_iter < 1 or not (tol >= 0):
             raise ValueError(f"max_iter must be >= 1 and tol >= 0, got {max_iter!r}, {tol!r}")
         n, n_ren, n_clamp = prepare_normals(normals, self.mask, self.K, nonpositive, clamp_nz)
+        if coarse_to_fine > 0 and z0 is None and self.mask.sum() >= 4 * MIN_COARSE_PIXELS:
+            z0, w0 = self._coarse_start(n, prior, k=k, max_iter=max_iter, tol=tol, solver=solver, rtol=rtol,
+                                        prior_weight=prior_weight, perspective=perspective,
+                                        coarse_to_fine=coarse_to_fine - 1)
 
         # active prior
         gamma_img = np.zeros((H, W))
@@ -273,78 +300,98 @@ class BilateralIntegrator:
                              f"{int(self.mask.sum())} isolated pixels")
         g = self.graph if not drop.any() else pixel_graph(valid)
 
-        c_u, c_v, g_u, g_v = self._coefficients(n, g)
+        c_u, c_v, g_u, g_v = self._coefficients(n, g, perspective)
         gamma = gamma_img[valid]
         zp = zp_img[valid]
-        lap = _Laplacian(g)
+        system = IRLSSystem(g, c_u, c_v, g_u, g_v, gamma, zp)
         lin = make_solver(solver, rtol=rtol)
 
-        pu, qu = g.edges_u[:, 0], g.edges_u[:, 1]
-        pv, qv = g.edges_v[:, 0], g.edges_v[:, 1]
-        has = [g.fwd_u >= 0, g.bwd_u >= 0, g.fwd_v >= 0, g.bwd_v >= 0]
-
-        def one_sided(z: np.ndarray) -> list[np.ndarray]:
-            du = z[qu] - z[pu]
-            dv = z[qv] - z[pv]
-            out = []
-            for d, e, c in ((du, g.fwd_u, c_u), (du, g.bwd_u, c_u), (dv, g.fwd_v, c_v), (dv, g.bwd_v, c_v)):
-                a = np.zeros(g.n)
-                m = e >= 0
-                a[m] = c[m] * d[e[m]]
-                out.append(a)
-            return out  # A_u^+ z, A_u^- z, A_v^+ z, A_v^- z
-
-        def energy(Az: list[np.ndarray], wu: np.ndarray, wv: np.ndarray, z: np.ndarray) -> float:
-            ws = (wu, 1.0 - wu, wv, 1.0 - wv)
-            gs = (g_u, g_u, g_v, g_v)
-            e = sum(float(np.sum((w * (a - b) ** 2)[h])) for a, w, b, h in zip(Az, ws, gs, has))
-            return e + float(np.sum(gamma * (z - zp) ** 2))
-
         z = np.zeros(g.n) if z0 is None else np.asarray(z0, dtype=np.float64)[valid]
-        wu = np.full(g.n, 0.5)
-        wv = np.full(g.n, 0.5)
-        energies = [energy(one_sided(z), wu, wv, z)]
+        wu = np.full(g.n, 0.5) if w0 is None else w0[0][valid]
+        wv = np.full(g.n, 0.5) if w0 is None else w0[1][valid]
+        e0, s0 = system.energy(system.one_sided(z), wu, wv, z)
+        energies, stop_energies = [e0], [s0]
         lin_its: list[int] = []
         converged = False
         for _ in range(max_iter):
-            alpha_u = wu[pu] * c_u[pu] ** 2 + (1.0 - wu[qu]) * c_u[qu] ** 2
-            beta_u = wu[pu] * c_u[pu] * g_u[pu] + (1.0 - wu[qu]) * c_u[qu] * g_u[qu]
-            alpha_v = wv[pv] * c_v[pv] ** 2 + (1.0 - wv[qv]) * c_v[qv] ** 2
-            beta_v = wv[pv] * c_v[pv] * g_v[pv] + (1.0 - wv[qv]) * c_v[qv] * g_v[qv]
-            rhs = gamma * zp
-            rhs = rhs + np.bincount(qu, beta_u, g.n) - np.bincount(pu, beta_u, g.n)
-            rhs = rhs + np.bincount(qv, beta_v, g.n) - np.bincount(pv, beta_v, g.n)
-            L = lap.matrix(np.concatenate([alpha_u, alpha_v]), gamma)
+            L, rhs = system.assemble(np.concatenate([wu, wv]))
             z, its = lin.solve(L, rhs, z)
             lin_its.append(int(its))
-            Az = one_sided(z)
+            Az = system.one_sided(z)
             wu = sigmoid(Az[1] ** 2 - Az[0] ** 2, k)
             wv = sigmoid(Az[3] ** 2 - Az[2] ** 2, k)
-            e_new = energy(Az, wu, wv, z)
-            e_old = energies[-1]
+            e_new, s_new = system.energy(Az, wu, wv, z)
             energies.append(e_new)
-            if e_new == 0.0 or abs(e_new - e_old) / max(e_old, 1e-300) < tol:
+            stop_energies.append(s_new)
+            s_old = stop_energies[-2]
+            if s_new == 0.0 or abs(s_new - s_old) / max(s_old, 1e-300) < tol:
                 converged = True
                 break
 
+        z_raw = g.scatter(z)
         z = self._fix_offsets(z, g, gamma)
         depth = np.exp(-z) if self.K is not None else z
         return IntegrationResult(
             depth=g.scatter(depth), w_u=g.scatter(wu), w_v=g.scatter(wv), valid=valid,
-            energies=np.asarray(energies), iterations=len(lin_its), converged=converged,
+            energies=np.asarray(energies), stop_energies=np.asarray(stop_energies), iterations=len(lin_its), converged=converged,
             solver=lin.name, linear_iterations=np.asarray(lin_its, dtype=np.int64), setups=int(lin.setups),
             n_components=g.n_components, offset_rule=OFFSET_RULE, n_renormalised=n_ren,
-            n_clamped=n_clamp, n_isolated=int(drop.sum()))
+            n_clamped=n_clamp, n_isolated=int(drop.sum())), z_raw
 
     # ------------------------------------------------------------------ helpers
-    def _coefficients(self, n: np.ndarray, g: PixelGraph):
+    def _coefficients(self, n: np.ndarray, g: PixelGraph, perspective: str = "bini"):
         nx, ny, nz = (n[g.v, g.u, i] for i in range(3))
         if self.K is None:
             c = nz / self.pixel_size
             return c, c, -nx, ny
         fx, fy, cx, cy = self.K[0, 0], self.K[1, 1], self.K[0, 2], self.K[1, 2]
-        c_u = fx * nz - nx * (g.u - cx) + ny * (g.v - cy) * fx / fy
-        return c_u, c_u * fy / fx, -nx, ny
+        if perspective == "exact":
+            c_u = fx * nz - nx * (g.u - cx) + ny * (g.v - cy) * fx / fy
+            return c_u, c_u * fy / fx, -nx, ny
+        cross = ny * (g.v - cy) - nx * (g.u - cx)
+        return fx * nz + cross, fy * nz + cross, -nx, ny
+
+    def _coarse_start(self, n: np.ndarray, prior, *, prior_weight, coarse_to_fine, **kw):
+        """Integrate the problem at half resolution; its unknown and weights, upsampled, start this one.
+
+        A coarse pixel is in the coarse mask when its 4 fine pixels are; its normal is their mean
+        (renormalised), its prior their mean; orthographic pixel size doubles, perspective K halves
+        (principal point ``(c - 0.5) / 2``). Fine pixels take the values of their coarse parent, or
+        of the nearest coarse pixel in the mask (weights: 1/2 there).
+        """
+        from scipy import ndimage
+
+        H, W = self.mask.shape
+        h, w = H // 2, W // 2
+        blk = lambda a: a[:2 * h, :2 * w].reshape(h, 2, w, 2, *a.shape[2:])
+        cmask = blk(self.mask).all(axis=(1, 3))
+        cn = blk(n).sum(axis=(1, 3))
+        ln = np.linalg.norm(cn, axis=-1)
+        cmask &= ln > 1e-6
+        cn = np.where(cmask[..., None], cn / np.maximum(ln, 1e-12)[..., None], 0.0)
+        cprior = None
+        if prior is not None and prior_weight > 0:
+            cprior = blk(np.asarray(prior, dtype=np.float64)).mean(axis=(1, 3))
+        if self.K is None:
+            sub = BilateralIntegrator(cmask, pixel_size=2.0 * self.pixel_size)
+        else:
+            Kc = self.K.copy()
+            Kc[:2] *= 0.5
+            Kc[0, 2] = (self.K[0, 2] - 0.5) / 2.0
+            Kc[1, 2] = (self.K[1, 2] - 0.5) / 2.0
+            sub = BilateralIntegrator(cmask, K=Kc)
+        res, zc = sub._integrate(cn, prior=cprior, prior_weight=prior_weight, nonpositive="clamp", clamp_nz=0.1,
+                                 z0=None, coarse_to_fine=coarse_to_fine, **kw)
+        ok = res.valid          # the unknown (z or -log d) means the same at both resolutions
+        _, (iv, iu) = ndimage.distance_transform_edt(~ok, return_indices=True)
+        vv = np.minimum(np.arange(H) // 2, h - 1)
+        uu = np.minimum(np.arange(W) // 2, w - 1)
+        pv, pu = iv[vv][:, uu], iu[vv][:, uu]
+        own = ok[vv][:, uu]
+        z0 = zc[pv, pu]
+        wu = np.where(own, res.w_u[pv, pu], 0.5)
+        wv = np.where(own, res.w_v[pv, pu], 0.5)
+        return z0, (wu, wv)
 
     @staticmethod
     def _fix_offsets(z: np.ndarray, g: PixelGraph, gamma: np.ndarray) -> np.ndarray:
@@ -358,7 +405,8 @@ def bilateral_integration(normal_map: np.ndarray, mask: np.ndarray, *, pixel_siz
                           K: np.ndarray | None = None, k: float = 2.0, max_iter: int = 100, tol: float = 1e-4,
                           solver: str = DEFAULT_SOLVER, rtol: float = 1e-3, prior: np.ndarray | None = None,
                           prior_weight: float = 0.0, nonpositive: str = "raise", clamp_nz: float = 0.1,
-                          z0: np.ndarray | None = None) -> IntegrationResult:
+                          z0: np.ndarray | None = None, perspective: str = "bini",
+                          coarse_to_fine: int = 0) -> IntegrationResult:
     """Bilateral normal integration of one normal map (paper eq. 3; Cao et al. 2022).
 
     Parameters
@@ -370,7 +418,8 @@ def bilateral_integration(normal_map: np.ndarray, mask: np.ndarray, *, pixel_siz
                                      optical axis, determined up to one scale per component
     k : float >= 0                   sigmoid sharpness (0: plain least squares, w = 1/2)
     max_iter : int                   IRLS iteration limit
-    tol : float                      stop when |E_i - E_{i-1}| / E_{i-1} < tol
+    tol : float                      stop when |S_i - S_{i-1}| / S_{i-1} < tol, S the stacked-system
+                                     energy (module docstring)
     solver : str                     "amg" (default), "cg-jacobi" (published baseline) or "direct"
     rtol : float                     relative residual of each CG solve
     prior : (H, W) float or None     prior depth in the output convention (NaN = none)
@@ -378,6 +427,9 @@ def bilateral_integration(normal_map: np.ndarray, mask: np.ndarray, *, pixel_siz
     nonpositive : "raise" or "clamp" treatment of normals facing away from the camera
     clamp_nz : float                 facing component given to a clamped normal
     z0 : (H, W) float or None        starting unknown (z, or -log d) instead of zero
+    perspective : "bini" or "exact"  perspective coefficients (see the module docstring); ignored
+                                     for orthographic cameras
+    coarse_to_fine : int >= 0        levels of half-resolution starts (0: none; see module docstring)
 
     Returns
     -------
@@ -385,4 +437,5 @@ def bilateral_integration(normal_map: np.ndarray, mask: np.ndarray, *, pixel_siz
     """
     return BilateralIntegrator(mask, pixel_size=pixel_size, K=K).integrate(
         normal_map, k=k, max_iter=max_iter, tol=tol, solver=solver, rtol=rtol, prior=prior,
-        prior_weight=prior_weight, nonpositive=nonpositive, clamp_nz=clamp_nz, z0=z0)
+        prior_weight=prior_weight, nonpositive=nonpositive, clamp_nz=clamp_nz, z0=z0, perspective=perspective,
+        coarse_to_fine=coarse_to_fine)

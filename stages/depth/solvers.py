@@ -15,12 +15,19 @@ Solvers (``make_solver(name)``):
 ``amg``  (the default)
     Conjugate gradients preconditioned by one symmetric V-cycle of smoothed-aggregation
     algebraic multigrid (pyamg; symmetric Gauss-Seidel smoothing, so the preconditioner is
-    symmetric and CG applies). The hierarchy (aggregates, prolongators) is built once, on the
-    first system; for later systems only the Galerkin coarse operators ``P^T L P`` are
-    recomputed through the kept prolongators (``refresh="galerkin"``), which is several times
-    cheaper than a new set-up and keeps the preconditioner matched to the current weights.
-    When a solve needs more than ``rebuild_after`` CG iterations the hierarchy is rebuilt.
-    Warm started from the previous iterate, same ``rtol`` as the baseline.
+    symmetric and CG applies). The hierarchy (aggregates, prolongators, coarse operators) is
+    built once, on the first system, and kept: the finest level smooths with the current
+    matrix, the coarse levels keep the operators of the last refresh. Only when a solve stalls
+    (``rebuild_after`` CG iterations without reaching the tolerance) are the Galerkin coarse
+    operators ``P^T L P`` recomputed through the kept prolongators, and CG goes on; a second
+    stall rebuilds the hierarchy. Warm started from the previous iterate, same ``rtol``
+    semantics as the baseline (``||r|| <= rtol ||rhs||``).
+
+    Accuracy: a solve to the same tolerance with a different preconditioner leaves a different
+    error, and BiNI's IRLS is sensitive to it. On the synthetic person (orthographic) amg lands
+    2 % *below* the baseline's error; on DiLiGenT (perspective) it is better on buddha and pot2
+    and worse on bear and cat (see ``bench/integration.py``), as the BiNI authors' own
+    experiments found for SSOR and IC(0) preconditioners (bear 0.38 instead of 0.334 mm).
 ``direct``
     Sparse LU (scipy ``spsolve``) of ``L + eps I`` with ``eps = 1e-12 * mean(diag L)`` (the
     shift only fixes the free constants). Slow; the reference for tests on small problems.
@@ -74,6 +81,8 @@ def pcg(A: sp.csr_matrix, b: np.ndarray, x0: np.ndarray, precond, rtol: float, m
             break
         z = precond(r) if precond is not None else r
         rz_new = float(r @ z)
+        if rz_new <= 0.0:        # a preconditioner that is no longer positive definite: stop here
+            break
         p *= rz_new / rz
         p += z
         rz = rz_new
@@ -113,58 +122,70 @@ class Direct:
 class AMGCG:
     """Smoothed-aggregation-AMG-preconditioned CG with set-up reuse; see the module docstring.
 
-    The preconditioner is one V-cycle with one symmetric Gauss-Seidel sweep (forward then
-    backward) before and after each coarse correction (backward then forward), so it is
-    symmetric positive definite and CG applies; the coarsest level (at most ``max_coarse``
-    unknowns) is solved with a dense pseudo-inverse (the coarse operator is singular where a
-    component has no prior).
+    The preconditioner is one V-cycle with a forward Gauss-Seidel sweep before and a backward
+    one after each coarse correction (``sweeps=2``: a symmetric pair on each side), so it is
+    symmetric and CG applies; the coarsest level (at most ``max_coarse`` unknowns) is solved
+    with a dense pseudo-inverse (the coarse operator is singular where a component has no prior).
+    The finest level always smooths with the current matrix; the coarse operators are those of
+    the last refresh.
 
     Parameters
     ----------
-    rtol : float             CG stop, relative to ``||rhs||``
+    rtol : float             CG stop, ``||r|| <= rtol ||rhs||`` (the baseline's semantics)
     maxiter : int            CG iteration limit per system
-    refresh : "galerkin", "none" or "rebuild"
-        What happens to the hierarchy between systems: recompute the coarse operators through the
-        kept prolongators, keep it as it is (a stale but valid preconditioner), or a new set-up.
-    rebuild_after : int      a solve that needed more CG iterations triggers a new set-up
+    refresh : "stall", "galerkin" or "rebuild"
+        When the coarse operators are recomputed: only when a solve stalls (default: kept
+        otherwise, a stale but valid preconditioner), before every solve through the kept
+        prolongators, or a new set-up before every solve.
+    rebuild_after : int      CG iterations after which a solve counts as stalled: the coarse
+                             operators are refreshed (Galerkin, through the kept prolongators)
+                             and CG continues from where it stopped; a second stall in the same
+                             solve rebuilds the whole hierarchy
     max_coarse : int         size of the coarsest level
+    sweeps : 1 or 2          Gauss-Seidel sweeps before and after each coarse correction
     """
 
     rtol: float = 1e-3
     maxiter: int = 500
-    refresh: str = "galerkin"
-    rebuild_after: int = 25
+    refresh: str = "stall"
+    rebuild_after: int = 12
     max_coarse: int = 100
+    sweeps: int = 2
     name: str = "amg"
     setups: int = 0
+    refreshes: int = 0
     _A: list = field(default_factory=list, repr=False)
     _P: list = field(default_factory=list, repr=False)
     _R: list = field(default_factory=list, repr=False)
     _coarse_inv: object = field(default=None, repr=False)
-    _stale: bool = field(default=True, repr=False)
 
     def _setup(self, L: sp.csr_matrix) -> None:
         import pyamg
 
-        ml = pyamg.smoothed_aggregation_solver(
-            L, B=np.ones((L.shape[0], 1)), symmetry="hermitian", strength="symmetric",
-            max_coarse=self.max_coarse, coarse_solver="pinv", keep=False)
+        # pyamg estimates spectral radii from random vectors (numpy's global generator): seed it
+        # for the set-up, so that a run is reproducible, and give the caller its state back
+        state = np.random.get_state()
+        np.random.seed(0)
+        try:
+            ml = pyamg.smoothed_aggregation_solver(
+                L, B=np.ones((L.shape[0], 1)), symmetry="hermitian", strength="symmetric",
+                max_coarse=self.max_coarse, coarse_solver="pinv", keep=False)
+        finally:
+            np.random.set_state(state)
         self._P = [sp.csr_matrix(lvl.P) for lvl in ml.levels[:-1]]
         self._R = [sp.csr_matrix(lvl.R) for lvl in ml.levels[:-1]]
         self._galerkin(L)
         self.setups += 1
-        self._stale = False
 
     def _galerkin(self, L: sp.csr_matrix) -> None:
-        A = [sp.csr_matrix(L)]
+        A = [L]
         for P, R in zip(self._P, self._R):
-            A.append((R @ A[-1] @ P).tocsr())
-        for a in A:
+            a = (R @ A[-1] @ P).tocsr()
             a.sort_indices()
-            a.indptr = a.indptr.astype(np.int32)
-            a.indices = a.indices.astype(np.int32)
+            A.append(a)
         self._A = A
         self._coarse_inv = np.linalg.pinv(A[-1].toarray(), hermitian=True)
+        self.refreshes += 1
 
     def _vcycle(self, b: np.ndarray, lvl: int = 0) -> np.ndarray:
         from pyamg import amg_core
@@ -175,24 +196,45 @@ class AMGCG:
         n = A.shape[0]
         x = np.zeros(n)
         amg_core.gauss_seidel(A.indptr, A.indices, A.data, x, b, 0, n, 1)
-        amg_core.gauss_seidel(A.indptr, A.indices, A.data, x, b, n - 1, -1, -1)
+        if self.sweeps == 2:
+            amg_core.gauss_seidel(A.indptr, A.indices, A.data, x, b, n - 1, -1, -1)
         r = b - A @ x
         x += self._P[lvl] @ self._vcycle(self._R[lvl] @ r, lvl + 1)
+        if self.sweeps == 2:
+            amg_core.gauss_seidel(A.indptr, A.indices, A.data, x, b, 0, n, 1)
         amg_core.gauss_seidel(A.indptr, A.indices, A.data, x, b, n - 1, -1, -1)
-        amg_core.gauss_seidel(A.indptr, A.indices, A.data, x, b, 0, n, 1)
         return x
 
     def solve(self, L: sp.csr_matrix, rhs: np.ndarray, x0: np.ndarray) -> tuple[np.ndarray, int]:
-        if self._stale or self.refresh == "rebuild":
+        L = _int32(L)
+        if not self._A or self.refresh == "rebuild" or self._A[0].shape != L.shape:
             self._setup(L)
         elif self.refresh == "galerkin":
             self._galerkin(L)
         else:
-            self._A[0] = self._A[0] if self._A[0] is L else L
-        x, it = pcg(L, rhs, x0, self._vcycle, self.rtol, self.maxiter)
-        if it > self.rebuild_after:
-            self._stale = True
-        return x, it
+            self._A[0] = L
+        x, it = pcg(L, rhs, x0, self._vcycle, self.rtol, min(self.rebuild_after, self.maxiter))
+        total = it
+        stalls = 0
+        while it >= self.rebuild_after and total < self.maxiter and not _done(L, rhs, x, self.rtol):
+            stalls += 1
+            if stalls == 1:
+                self._galerkin(L)
+            else:
+                self._setup(L)
+            x, it = pcg(L, rhs, x, self._vcycle, self.rtol, min(self.maxiter - total, 4 * self.rebuild_after))
+            total += it
+        return x, total
+
+
+def _int32(L: sp.csr_matrix) -> sp.csr_matrix:
+    if L.indptr.dtype != np.int32 or L.indices.dtype != np.int32:
+        L = sp.csr_matrix((L.data, L.indices.astype(np.int32), L.indptr.astype(np.int32)), shape=L.shape)
+    return L
+
+
+def _done(A: sp.csr_matrix, b: np.ndarray, x: np.ndarray, rtol: float) -> bool:
+    return float(np.linalg.norm(b - A @ x)) <= rtol * float(np.linalg.norm(b))
 
 
 def make_solver(name: str, rtol: float = 1e-3, **options):

@@ -47,6 +47,8 @@ class DepthParams:
     prior_weight : weight of the prior depth term (reads prior_*.exr when > 0)
     nonpositive : "clamp" normals that face away from the camera (counted in log.json) or "raise"
     clamp_nz : the facing component a clamped normal gets
+    perspective : perspective coefficients, "bini" (the reference implementation's) or "exact"
+    coarse_to_fine : levels of half-resolution starts (0 = none)
     """
 
     k: float = 2.0
@@ -57,6 +59,8 @@ class DepthParams:
     prior_weight: float = 0.0
     nonpositive: Literal["clamp", "raise"] = "clamp"
     clamp_nz: float = 0.1
+    perspective: Literal["bini", "exact"] = "bini"
+    coarse_to_fine: int = 0
 
 
 def _read_side(d: Path, side: str, cam: Camera) -> tuple[np.ndarray, np.ndarray]:
@@ -105,11 +109,14 @@ def run(inputs: Inputs, params: DepthParams, out: Path) -> None:
     K = cam.Kmat if cam.projection == "perspective" else None
     log = {"solver": params.solver, "k": params.k, "max_iter": params.max_iter, "tol": params.tol,
            "rtol": params.rtol, "projection": cam.projection, "offset_rule": OFFSET_RULE,
-           "back_map": ("integrated from a virtual camera behind (u mirrored, n_x and n_z negated), depth mapped "
-                        "back to the front camera frame" if K is None else
-                        "negated normals integrated with the same K (same rays, far surface)"),
-           "prior_weight": params.prior_weight, "sides": {}}
+           "back_map": "negated normals integrated on the front camera's grid (same rays, far surface; the "
+                       "front map's pixel graph is reused when the masks agree)",
+           "prior_weight": params.prior_weight, "perspective": params.perspective,
+           "coarse_to_fine": params.coarse_to_fine,
+           "stop_rule": "relative change of the stacked-system energy < tol (BiNI reference); 'energies' is eq. 3",
+           "sides": {}}
     total = time.perf_counter()
+    integ = None
     for side in ("front", "back"):
         normals, mask = _read_side(d, side, cam)
         prior = None
@@ -117,13 +124,14 @@ def run(inputs: Inputs, params: DepthParams, out: Path) -> None:
             prior = io.read_exr_channel(d / f"prior_{side}.exr", "Z")
         kw = dict(k=params.k, max_iter=params.max_iter, tol=params.tol, solver=params.solver, rtol=params.rtol,
                   prior=prior, prior_weight=params.prior_weight, nonpositive=params.nonpositive,
-                  clamp_nz=params.clamp_nz)
+                  clamp_nz=params.clamp_nz, perspective=params.perspective, coarse_to_fine=params.coarse_to_fine)
         t0 = time.perf_counter()
         try:
             if side == "front":
-                res = BilateralIntegrator(mask, pixel_size=cam.pixel_size, K=K).integrate(normals, **kw)
-            else:
-                res = integrate_back(normals, mask, pixel_size=cam.pixel_size, K=K, **kw)
+                integ = BilateralIntegrator(mask, pixel_size=cam.pixel_size, K=K)
+                res = integ.integrate(normals, **kw)
+            else:   # reuses the front's pixel graph where the masks agree
+                res = integrate_back(normals, mask, pixel_size=cam.pixel_size, K=K, integrator=integ, **kw)
         except ValueError as exc:
             raise InputError(d / f"normal_{side}.exr", str(exc)) from None
         seconds = time.perf_counter() - t0
@@ -134,6 +142,7 @@ def run(inputs: Inputs, params: DepthParams, out: Path) -> None:
         log["sides"][side] = {
             "pixels": int(mask.sum()), "valid_pixels": int(res.valid.sum()), "iterations": res.iterations,
             "converged": res.converged, "energies": res.energies.tolist(),
+            "stop_energies": res.stop_energies.tolist(),
             "linear_iterations": res.linear_iterations.tolist(), "setups": res.setups, "seconds": seconds,
             "components": res.n_components, "renormalised_normals": res.n_renormalised,
             "clamped_normals": res.n_clamped, "isolated_pixels_dropped": res.n_isolated}

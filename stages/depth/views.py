@@ -1,4 +1,6 @@
-"""Integrating the back normal map: the view from a virtual camera behind the person.
+"""Integrating the back normal map: negated normals on the front grid, or the view from a
+virtual camera behind the person (the two give the same minimiser; :func:`integrate_back`
+negates by default, which lets the front map's integrator be reused).
 
 The back map (DESIGN §2) holds, on the front camera's pixel grid, the normals of the farthest
 surface in the *front* camera frame, so n_z < 0 there. Orthographic: it is integrated as seen by
@@ -58,14 +60,33 @@ def from_back_view(res: IntegrationResult, perspective: bool = False) -> Integra
 
 
 def integrate_back(normals: np.ndarray, mask: np.ndarray, *, pixel_size: float = 1.0,
-                   K: np.ndarray | None = None, prior: np.ndarray | None = None, **kwargs) -> IntegrationResult:
+                   K: np.ndarray | None = None, prior: np.ndarray | None = None,
+                   integrator: BilateralIntegrator | None = None, view: str = "negate",
+                   **kwargs) -> IntegrationResult:
     """Bilateral integration of a back normal map; the depth comes back in the front camera frame.
 
     Parameters are those of :func:`stages.depth.bini.bilateral_integration` (``normals`` with
     n_z < 0, ``prior`` in the front camera convention). Orthographic: ``depth`` is the camera-frame
     z of the back surface (below the front one); perspective: its distance along the axis.
+
+    view : "negate" (default) or "mirror"
+        "negate" integrates ``-normals`` on the front camera's own pixel grid (the energy is
+        unchanged under n -> -n, and a surface's slopes do not depend on the sign of its normal),
+        so an ``integrator`` built for the front mask can be reused; "mirror" integrates in the
+        virtual back camera (module docstring; orthographic only, perspective always negates).
+        Both give the same minimiser; the iterates differ by the pixel order.
+    integrator : BilateralIntegrator or None
+        One built for ``mask`` (and the same camera), e.g. the front map's: its pixel graph is
+        reused (view "negate" only; a different mask gets a new integrator).
     """
     persp = K is not None
-    nb, mb, pb = back_view(normals, mask, prior, perspective=persp)
+    if view not in ("negate", "mirror"):
+        raise ValueError(f"view must be 'negate' or 'mirror', got {view!r}")
+    if view == "negate" or persp:
+        m = np.asarray(mask, bool)
+        if integrator is None or integrator.mask.shape != m.shape or not np.array_equal(integrator.mask, m):
+            integrator = BilateralIntegrator(m, pixel_size=pixel_size, K=K)
+        return integrator.integrate(-np.asarray(normals, dtype=np.float64), prior=prior, **kwargs)
+    nb, mb, pb = back_view(normals, mask, prior, perspective=False)
     res = BilateralIntegrator(mb, pixel_size=pixel_size, K=K).integrate(nb, prior=pb, **kwargs)
-    return from_back_view(res, perspective=persp)
+    return from_back_view(res, perspective=False)
