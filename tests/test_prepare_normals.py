@@ -137,6 +137,21 @@ def test_normals_render_rescales_camera(mesh_prep, tmp_path):
     assert read_png(out / "preview.png").shape == (64, 2 * 64 + 4, 3)
 
 
+def test_normals_writes_the_body_prior_depth(mesh_prep, tmp_path):
+    """prior_*.exr: the body's depth through the normals camera, between the scan's surfaces."""
+    s, prep, V, F = mesh_prep
+    out = _normals(prep, tmp_path / "n", resolution=64)
+    zf = read_exr_channel(out / "prior_front.exr", "Z")
+    zb = read_exr_channel(out / "prior_back.exr", "Z")
+    cam = Camera.load(out / "camera.json")
+    scan = render(V, F, Camera.from_json(cam.to_json()))
+    body = np.isfinite(zf)
+    assert body.any() and np.array_equal(body, np.isfinite(zb))
+    assert body.sum() < scan.mask.sum() and not np.any(body & ~scan.mask)  # the body is inside
+    assert np.all(zf[body] < scan.depth_front[body]) and np.all(zb[body] > scan.depth_back[body])
+    assert np.all(zf[body] > zb[body])
+
+
 def test_normals_face_normals_option(mesh_prep, tmp_path):
     _, prep, _, _ = mesh_prep
     a = read_exr_channel(_normals(prep, tmp_path / "a", resolution=48) / "normal_front.exr", "RGB")

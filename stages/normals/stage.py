@@ -18,6 +18,9 @@ Every map is written at ``resolution`` rows; the camera is prepare's camera resc
     mask_front.png, mask_back.png
     camera.json
     preview.png                          front | back side by side
+    prior_front.exr, prior_back.exr      when the sample has a body prior (body.ply): its depth
+                                         through the same camera (channel "Z", NaN off the body),
+                                         read by the depth stage when depth.prior_weight > 0
 """
 from __future__ import annotations
 
@@ -168,7 +171,7 @@ def preview_pair(front: np.ndarray, back: np.ndarray, mask_front: np.ndarray, ma
 
 @stage(name="normals", after=("prepare",), params=NormalsParams,
        outputs=("normal_front.exr", "normal_back.exr", "mask_front.png", "mask_back.png", "normal_front.png",
-                "normal_back.png", "camera.json", "preview.png"))
+                "normal_back.png", "camera.json", "preview.png", "prior_front.exr?", "prior_back.exr?"))
 def run(inputs: Inputs, params: NormalsParams, out: Path) -> None:
     """Front and back normal maps from the oracle render, the sample's files, or a network."""
     if params.resolution < 8:
@@ -192,3 +195,9 @@ def run(inputs: Inputs, params: NormalsParams, out: Path) -> None:
         write_mask(out / f"mask_{side}.png", m)
     write_json(out / "camera.json", cam.to_json())
     write_png(out / "preview.png", preview_pair(nf, nb, mf, mb))
+    body = prep / "body.ply"
+    if body.is_file():  # the body prior's depth, for depth.prior_weight > 0 (ECON's d-BiNI)
+        b = read_ply(body)
+        rb = Renderer(b.V, b.F).render(cam)
+        for side, z in (("front", rb.depth_front), ("back", rb.depth_back)):
+            write_exr(out / f"prior_{side}.exr", {"Z": np.where(rb.mask, z, np.nan).astype(np.float32)})
