@@ -226,3 +226,33 @@ def test_stage_run_bad_inputs(tmp_path):
     write_exr(d / "depth_back.exr", {"Z": zb})
     with pytest.raises(InputError, match="weights_front.exr"):
         run(Inputs(Sample("t", "s"), {"depth": d}), StitchParams(discontinuity="weights", preview=False), tmp_path)
+
+
+def test_anchor_to_body_recovers_the_free_offset_per_piece():
+    """Two blobs, each with its own wrong offset; a thinner body prior inside each fixes both,
+    because clothing thickens front and back alike (the mid-surfaces agree)."""
+    from stages.stitch.stage import anchor_to_body
+
+    H, W = 60, 120
+    v, u = np.mgrid[0:H, 0:W].astype(float)
+    hf = np.full((H, W), np.nan)
+    hb = np.full((H, W), np.nan)
+    pf = np.full((H, W), np.nan)
+    pb = np.full((H, W), np.nan)
+    for cu, true_mid, wrong in ((30, 0.5, 0.2), (90, -0.3, -0.7)):
+        r2 = ((u - cu) ** 2 + (v - 30) ** 2) / 25.0 ** 2
+        inside, body = r2 < 1, r2 < 0.6
+        t = np.sqrt(np.clip(1 - r2, 0, None))
+        hf[inside] = true_mid + wrong + t[inside]          # both surfaces shifted by `wrong`
+        hb[inside] = true_mid + wrong - t[inside]
+        tb = np.sqrt(np.clip(0.6 - r2, 0, None))
+        pf[body] = true_mid + 0.8 * tb[body]               # a thinner body at the true depth
+        pb[body] = true_mid - 0.8 * tb[body]
+    hf2, hb2, st = anchor_to_body(hf, hb, pf, pb)
+    assert [round(p["shift"], 6) for p in st["pieces"]] == [-0.2, 0.7]
+    ok = np.isfinite(hf)
+    assert np.allclose(hf2[ok] - hf[ok], np.where(u[ok] < 60, -0.2, 0.7))
+    assert np.allclose((hf2 - hb2)[ok], (hf - hb)[ok])     # thickness untouched
+    # no prior overlap: nothing moves, and it says so
+    hf3, _, st3 = anchor_to_body(hf, hb, np.full((H, W), np.nan), np.full((H, W), np.nan))
+    assert np.array_equal(hf3[ok], hf[ok]) and st3["pieces"] == []

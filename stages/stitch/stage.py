@@ -33,6 +33,12 @@ class StitchParams:
     """The ``stitch:`` section of params.yaml.
 
     align : "contour" (default; front and back meet along the silhouette) or "top" (the paper).
+    anchor : "body" (default): when the sample has a body prior, each connected piece of the
+        aligned pair is moved along z so that its mid-surface (z_f + z_b) / 2 matches the body's
+        (median over the pixels both cover). Normals fix depth only up to a constant per piece;
+        clothing thickens a body about as much in front as behind, so the mid-surfaces agree
+        where the surfaces themselves do not. "none": keep the depth stage's offsets (the
+        paper's rule sets the top point to zero, so its absolute depth is arbitrary).
     discontinuity : "jump", "weights" or "both" (see :mod:`stages.stitch.grid_mesh`).
     jump : depth jump, in pixel sizes, above which a grid edge is cut.
     weight_tau : BiNI weight below which a side counts as not differentiable.
@@ -41,6 +47,7 @@ class StitchParams:
     """
 
     align: Literal["contour", "top"] = "contour"
+    anchor: Literal["body", "none"] = "body"
     discontinuity: Literal["jump", "weights", "both"] = "jump"
     jump: float = 10.0
     weight_tau: float = 0.1
@@ -102,8 +109,43 @@ def _surface(height: np.ndarray, camera: Camera, params: StitchParams, weights, 
                         "small_component_faces": int(small.sum()), "vertices": int(len(pix))}
 
 
+def anchor_to_body(hf: np.ndarray, hb: np.ndarray, prior_front: np.ndarray, prior_back: np.ndarray,
+                   min_pixels: int = 20) -> tuple[np.ndarray, np.ndarray, dict]:
+    """Shift each 4-connected piece of the front map (with its back) along z so that its
+    mid-surface matches the body prior's: median over the shared pixels of
+    ``(pf + pb) / 2 - (hf + hb) / 2``. Pieces with fewer than ``min_pixels`` shared pixels take
+    the median shift of all shared pixels.
+
+    Parameters
+    ----------
+    hf, hb : (H, W) float   aligned front and back heights (camera-frame z), NaN outside
+    prior_front, prior_back : (H, W) float   the body prior's heights, NaN off the body
+
+    Returns
+    -------
+    hf, hb shifted; stats {"rule", "shift", "pieces": [{"pixels", "shared", "shift"}]}
+    """
+    from scipy import ndimage
+
+    both = np.isfinite(hf) & np.isfinite(hb) & np.isfinite(prior_front) & np.isfinite(prior_back)
+    if not both.any():
+        return hf, hb, {"rule": "body", "shift": 0.0, "pieces": [], "note": "no pixel shared with the body prior"}
+    diff = (prior_front + prior_back) / 2 - (hf + hb) / 2
+    global_shift = float(np.median(diff[both]))
+    labels, n = ndimage.label(np.isfinite(hf))
+    shift = np.zeros_like(hf)
+    pieces = []
+    for lab in range(1, n + 1):
+        sel = labels == lab
+        shared = sel & both
+        sh = float(np.median(diff[shared])) if shared.sum() >= min_pixels else global_shift
+        shift[sel] = sh
+        pieces.append({"pixels": int(sel.sum()), "shared": int(shared.sum()), "shift": sh})
+    return hf + shift, hb + shift, {"rule": "body", "shift": global_shift, "pieces": pieces}
+
+
 def stitch(height_front: np.ndarray, height_back: np.ndarray, camera: Camera, params: StitchParams = StitchParams(),
-           weights_front=None, weights_back=None) -> Holed:
+           weights_front=None, weights_back=None, prior_front=None, prior_back=None) -> Holed:
     """Align, clean and triangulate the front and back maps (paper §3.2).
 
     Parameters
@@ -114,6 +156,8 @@ def stitch(height_front: np.ndarray, height_back: np.ndarray, camera: Camera, pa
     camera : Camera
         Of the maps' pixel grid.
     weights_front, weights_back : (wu, wv) pairs of (H, W) float or None
+    prior_front, prior_back : (H, W) float or None
+        The body prior's heights, for ``params.anchor == "body"`` (:func:`anchor_to_body`).
 
     Returns
     -------
@@ -128,6 +172,9 @@ def stitch(height_front: np.ndarray, height_back: np.ndarray, camera: Camera, pa
     hb2 = al.height_back
     bad = back_in_front(hf, hb2)
     hb2 = np.where(bad, np.nan, hb2)
+    anchor = {"rule": "none"}
+    if params.anchor == "body" and prior_front is not None and prior_back is not None:
+        hf, hb2, anchor = anchor_to_body(hf, hb2, np.asarray(prior_front, np.float64), np.asarray(prior_back, np.float64))
     Pf, Ff, pf, sf = _surface(hf, camera, params, weights_front, flip=False)
     Pb, Fb, pb, sb = _surface(hb2, camera, params, weights_back, flip=True)
     V = np.concatenate([Pf, Pb])
@@ -137,7 +184,7 @@ def stitch(height_front: np.ndarray, height_back: np.ndarray, camera: Camera, pa
     offs = [c["offset"] for c in al.components]
     stats = {"align": params.align, "discontinuity": params.discontinuity, "jump": params.jump,
              "offset_median": float(np.median(offs)) if offs else 0.0, "components": al.components,
-             "discarded_back": int(bad.sum()), "front": sf, "back": sb,
+             "discarded_back": int(bad.sum()), "anchor": anchor, "front": sf, "back": sb,
              "vertices": int(len(V)), "faces": int(len(F))}
     return Holed(V=V, F=F, side=side, pix=pix, stats=stats)
 
@@ -149,7 +196,7 @@ def _read_weights(path: Path):
     return ch["wu"], ch["wv"]
 
 
-@stage(name="stitch", after=("depth",), params=StitchParams,
+@stage(name="stitch", after=("normals", "depth"), params=StitchParams,
        outputs=("holed.ply", "stitch.json", "camera.json"))
 def run(inputs: Inputs, params: StitchParams, out: Path) -> None:
     """Front and back depth maps -> the aligned, holed body ``holed.ply``."""
@@ -167,7 +214,18 @@ def run(inputs: Inputs, params: StitchParams, out: Path) -> None:
     weights = {"front": None, "back": None}
     if params.discontinuity != "jump":
         weights = {s: _read_weights(d / f"weights_{s}.exr") for s in ("front", "back")}
-    holed = stitch(maps["front"], maps["back"], camera, params, weights["front"], weights["back"])
+    priors = {"front": None, "back": None}
+    n = inputs.dirs.get("normals")
+    if params.anchor == "body" and n is not None and (n / "prior_front.exr").is_file() \
+            and (n / "prior_back.exr").is_file():
+        for s in ("front", "back"):
+            z = read_exr_channel(n / f"prior_{s}.exr", "Z")
+            if z.shape != (camera.height, camera.width):
+                raise InputError(n / f"prior_{s}.exr", f"prior depth must be ({camera.height}, {camera.width}), "
+                                                       f"got {z.shape}")
+            priors[s] = heights_from_depth(z, camera)
+    holed = stitch(maps["front"], maps["back"], camera, params, weights["front"], weights["back"],
+                   priors["front"], priors["back"])
     W = camera.width
     write_ply(out / "holed.ply", holed.V, holed.F,
               vertex={"side": holed.side, "pix_v": (holed.pix // W).astype(np.int32),
