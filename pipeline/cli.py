@@ -35,6 +35,8 @@ def _common(p: argparse.ArgumentParser) -> None:
                    help="override one parameter (repeatable)")
     p.add_argument("--cache", default=os.environ.get("SPECTRAL_CACHE", str(ROOT / "cache")),
                    help="cache folder (default: cache/, or $SPECTRAL_CACHE)")
+    p.add_argument("--reports", default=os.environ.get("SPECTRAL_REPORTS", str(ROOT / "reports")),
+                   help="where dataset reports go (default: reports/, or $SPECTRAL_REPORTS)")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -123,7 +125,7 @@ def cmd_show(args: argparse.Namespace) -> int:
     return 0
 
 
-def _report(plan: Plan, cache: Cache, adapter: Any) -> None:
+def _report(plan: Plan, cache: Cache, adapter: Any, reports: Path) -> None:
     """Build the dataset report when evaluation ran (or the report is missing)."""
     if "evaluate" not in plan.stages:
         return
@@ -139,7 +141,7 @@ def _report(plan: Plan, cache: Cache, adapter: Any) -> None:
             entries.append({"sample": s, "dirs": dirs})
     if not entries:
         return
-    out = ROOT / "reports" / adapter.name
+    out = Path(reports) / adapter.name
     stamp = ",".join(e["dirs"]["evaluate"].name for e in entries)
     if (out / "keys.txt").is_file() and (out / "keys.txt").read_text() == stamp:
         print(f"report fresh: {out / 'index.html'}")
@@ -191,7 +193,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     for s in sorted({t.sample.name for t in plan.tasks.values()}):
         t = plan.tasks[(s, last)]
         print(f"  {s}\t{cache.artifact(last, t.key) if cache.exists(last, t.key) else '(not built)'}")
-    _report(plan, cache, adapter)
+    _report(plan, cache, adapter, Path(args.reports))
     failed = [t for t in plan.tasks.values() if t.state in ("failed", "skipped")]
     return 1 if failed else 0
 

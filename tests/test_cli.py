@@ -19,7 +19,8 @@ def cli(tmp_path):
     data.mkdir()
     for n in ("alice", "bob"):
         (data / f"{n}.obj").write_text(CUBE)
-    env = dict(os.environ, SPECTRAL_STAGES=TOY, SPECTRAL_CACHE=str(tmp_path / "cache"))
+    env = dict(os.environ, SPECTRAL_STAGES=TOY, SPECTRAL_CACHE=str(tmp_path / "cache"),
+               SPECTRAL_REPORTS=str(tmp_path / "reports"))
 
     def run(*args: str) -> subprocess.CompletedProcess:
         return subprocess.run([sys.executable, "-m", "pipeline", *args, "--params", str(tmp_path / "none.yaml")],

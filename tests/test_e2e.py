@@ -19,6 +19,7 @@ SMALL = ["--set", "prepare.resolution=128", "--set", "normals.resolution=128"]
 def _cli(cache: Path, *args: str) -> subprocess.CompletedProcess:
     env = {k: v for k, v in os.environ.items() if k != "SPECTRAL_STAGES"}
     env["SPECTRAL_CACHE"] = str(cache)
+    env["SPECTRAL_REPORTS"] = str(cache / "reports")
     return subprocess.run([sys.executable, "-m", "pipeline", *args], cwd=ROOT, env=env,
                           capture_output=True, text=True, timeout=900)
 
@@ -38,7 +39,7 @@ def test_stage_code_sets_follow_imports():
 @pytest.mark.slow
 def test_pipeline_end_to_end_on_one_person(tmp_path):
     stages = list(load_stages())
-    r = _cli(tmp_path, "run", "synthetic", "--only", SAMPLE, *SMALL)
+    r = r_first = _cli(tmp_path, "run", "synthetic", "--only", SAMPLE, *SMALL)
     assert r.returncode == 0, r.stdout + r.stderr
     assert f"ran {len(stages)} task(s)" in r.stdout
     r = _cli(tmp_path, "show", "synthetic", SAMPLE, *SMALL)
@@ -57,7 +58,11 @@ def test_pipeline_end_to_end_on_one_person(tmp_path):
         assert m.vertex["interpolated"].any() and not m.vertex["interpolated"].all()
     if "evaluate" in stages:
         metrics = json.loads(Path(arts["evaluate/metrics.json"]).read_text())
-        assert metrics
+        assert set(metrics["variants"]) == {"ours", "linear", "direct", "poisson"}
+        assert all(0 <= v["chamfer_cm"] < 50 for v in metrics["variants"].values())
+        report = tmp_path / "reports" / "synthetic"
+        assert (report / "index.html").is_file() and (report / "summary.md").is_file()
+        assert "Chamfer" in r_first.stdout and str(report / "index.html") in r_first.stdout
     # a second run does nothing; a normals parameter reruns normals onwards, not prepare
     r = _cli(tmp_path, "run", "synthetic", "--only", SAMPLE, *SMALL)
     assert "all fresh: nothing to run" in r.stdout
