@@ -1,4 +1,5 @@
-"""Benchmark of bilateral normal integration: solvers ``cg-jacobi`` (baseline) vs ``amg`` (default).
+"""Benchmark of bilateral normal integration: solvers ``cg-jacobi`` (baseline), ``amg`` (default) and
+``amg-jacobi`` (amg first solve, then the baseline's; see :mod:`stages.depth.solvers`), in one run.
 
 Cases: the DiLiGenT objects of ``--data`` (default ``../shared/data/diligent``; perspective, K.txt;
 MADE as the data README computes it: median-ratio scaling, then mean |error| in mm) and the
@@ -35,7 +36,7 @@ import numpy as np
 from bench.common import print_table, write_results
 
 ROOT = Path(__file__).resolve().parents[1]
-SOLVERS = ("cg-jacobi", "amg")
+SOLVERS = ("cg-jacobi", "amg", "amg-jacobi")
 PUBLISHED = {"bear": 0.334, "buddha": 1.098, "cat": 0.074, "pot2": 0.220}   # ../shared/data/README.md
 
 
@@ -154,10 +155,14 @@ def main() -> None:
     speed = {}
     for case in sorted({r["case"] for r in rec}):
         by = {r["method"]: r for r in rec if r["case"] == case}
-        if "cg-jacobi" in by and "amg" in by:
-            a, c = by["amg"], by["cg-jacobi"]
-            speed[case] = c["seconds"] / a["seconds"]
-            print(f"{case}: amg {speed[case]:.1f}x faster than cg-jacobi, MADE {a['made_mm']:.4f} vs "
+        if "cg-jacobi" not in by:
+            continue
+        c = by["cg-jacobi"]
+        for m, a in by.items():
+            if m == "cg-jacobi":
+                continue
+            speed[f"{case}/{m}"] = c["seconds"] / a["seconds"]
+            print(f"{case}: {m} {speed[f'{case}/{m}']:.1f}x faster than cg-jacobi, MADE {a['made_mm']:.4f} vs "
                   f"{c['made_mm']:.4f} ({100 * (a['made_mm'] / c['made_mm'] - 1):+.1f} %)")
     write_results(args.name, rec, extra={"time_exponent": fits, "speedup": speed, "omp_num_threads": threads,
                                              "load_before": load_before, "load_after": load_after})

@@ -124,7 +124,7 @@ def test_matches_slow_reference():
     n2, _, _ = ramp_scene(14, 14, 0.5)[:3]
     n = np.where(mask[..., None] & (np.arange(14)[None, :, None] > 7), n2, n)
     ref = bini_reference(n, mask, pixel_size=s, k=2.0, iterations=6)
-    for solver in ("direct", "amg", "cg-jacobi"):
+    for solver in ("direct", "amg", "cg-jacobi", "amg-jacobi"):
         res = bilateral_integration(n, mask, pixel_size=s, k=2.0, max_iter=6, tol=0.0, solver=solver, rtol=1e-12)
         assert res.iterations == 6
         assert np.nanmax(np.abs(res.depth - ref)) < 1e-6 * np.nanmax(np.abs(ref)), solver
@@ -382,3 +382,28 @@ def test_back_views_agree_and_the_front_integrator_is_reused():
     assert aligned_error(back.depth, zb, mask) / np.ptp(zb[mask]) < 5e-3
     with pytest.raises(ValueError, match="view must be"):
         integrate_back(nb, mask, pixel_size=s, view="sideways")
+
+
+def test_amg_jacobi_is_amg_first_then_the_baseline():
+    """``amg-jacobi``: its first system is solved exactly as ``amg`` does, every later one exactly
+    as ``cg-jacobi`` does; on a small problem its depth is the baseline's to 1e-3 of the range."""
+    from stages.depth.solvers import AMGCG, CGJacobi
+    from stages.depth.system import IRLSSystem
+    from stages.depth.grid import pixel_graph
+    rng = np.random.default_rng(2)
+    g = pixel_graph(np.ones((30, 30), bool))
+    c = np.ones(g.n)
+    sysm = IRLSSystem(g, c, c, rng.normal(size=g.n), rng.normal(size=g.n), np.zeros(g.n), np.zeros(g.n))
+    hyb = make_solver("amg-jacobi")
+    L1, rhs1 = sysm.assemble(np.full(2 * g.n, 0.5))
+    x1, _ = hyb.solve(L1.copy(), rhs1, np.zeros(g.n))
+    assert np.array_equal(x1, AMGCG().solve(L1.copy(), rhs1, np.zeros(g.n))[0])
+    L2, rhs2 = sysm.assemble(rng.uniform(0.05, 0.95, 2 * g.n))
+    x2, it2 = hyb.solve(L2, rhs2, x1)
+    xj, itj = CGJacobi().solve(L2, rhs2, x1)
+    assert np.array_equal(x2, xj) and it2 == itj and hyb.setups == 1 and hyb.name == "amg-jacobi"
+    n, mask, z, ramp = ramp_scene(48, 48)
+    a = bilateral_integration(n, mask, solver="cg-jacobi")
+    b = bilateral_integration(n, mask, solver="amg-jacobi")
+    assert a.iterations == b.iterations
+    assert np.nanmax(np.abs(a.depth - b.depth)) < 1e-3 * np.ptp(a.depth[mask])

@@ -420,7 +420,8 @@ def bilateral_integration(normal_map: np.ndarray, mask: np.ndarray, *, pixel_siz
     max_iter : int                   IRLS iteration limit
     tol : float                      stop when |S_i - S_{i-1}| / S_{i-1} < tol, S the stacked-system
                                      energy (module docstring)
-    solver : str                     "amg" (default), "cg-jacobi" (published baseline) or "direct"
+    solver : str                     "amg" (default), "cg-jacobi" (published baseline), "amg-jacobi"
+                                     (amg first solve, then cg-jacobi; see solvers) or "direct"
     rtol : float                     relative residual of each CG solve
     prior : (H, W) float or None     prior depth in the output convention (NaN = none)
     prior_weight : float >= 0        weight of the prior term (0: no prior)

@@ -28,6 +28,23 @@ Solvers (``make_solver(name)``):
     2 % *below* the baseline's error; on DiLiGenT (perspective) it is better on buddha and pot2
     and worse on bear and cat (see ``bench/integration.py``), as the BiNI authors' own
     experiments found for SSOR and IC(0) preconditioners (bear 0.38 instead of 0.334 mm).
+``amg-jacobi``
+    The first IRLS system (from the zero start, uniform weights: the ordinary least-squares
+    integration) is solved by ``amg``; every later system by exactly the ``cg-jacobi`` solve
+    (Jacobi-PCG, warm started, ``rtol``). Why: the published DiLiGenT figures are those of an IRLS
+    that does *not* converge. The loose warm-started Jacobi-CG solves reduce the residual to
+    ``rtol ||rhs||`` without correcting the smooth part of the error (its residual is tiny), so the
+    global shape stays near the previous iterate and the outer iteration stops on the energy rule
+    before it drifts. An accurate solver lets it drift to the true IRLS minimiser, which is worse
+    against the ground truth on bear (0.496 mm, converged) and cat (0.104 mm) than the stalled
+    baseline (0.334, 0.074). Only the later loose Jacobi solves matter: "Jacobi first, then amg"
+    lands where amg does, "amg first, then Jacobi" where the baseline does (bear 0.283, cat 0.0743,
+    buddha 1.096, pot2 0.2196, person 512^2 12.92 mm). It saves the first, longest Jacobi solve
+    only: ~1.3-2x faster than ``cg-jacobi`` on DiLiGenT, about as slow on the person. Cheaper
+    "smoothing-only" later solves were measured and rejected (``bench/integration.py`` notes):
+    fixed Gauss-Seidel / Chebyshev sweeps and capped CG (20, 50 its) make the IRLS wander
+    (bear 0.68-1.19 mm); truncated V-cycles and an AMG solve with its coarse-space part
+    removed land anywhere from 0.11 to 0.42 mm on bear depending on details.
 ``direct``
     Sparse LU (scipy ``spsolve``) of ``L + eps I`` with ``eps = 1e-12 * mean(diag L)`` (the
     shift only fixes the free constants). Slow; the reference for tests on small problems.
@@ -39,7 +56,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import scipy.sparse as sp
 
-SOLVERS = ("amg", "cg-jacobi", "direct")
+SOLVERS = ("amg", "cg-jacobi", "amg-jacobi", "direct")
 DEFAULT_SOLVER = "amg"
 
 
@@ -101,6 +118,27 @@ class CGJacobi:
     def solve(self, L: sp.csr_matrix, rhs: np.ndarray, x0: np.ndarray) -> tuple[np.ndarray, int]:
         d = 1.0 / np.maximum(L.diagonal(), 1e-5)
         return pcg(L, rhs, x0, lambda r: d * r, self.rtol, self.maxiter)
+
+
+@dataclass
+class AMGThenJacobi:
+    """``amg`` for the first system, ``cg-jacobi`` for every later one; see the module docstring."""
+
+    rtol: float = 1e-3
+    maxiter: int = 5000
+    name: str = "amg-jacobi"
+    setups: int = 0
+    calls: int = 0
+    _amg: object = field(default=None, repr=False)
+
+    def solve(self, L: sp.csr_matrix, rhs: np.ndarray, x0: np.ndarray) -> tuple[np.ndarray, int]:
+        self.calls += 1
+        if self.calls == 1:
+            self._amg = AMGCG(rtol=self.rtol)
+            x, it = self._amg.solve(L, rhs, x0)
+            self.setups = self._amg.setups
+            return x, it
+        return CGJacobi(rtol=self.rtol, maxiter=self.maxiter).solve(L, rhs, x0)
 
 
 @dataclass
@@ -243,6 +281,8 @@ def make_solver(name: str, rtol: float = 1e-3, **options):
         return CGJacobi(rtol=rtol, **options)
     if name == "amg":
         return AMGCG(rtol=rtol, **options)
+    if name == "amg-jacobi":
+        return AMGThenJacobi(rtol=rtol, **options)
     if name == "direct":
         return Direct(**options)
     raise ValueError(f"solver must be one of {SOLVERS}, got {name!r}")

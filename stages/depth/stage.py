@@ -42,7 +42,8 @@ class DepthParams:
 
     k : sigmoid sharpness of the bilateral weights (0 = plain least squares)
     max_iter, tol : IRLS limit and relative-energy stop
-    solver : "amg" (fast default), "cg-jacobi" (published baseline) or "direct" (small inputs)
+    solver : "amg" (fast default), "cg-jacobi" (published baseline), "amg-jacobi" (amg first solve, then
+             the baseline's: its DiLiGenT figures, a little faster) or "direct" (small inputs)
     rtol : relative residual of each linear solve
     prior_weight : weight of the prior depth term (reads prior_*.exr when > 0)
     nonpositive : "clamp" normals that face away from the camera (counted in log.json) or "raise"
@@ -54,7 +55,7 @@ class DepthParams:
     k: float = 2.0
     max_iter: int = 100
     tol: float = 1e-4
-    solver: Literal["amg", "cg-jacobi", "direct"] = DEFAULT_SOLVER
+    solver: Literal["amg", "cg-jacobi", "amg-jacobi", "direct"] = DEFAULT_SOLVER
     rtol: float = 1e-3
     prior_weight: float = 0.0
     nonpositive: Literal["clamp", "raise"] = "clamp"
