@@ -150,4 +150,7 @@ def canonical_json(obj: Any) -> str:
 def write_defaults(stages: Mapping[str, Stage]) -> str:
     """The text of a ``params.yaml`` holding every stage's defaults (documentation aid)."""
     out = {n: params_dict(s.params()) for n, s in stages.items()}
-    return yaml.safe_dump(out, sort_keys=False)
+    head = ("# One section per stage; every key is a field of that stage's params dataclass (see its\n"
+            "# docstring). Unknown keys are errors. Override on the command line with --set STAGE.KEY=VALUE.\n"
+            "# Generated with the defaults by `python -m pipeline params > params.yaml`.\n")
+    return head + yaml.safe_dump(out, sort_keys=False)

@@ -1,0 +1,69 @@
+# One section per stage; every key is a field of that stage's params dataclass (see its
+# docstring). Unknown keys are errors. Override on the command line with --set STAGE.KEY=VALUE.
+# Generated with the defaults by `python -m pipeline params > params.yaml`.
+prepare:
+  resolution: 512
+  projection: orthographic
+  margin: 0.05
+  fov_deg: 30.0
+normals:
+  source: render
+  resolution: 512
+  checkpoint: ''
+  smooth_normals: true
+depth:
+  k: 2.0
+  max_iter: 100
+  tol: 0.0001
+  solver: amg
+  rtol: 0.001
+  prior_weight: 0.0
+  nonpositive: clamp
+  clamp_nz: 0.1
+  perspective: bini
+  coarse_to_fine: 0
+stitch:
+  align: contour
+  anchor: body
+  discontinuity: jump
+  jump: 10.0
+  weight_tau: 0.1
+  min_faces: 20
+  preview: true
+interpolate:
+  ratio: 0.5
+  max_rows: 32
+  tear: 2.0
+  min_faces: 20
+  min_gap: 0.05
+  preview: true
+complete:
+  variants:
+  - ours
+  - linear
+  - direct
+  - poisson
+  k: 200
+  mode: fast
+  band: 200
+  fast_rel_width: 0.1
+  fast_damping: jackson
+  rows: p
+  bulge_threshold: 0.5
+  poisson_depth: 10
+  poisson_trim: 0.0
+  poisson_scale: 1.5
+  preview: true
+evaluate:
+  n_samples: 1000
+  seed: 0
+  image_size: 512
+  variants:
+  - ours
+  - linear
+  - direct
+  - poisson
+  registration: none
+  icp_iterations: 30
+  pictures: true
+  error_max_cm: 5.0
