@@ -65,9 +65,16 @@ def test_parse_override_yaml_values():
     assert parse_override("complete.variants=[ours, linear]") == ("complete", "variants", ["ours", "linear"])
 
 
-def test_project_params_yaml_is_valid():
+def test_project_params_yaml_is_valid_and_complete():
+    """params.yaml validates and names every parameter (so `dvc params diff` sees them all)."""
+    import yaml
+
     stages = load_stages()
     load_config(stages, ROOT / "params.yaml")
+    raw = yaml.safe_load((ROOT / "params.yaml").read_text())
+    for name, st in stages.items():
+        missing = {f.name for f in dataclasses.fields(st.params)} - set(raw.get(name) or {})
+        assert not missing, f"params.yaml lacks {name}.{sorted(missing)}: run `python -m pipeline params`"
 
 
 # ----------------------------------------------------------------------------- runner
