@@ -183,3 +183,4 @@ stages:
     - reports/${dataset}/summary.csv:
         cache: false
         x: sample
+        y: chamfer_cm

@@ -34,7 +34,7 @@ def dvc_stages(stages: Mapping[str, Stage]) -> dict:
         }
         if name == "evaluate":
             entry["metrics"] = [{"reports/${dataset}/metrics.json": {"cache": False}}]
-            entry["plots"] = [{"reports/${dataset}/summary.csv": {"cache": False, "x": "sample"}}]
+            entry["plots"] = [{"reports/${dataset}/summary.csv": {"cache": False, "x": "sample", "y": "chamfer_cm"}}]
         out[name] = entry
     return out
 
