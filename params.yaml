@@ -43,7 +43,7 @@ complete:
   - linear
   - direct
   - poisson
-  k: 200
+  k: 400
   mode: fast
   band: 200
   fast_rel_width: 0.1

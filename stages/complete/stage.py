@@ -11,16 +11,17 @@
 
     writes <variant>/complete.ply, <variant>/preview.png, spectral.npz, complete.json
 
-Defaults, from ``bench/complete.py`` on the 512^2 synthetic person (95k vertices, 26k filled;
-mean distance of the filled vertices to the true surface, ``linear`` = 1.13 cm):
-``k`` = 200 -- the k sweep of ``ours`` gives 0.98 / 0.65 / 0.41 / 0.38 / 0.53 / 0.80 cm for
-k = 25 / 50 / 100 / 200 / 400 / 1000; the minimum is at 200 (on the band-cut sphere, whose hole
-is much wider relative to the body, smaller k is better still);
+Defaults, from ``bench/complete.py`` on the real bundled person ``p00_skirt`` at 512^2 (147k
+vertices, 63k interpolated; mean distance of the interpolated vertices to the scan, ``linear``
+= 0.614 cm): ``k`` = 400 -- fast-mode ``ours`` gives 0.700 / 0.606 / 0.618 cm at k = 200 / 400 /
+1000, and the 4-view normal error is lowest at 400 (0.0221 against 0.0235 at k = 200); on the
+person-like stand-in with an analytic surface (``stages.complete.synthetic``) the minimum was at
+200 (0.38 cm) with 400 close (0.53), so the default follows the real data;
 ``bulge_threshold`` = 0.5 mean edge lengths -- the edited strip's largest point-to-plane
 distance was 0.19-0.31 edge lengths for every k, the integrated front/back surface's own
 99.9th percentile 0.50, so the test only fires on real spikes;
-``mode`` = "fast" with ``fast_rel_width`` = 0.1 -- 0.002-0.007 cm Chamfer from "exact" at
-k = 100 / 300 in 6-11 s, where exact takes 81 / 199 s;
+``mode`` = "fast" with ``fast_rel_width`` = 0.1 -- on p00_skirt 0.009 / 0.002 / 0.002 cm
+Chamfer from "exact" at k = 200 / 500 / 1000 in 12-17 s, where exact takes 126 / 356 / 598 s;
 ``rows`` = "p" -- the square system; the paper's over-determined "ring" rows keep the linear
 crease of the anchors' delta coordinates and were worse than ``linear`` on the band-cut sphere.
 """
@@ -64,7 +65,7 @@ class CompleteParams:
     """
 
     variants: tuple[str, ...] = VARIANTS
-    k: int = 200
+    k: int = 400
     mode: Literal["exact", "fast", "fast_plain"] = "fast"
     band: int = 200
     fast_rel_width: float = 0.1
