@@ -34,6 +34,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from pipeline.camera import Camera
+from stages.common.meshcheck import check_mesh
 
 
 # --------------------------------------------------------------------------- results
@@ -76,20 +77,6 @@ def _mul(P: np.ndarray, M: np.ndarray) -> np.ndarray:
     return P[:, 0:1] * M[:, 0] + P[:, 1:2] * M[:, 1] + P[:, 2:3] * M[:, 2]
 
 
-def _check_mesh(V: np.ndarray, F: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    V = np.asarray(V)
-    F = np.asarray(F)
-    if V.ndim != 2 or V.shape[1] != 3 or not np.issubdtype(V.dtype, np.number):
-        raise ValueError(f"V must be (n, 3) float, got {V.shape} {V.dtype}")
-    if F.ndim != 2 or F.shape[1] != 3 or not np.issubdtype(F.dtype, np.integer):
-        raise ValueError(f"F must be (m, 3) int, got {F.shape} {F.dtype}")
-    if len(V) == 0 or len(F) == 0:
-        raise ValueError(f"mesh must have vertices and faces, got {len(V)} vertices, {len(F)} faces")
-    if F.min() < 0 or F.max() >= len(V):
-        raise ValueError(f"F indexes vertices 0..{len(V) - 1}, got indices {F.min()}..{F.max()}")
-    if not np.all(np.isfinite(V)):
-        raise ValueError("V must be finite")
-    return V.astype(np.float64), F.astype(np.int64)
 
 
 def vertex_normals(V: np.ndarray, F: np.ndarray) -> np.ndarray:
@@ -147,7 +134,7 @@ class Renderer:
         from embreex import rtcore_scene
         from embreex.mesh_construction import TriangleMesh
 
-        self.V, self.F = _check_mesh(V, F)
+        self.V, self.F = check_mesh(V, F)
         if colors is not None:
             colors = np.asarray(colors)
             if colors.ndim != 2 or colors.shape[0] != len(self.V) or colors.shape[1] < 3:
@@ -288,7 +275,7 @@ def render_reference(V: np.ndarray, F: np.ndarray, camera: Camera) -> Render:
     import trimesh
     from trimesh.ray.ray_pyembree import RayMeshIntersector
 
-    V, F = _check_mesh(V, F)
+    V, F = check_mesh(V, F)
     H, W = camera.height, camera.width
     o, d = camera.rays()
     T = camera.T

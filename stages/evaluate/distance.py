@@ -20,27 +20,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-
-# --------------------------------------------------------------------------- validation
-def _check_points(P: np.ndarray, name: str = "P") -> np.ndarray:
-    P = np.asarray(P)
-    if P.ndim != 2 or P.shape[1] != 3 or not np.issubdtype(P.dtype, np.number):
-        raise ValueError(f"{name} must be (n, 3) float, got {P.shape} {P.dtype}")
-    if not np.all(np.isfinite(P)):
-        raise ValueError(f"{name} must be finite")
-    return P.astype(np.float64)
-
-
-def _check_mesh(V: np.ndarray, F: np.ndarray, name: str = "mesh") -> tuple[np.ndarray, np.ndarray]:
-    V = _check_points(V, f"{name} V")
-    F = np.asarray(F)
-    if F.ndim != 2 or F.shape[1] != 3 or not np.issubdtype(F.dtype, np.integer):
-        raise ValueError(f"{name} F must be (m, 3) int, got {F.shape} {F.dtype}")
-    if len(V) == 0 or len(F) == 0:
-        raise ValueError(f"{name} must have vertices and faces, got {len(V)} vertices, {len(F)} faces")
-    if F.min() < 0 or F.max() >= len(V):
-        raise ValueError(f"{name} F indexes vertices 0..{len(V) - 1}, got indices {F.min()}..{F.max()}")
-    return V, F.astype(np.int64)
+from stages.common.meshcheck import check_mesh, check_points
 
 
 # --------------------------------------------------------------------------- point-triangle
@@ -235,8 +215,8 @@ def point_mesh_distance(P: np.ndarray, V: np.ndarray, F: np.ndarray, k_start: in
     """
     from scipy.spatial import cKDTree
 
-    P = _check_points(P)
-    V, F = _check_mesh(V, F)
+    P = check_points(P)
+    V, F = check_mesh(V, F)
     n, m = len(P), len(F)
     T = V[F]
     best_d2 = np.full(n, np.inf)
@@ -307,8 +287,8 @@ def closest_point_on_triangle_reference(p: np.ndarray, a: np.ndarray, b: np.ndar
 
 def point_mesh_distance_reference(P: np.ndarray, V: np.ndarray, F: np.ndarray) -> np.ndarray:
     """Brute force, one (point, triangle) pair at a time in Python: (n,) float64 distances."""
-    P = _check_points(P)
-    V, F = _check_mesh(V, F)
+    P = check_points(P)
+    V, F = check_mesh(V, F)
     out = np.empty(len(P))
     for i, p in enumerate(P):
         out[i] = min(float(np.linalg.norm(p - closest_point_on_triangle_reference(p, *V[f]))) for f in F)
@@ -337,8 +317,8 @@ def ring_distance(P: np.ndarray, V: np.ndarray, F: np.ndarray, k: int = 4) -> np
     """
     from scipy.spatial import cKDTree
 
-    P = _check_points(P)
-    V, F = _check_mesh(V, F)
+    P = check_points(P)
+    V, F = check_mesh(V, F)
     k = int(max(1, min(k, len(V))))
     # vertex -> incident faces, padded to the largest valence (-1 = none)
     vf = np.repeat(np.arange(len(F)), 3)

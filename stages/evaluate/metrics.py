@@ -25,7 +25,9 @@ import numpy as np
 
 from pipeline.camera import Camera
 
-from .distance import (ClosestPoints, _check_mesh, _check_points, _dot, _radius,  # noqa: F401
+from stages.common.meshcheck import check_mesh, check_points
+
+from .distance import (ClosestPoints, _dot, _radius,  # noqa: F401
                        closest_point_on_triangle_reference, closest_points_on_triangles, point_mesh_distance, ring_distance,
                        point_mesh_distance_reference, split_long_triangles)
 
@@ -54,7 +56,7 @@ def sample_surface(V: np.ndarray, F: np.ndarray, n: int, seed: int | np.random.G
     points : (n, 3) float64
     faces : (n,) int64, the face each point lies on
     """
-    V, F = _check_mesh(V, F)
+    V, F = check_mesh(V, F)
     if int(n) < 1:
         raise ValueError(f"n must be a positive number of samples, got {n}")
     rng = seed if isinstance(seed, np.random.Generator) else np.random.default_rng(int(seed))
@@ -110,8 +112,8 @@ def surface_distances(V_gt: np.ndarray, F_gt: np.ndarray, V_rec: np.ndarray, F_r
     -------
     SurfaceDistances
     """
-    V_gt, F_gt = _check_mesh(V_gt, F_gt, "ground-truth mesh")
-    V_rec, F_rec = _check_mesh(V_rec, F_rec, "reconstructed mesh")
+    V_gt, F_gt = check_mesh(V_gt, F_gt, "ground-truth mesh")
+    V_rec, F_rec = check_mesh(V_rec, F_rec, "reconstructed mesh")
     rng = np.random.default_rng(int(seed))
     S_gt, _ = sample_surface(V_gt, F_gt, n_samples, rng)
     S_rec, _ = sample_surface(V_rec, F_rec, n_samples, rng)
@@ -142,7 +144,7 @@ def normal_images(V: np.ndarray, F: np.ndarray, cameras: Sequence[Camera],
     :mod:`stages.common.render` (:func:`~stages.common.render.normal_image`), with the ray-casting
     structure built once for all the cameras.
     """
-    V, F = _check_mesh(V, F)
+    V, F = check_mesh(V, F)
     if render is None:
         from stages.common.render import Renderer
 
@@ -192,8 +194,8 @@ def icp_rigid(P: np.ndarray, V_gt: np.ndarray, F_gt: np.ndarray, iterations: int
     -------
     (4, 4) float64, to apply as ``P @ T[:3, :3].T + T[:3, 3]``
     """
-    P = _check_points(P)
-    V_gt, F_gt = _check_mesh(V_gt, F_gt)
+    P = check_points(P)
+    V_gt, F_gt = check_mesh(V_gt, F_gt)
     rng = np.random.default_rng(int(seed))
     X = P[rng.choice(len(P), size=min(int(n_points), len(P)), replace=False)]
     T = np.eye(4)
