@@ -133,11 +133,20 @@ def _from_files(prep: Path, cam: Camera):
     return maps[0], maps[1], masks[0], masks[1]
 
 
-def _from_network(prep: Path, cam: Camera, params: NormalsParams):
-    import cv2
-
+def _render_body(prep: Path, cam: Camera, params: NormalsParams):
+    """The body prior (body.ply) rendered through ``cam``, or None when the sample has none."""
     body = prep / "body.ply"
     if not body.is_file():
+        return None
+    b = read_ply(body)
+    return Renderer(b.V, b.F).render(cam, smooth=params.smooth_normals)
+
+
+def _from_network(prep: Path, cam: Camera, params: NormalsParams, rb):
+    import cv2
+
+    if rb is None:
+        body = prep / "body.ply"
         raise InputError(body, "normals.source=network needs the body prior body.ply (NAME_body.* beside the "
                                "sample), which this sample has not")
     from stages.normals.infer import predict_normals
@@ -145,8 +154,6 @@ def _from_network(prep: Path, cam: Camera, params: NormalsParams):
     H, W = cam.height, cam.width
     image = _resize_image(read_png(prep / "image.png")[..., :3], W, H)
     mask = cv2.resize(read_mask(prep / "mask.png").astype(np.uint8), (W, H), interpolation=cv2.INTER_NEAREST) > 0
-    b = read_ply(body)
-    rb = Renderer(b.V, b.F).render(cam, smooth=params.smooth_normals)
     nf, nb = predict_normals(image, mask, rb.normal_front, rb.normal_back, params.checkpoint)
     out = []
     for name, n in (("front", nf), ("back", nb)):
@@ -178,12 +185,13 @@ def run(inputs: Inputs, params: NormalsParams, out: Path) -> None:
         raise ConfigError(f"normals.resolution must be >= 8, got {params.resolution}")
     prep = inputs["prepare"]
     cam = rescale_camera(Camera.load(prep / "camera.json"), params.resolution)
+    rb = _render_body(prep, cam, params)  # once: the network's input and the depth prior
     if params.source == "render":
         nf, nb, mf, mb = _from_render(prep, cam, params)
     elif params.source == "files":
         nf, nb, mf, mb = _from_files(prep, cam)
     elif params.source == "network":
-        nf, nb, mf, mb = _from_network(prep, cam, params)
+        nf, nb, mf, mb = _from_network(prep, cam, params, rb)
     else:
         raise ConfigError(f"normals.source must be render, files or network, got {params.source!r}")
     if not mf.any() or not mb.any():
@@ -195,9 +203,6 @@ def run(inputs: Inputs, params: NormalsParams, out: Path) -> None:
         write_mask(out / f"mask_{side}.png", m)
     write_json(out / "camera.json", cam.to_json())
     write_png(out / "preview.png", preview_pair(nf, nb, mf, mb))
-    body = prep / "body.ply"
-    if body.is_file():  # the body prior's depth, for depth.prior_weight > 0 (ECON's d-BiNI)
-        b = read_ply(body)
-        rb = Renderer(b.V, b.F).render(cam)
+    if rb is not None:  # the body prior's depth, for depth.prior_weight > 0 (ECON's d-BiNI)
         for side, z in (("front", rb.depth_front), ("back", rb.depth_back)):
             write_exr(out / f"prior_{side}.exr", {"Z": np.where(rb.mask, z, np.nan).astype(np.float32)})
