@@ -13,6 +13,7 @@ stages:
     - pipeline/stage.py
     - stages/__init__.py
     - stages/common/__init__.py
+    - stages/common/meshcheck.py
     - stages/common/render.py
     - stages/prepare/__init__.py
     - stages/prepare/stage.py
@@ -38,6 +39,7 @@ stages:
     - pipeline/stage.py
     - stages/__init__.py
     - stages/common/__init__.py
+    - stages/common/meshcheck.py
     - stages/common/render.py
     - stages/normals/__init__.py
     - stages/normals/checkpoint.py
@@ -132,6 +134,7 @@ stages:
     - pipeline/stage.py
     - stages/__init__.py
     - stages/common/__init__.py
+    - stages/common/meshcheck.py
     - stages/common/preview.py
     - stages/common/render.py
     - stages/complete/__init__.py
@@ -158,6 +161,7 @@ stages:
     - pipeline/stage.py
     - stages/__init__.py
     - stages/common/__init__.py
+    - stages/common/meshcheck.py
     - stages/common/render.py
     - stages/evaluate/__init__.py
     - stages/evaluate/distance.py

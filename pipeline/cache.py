@@ -24,6 +24,19 @@ from typing import Any, Iterator
 from .io import write_json
 
 
+def swap_into_place(tmp: Path, final: Path) -> Path:
+    """Rename the finished folder ``tmp`` to ``final``; an existing ``final`` (a forced rerun,
+    a rebuilt report) is renamed aside first and removed after, so ``final`` is always whole."""
+    if final.exists():
+        old = final.with_name(f".old-{final.name}-{os.getpid()}")
+        os.rename(final, old)
+        os.rename(tmp, final)
+        shutil.rmtree(old, ignore_errors=True)
+    else:
+        os.rename(tmp, final)
+    return final
+
+
 class Cache:
     """Paths and bookkeeping of one cache root."""
 
@@ -69,15 +82,7 @@ class Cache:
 
     def commit(self, tmp: Path, stage: str, key: str) -> Path:
         """Rename a finished temporary folder into place (atomic on one file system)."""
-        final = self.artifact(stage, key)
-        if final.exists():  # --force: swap the new folder in, then drop the old one
-            old = final.with_name(f".old-{key}-{os.getpid()}")
-            os.rename(final, old)
-            os.rename(tmp, final)
-            shutil.rmtree(old, ignore_errors=True)
-        else:
-            os.rename(tmp, final)
-        return final
+        return swap_into_place(tmp, self.artifact(stage, key))
 
     # ------------------------------------------------------------------ refs
     def read_refs(self, dataset: str) -> dict[str, Any]:

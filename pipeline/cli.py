@@ -20,7 +20,7 @@ import time
 from pathlib import Path
 from typing import Any, Sequence
 
-from .cache import Cache
+from .cache import Cache, swap_into_place
 from .config import load_config, write_defaults
 from .errors import PipelineError
 from .keys import ROOT
@@ -152,13 +152,7 @@ def _report(plan: Plan, cache: Cache, adapter: Any, reports: Path) -> None:
     tmp.mkdir(parents=True)
     text = build_report(adapter.spec, entries, tmp)
     (tmp / "keys.txt").write_text(stamp)
-    if out.exists():
-        old = out.with_name(f".old-{adapter.name}-{os.getpid()}")
-        os.rename(out, old)
-        os.rename(tmp, out)
-        shutil.rmtree(old, ignore_errors=True)
-    else:
-        os.rename(tmp, out)
+    swap_into_place(tmp, out)
     print(text)
     print(f"report: {out / 'index.html'}")
 
