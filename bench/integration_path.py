@@ -126,7 +126,8 @@ def main() -> None:
     args = ap.parse_args()
     data = Path(args.data)
     if not data.is_dir():
-        raise SystemExit(f"no DiLiGenT folder at {data}")
+        print(f"no DiLiGenT folder at {data}: skipped")
+        return
     methods = ["cg-jacobi", "amg"] + [f"amg+damp={float(v):g}" for v in args.damping.split(",") if v]
     rec = []
     for obj in sorted(p for p in data.iterdir() if (p / "normal_map.png").is_file()):

@@ -407,3 +407,23 @@ def test_amg_jacobi_is_amg_first_then_the_baseline():
     b = bilateral_integration(n, mask, solver="amg-jacobi")
     assert a.iterations == b.iterations
     assert np.nanmax(np.abs(a.depth - b.depth)) < 1e-3 * np.ptp(a.depth[mask])
+
+
+def test_integration_path_bench_scores_the_same_iterates_the_stopping_rule_keeps():
+    """bench/integration_path.py runs without the stopping rule and scores every iterate: the
+    iterate where it says the rule stops must be the result of a run with the rule."""
+    from bench.integration import made_scaled
+    from bench.integration_path import run_path
+    n, mask, dist, K = sphere_persp(H=40, W=40)
+    n2 = plane_normals(40, 40, 0.4, -0.2)
+    n = np.where(mask[..., None] & (np.arange(40)[None, :, None] > 22), n2, n)   # a crease
+    gt = np.where(mask, dist, np.nan)
+    for method in ("cg-jacobi", "amg"):
+        p = run_path(n, mask, K, gt, method, 25)
+        ruled = bilateral_integration(n, mask, K=K, k=2.0, max_iter=25, tol=1e-4, solver=method, nonpositive="clamp")
+        assert p["stop"] == ruled.iterations
+        assert abs(p["made_stop"] - made_scaled(ruled.depth, gt, mask)) < 1e-9 * max(1.0, p["made_stop"])
+        assert len(p["made_path"]) == len(p["cg_path"]) == 25 and len(p["energy_path"]) == 26
+        assert p["best"] <= p["made_stop"] + 1e-12 and p["frozen_from"] in (None, *range(2, 26))
+    damped = run_path(n, mask, K, gt, "amg+damp=0.0001", 5)
+    assert damped["cg_path"][0] == run_path(n, mask, K, gt, "amg", 5)["cg_path"][0]   # first system undamped

@@ -45,6 +45,16 @@ Solvers (``make_solver(name)``):
     fixed Gauss-Seidel / Chebyshev sweeps and capped CG (20, 50 its) make the IRLS wander
     (bear 0.68-1.19 mm); truncated V-cycles and an AMG solve with its coarse-space part
     removed land anywhere from 0.11 to 0.42 mm on bear depending on details.
+    Where the paths end (``bench/integration_path.py``: the stopping rule off, every iterate
+    scored): on bear the baseline's MADE passes 0.082 mm at iteration 3 and settles at 0.334 by
+    iteration 7; from iteration 26 on its warm start meets ``rtol`` and CG does not iterate at
+    all, so the iterate is frozen for good. The published figures are that frozen state, at a
+    *higher* energy of eq. 3 than ``amg`` reaches (bear 146.1 against 145.1). A Marquardt-damped
+    IRLS, ``(L + mu diag L) dz = rhs - L z_prev`` solved by ``amg``, holds back the smooth part of
+    each correction as the loose Jacobi solves do: mu = 1e-4 meets all four published figures
+    (0.338 / 1.008 / 0.0654 / 0.212 mm) but mu = 1.2e-4 gives cat 0.443 (the rule stops at a pause
+    of the energy) and mu = 5e-5 bear 0.434, and it takes 2-3x more IRLS iterations; a setting
+    tuned to four numbers inside a window of 1.2x is not a solver, so it is not offered.
 ``direct``
     Sparse LU (scipy ``spsolve``) of ``L + eps I`` with ``eps = 1e-12 * mean(diag L)`` (the
     shift only fixes the free constants). Slow; the reference for tests on small problems.
