@@ -48,7 +48,9 @@ def _coerce(value: Any, tp: Any, where: str) -> Any:
                 errors.append(str(exc))
         raise ConfigError(errors[0] if errors else f"{where}: got {value!r}")
     if origin in (tuple, list, Sequence) or tp in (tuple, list):
-        if isinstance(value, str) or not isinstance(value, (list, tuple)):
+        if isinstance(value, str):      # "ours" or "ours,linear" (handy with --set)
+            value = [v.strip() for v in value.split(",") if v.strip()]
+        if not isinstance(value, (list, tuple)):
             raise ConfigError(f"{where}: expected a list, got {value!r}")
         if args and len(args) == 2 and args[1] is Ellipsis:
             return tuple(_coerce(v, args[0], f"{where}[{i}]") for i, v in enumerate(value))

@@ -47,6 +47,16 @@ def test_config_errors(override, match):
         load_config(load_stages(MODULES), None, [override])
 
 
+def test_list_params_take_a_yaml_list_or_comma_separated_words():
+    from pipeline.stage import STAGE_MODULES
+    stages = load_stages(STAGE_MODULES)
+    assert load_config(stages, None, ["complete.variants=[ours, poisson]"])["complete"].variants == ("ours", "poisson")
+    assert load_config(stages, None, ["complete.variants=ours,linear"])["complete"].variants == ("ours", "linear")
+    assert load_config(stages, None, ["evaluate.variants=ours"])["evaluate"].variants == ("ours",)
+    with pytest.raises(ConfigError, match="expected a list, got 3"):
+        load_config(stages, None, ["complete.variants=3"])
+
+
 def test_config_file_unknown_section_and_key(tmp_path):
     stages = load_stages(MODULES)
     f = tmp_path / "params.yaml"
