@@ -43,7 +43,7 @@ complete:
   - linear
   - direct
   - poisson
-  k: 400
+  k: 1000
   mode: fast
   band: 200
   fast_rel_width: 0.1

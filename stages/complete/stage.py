@@ -11,12 +11,15 @@
 
     writes <variant>/complete.ply, <variant>/preview.png, spectral.npz, complete.json
 
-Defaults, from ``bench/complete.py`` on the real bundled person ``p00_skirt`` at 512^2 (147k
-vertices, 63k interpolated; mean distance of the interpolated vertices to the scan, ``linear``
-= 0.614 cm): ``k`` = 400 -- fast-mode ``ours`` gives 0.700 / 0.606 / 0.618 cm at k = 200 / 400 /
-1000, and the 4-view normal error is lowest at 400 (0.0221 against 0.0235 at k = 200); on the
-person-like stand-in with an analytic surface (``stages.complete.synthetic``) the minimum was at
-200 (0.38 cm) with 400 close (0.53), so the default follows the real data;
+Defaults. ``k`` = 1000, from ``bench/k_sweep.py``: the whole pipeline on the 8 bundled people
+at 512^2, fast mode, scored by the evaluation protocol (DESIGN §4). Chamfer mean / median of
+``ours`` in cm: 0.702 / 0.630 at k = 200, 0.664 / 0.599 at 400, 0.664 / 0.594 at 700, **0.652 /
+0.573 at 1000**, 0.653 / 0.590 at 1500, 0.656 / 0.586 at 2500 (``linear``: 0.663 / 0.610); the
+normal error falls slowly with k (0.0178 at 200, 0.0171 at 1000, 0.0170 at 2500), and fast mode
+takes the same time at every k. (On ``p00_skirt`` alone, ``bench/complete.py`` found the
+interpolated vertices nearest the scan at k = 400: 0.606 cm against 0.618 at 1000; one person
+was the reason for the earlier default of 400. With ``mode = "exact"``, k = 1000 takes ~10 min
+and 2.7 GB on that person.)
 ``bulge_threshold`` = 0.5 mean edge lengths -- the edited strip's largest point-to-plane
 distance was 0.19-0.31 edge lengths for every k, the integrated front/back surface's own
 99.9th percentile 0.50, so the test only fires on real spikes;
@@ -65,7 +68,7 @@ class CompleteParams:
     """
 
     variants: tuple[str, ...] = VARIANTS
-    k: int = 400
+    k: int = 1000
     mode: Literal["exact", "fast", "fast_plain"] = "fast"
     band: int = 200
     fast_rel_width: float = 0.1

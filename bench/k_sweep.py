@@ -1,0 +1,88 @@
+"""Sweep of the completion's band limit k over a whole dataset, through the real pipeline.
+
+``bench/complete.py`` measures one person in depth (exact against fast, memory, the bulge test);
+this one asks which ``complete.k`` is best on *every* sample, by the evaluation protocol itself
+(DESIGN §4: Chamfer, P2S, normal-image error). For each k it runs
+``python -m pipeline run DATASET --set complete.k=K`` with the ``ours`` and ``linear`` variants
+only and no previews or pictures (the upstream stages come from the cache and are shared by all
+k; ``linear`` does not depend on k and is the reference), into a separate report folder, and
+reads that report's ``summary.csv``.
+
+    .venv/bin/python -m bench.k_sweep [--dataset synthetic] [--k 200 400 1000] [-j 2]
+
+Prints a table (k, mean and median of each metric over the samples, the number of samples for
+which this k gives the lowest Chamfer, wall seconds of the run) and writes
+``bench/results/k_sweep.json`` (one record per k and variant, with the per-sample values).
+The runs leave their entries in the cache; ``python -m pipeline gc`` after the next default run
+drops them.
+"""
+from __future__ import annotations
+
+import argparse
+import csv
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+from bench.common import print_table, write_results
+
+ROOT = Path(__file__).resolve().parents[1]
+METRICS = ("chamfer_cm", "p2s_cm", "normal")
+
+
+def run_k(dataset: str, k: int, jobs: int, reports: Path) -> tuple[dict[str, dict[str, dict[str, float]]], float]:
+    """One pipeline run at ``complete.k = k``; -> ({variant: {sample: {metric: value}}}, seconds)."""
+    cmd = [sys.executable, "-m", "pipeline", "run", dataset, "-j", str(jobs), "--reports", str(reports),
+           "--set", f"complete.k={k}", "--set", "complete.variants=ours,linear",
+           "--set", "evaluate.variants=ours,linear", "--set", "complete.preview=false",
+           "--set", "evaluate.pictures=false"]
+    t = time.perf_counter()
+    proc = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True)
+    seconds = time.perf_counter() - t
+    if proc.returncode != 0:
+        raise SystemExit(f"pipeline run at k={k} failed (exit {proc.returncode}):\n{proc.stdout[-3000:]}\n{proc.stderr[-3000:]}")
+    out: dict[str, dict[str, dict[str, float]]] = {}
+    with open(reports / dataset / "summary.csv", newline="") as fh:
+        for row in csv.DictReader(fh):
+            out.setdefault(row["variant"], {})[row["sample"]] = {m: float(row[m]) for m in METRICS}
+    return out, seconds
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--dataset", default="synthetic")
+    ap.add_argument("--k", type=int, nargs="+", default=[200, 400, 1000])
+    ap.add_argument("-j", "--jobs", type=int, default=2)
+    ap.add_argument("--name", default="k_sweep")
+    args = ap.parse_args()
+    runs = {}
+    with tempfile.TemporaryDirectory(prefix="k_sweep_") as tmp:
+        for k in args.k:
+            runs[k] = run_k(args.dataset, k, args.jobs, Path(tmp) / f"k{k}")
+            print(f"k = {k}: {runs[k][1]:.0f} s", flush=True)
+    samples = sorted(runs[args.k[0]][0]["ours"])
+    chamfer = np.array([[runs[k][0]["ours"][s]["chamfer_cm"] for s in samples] for k in args.k])
+    wins = np.bincount(np.argmin(chamfer, axis=0), minlength=len(args.k))
+    rec = []
+    for i, k in enumerate(args.k):
+        for variant in ("ours", "linear"):
+            per = runs[k][0][variant]
+            r = dict(case=args.dataset, method=variant, k=k, seconds=runs[k][1] if variant == "ours" else None,
+                     samples=len(per), best_chamfer_samples=int(wins[i]) if variant == "ours" else None,
+                     per_sample={s: per[s] for s in samples})
+            for m in METRICS:
+                v = np.array([per[s][m] for s in samples])
+                r[f"{m}_mean"], r[f"{m}_median"] = float(v.mean()), float(np.median(v))
+            rec.append(r)
+    cols = ("method", "k", "samples", "chamfer_cm_mean", "chamfer_cm_median", "p2s_cm_mean", "p2s_cm_median",
+            "normal_mean", "normal_median", "best_chamfer_samples", "seconds")
+    print_table(rec, cols, title=f"complete.k sweep on {args.dataset} (DESIGN §4 metrics; linear does not depend on k)")
+    write_results(args.name, rec, extra={"k": args.k})
+
+
+if __name__ == "__main__":
+    main()
