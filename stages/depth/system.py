@@ -12,15 +12,12 @@ from .grid import PixelGraph
 
 
 class IRLSSystem:
-    """The IRLS system of one integration on a fixed CSR pattern (built once).
+    """The IRLS system of one integration on a fixed CSR pattern (built once, no sparse products).
 
     The matrix is the weighted graph Laplacian of the pixel edges plus the prior diagonal; with
     row-major unknowns each row holds, in increasing column order, the pixel above, the one on
     the left, the pixel itself, the one on the right and the one below (those in the mask). The
-    slot of every entry is computed once. The entries and the right-hand side are affine in the
-    weights, so the two maps ``w -> L.data`` and ``w -> rhs`` are built once as sparse matrices and
-    an assembly is two sparse products (3x faster than the gathers and bincounts they replace on
-    a 512^2 person)::
+    slot of every entry is computed once, so an assembly is a few vectorised gathers::
 
         alpha_e = w[p] c[p]^2 + (1 - w[q]) c[q]^2            (edge e = (p, q), q after p)
         L[p, q] = L[q, p] = -alpha_e,   L[p, p] = sum of alpha over p's edges + gamma_p
@@ -67,25 +64,6 @@ class IRLSSystem:
         self.cpg = np.concatenate([c_u[self.pu] * g_u[self.pu], c_v[self.pv] * g_v[self.pv]])
         self.cqg = np.concatenate([c_u[self.qu] * g_u[self.qu], c_v[self.qv] * g_v[self.qv]])
         self.L = sp.csr_matrix((np.zeros(indptr[-1]), indices, indptr.astype(np.int32)), shape=(n, n))
-        # the matrix entries and the rhs are affine in w: alpha = cp2 w[wp] - cq2 w[wq] + cq2 and
-        # beta = cpg w[wp] - cqg w[wq] + cqg; the maps w -> data and w -> rhs are two sparse matrices
-        # (duplicates summed), so an assembly is two sparse products instead of many gathers
-        nnz = indptr[-1]
-        ends = self.ends
-        slots = np.concatenate([self.off, self.diag[ends]])          # 4 slots per edge: pq, qp, pp, qq
-        sign = np.concatenate([-np.ones(len(self.off)), np.ones(len(ends))])
-        tile4 = lambda a: np.tile(a, 4)
-        self._data_w = sp.csr_matrix((np.concatenate([sign * tile4(self.cp2), -sign * tile4(self.cq2)]),
-                                      (np.concatenate([slots, slots]), np.concatenate([tile4(self.wp), tile4(self.wq)]))),
-                                     shape=(nnz, 2 * n))
-        self._data_0 = np.bincount(slots, sign * tile4(self.cq2), nnz)
-        self._data_0[self.diag] += gamma
-        rs = np.concatenate([-np.ones(len(self.wp)), np.ones(len(self.wp))])
-        cpg2, cqg2 = np.tile(self.cpg, 2), np.tile(self.cqg, 2)
-        self._rhs_w = sp.csr_matrix((np.concatenate([rs * cpg2, -rs * cqg2]),
-                                     (np.concatenate([ends, ends]), np.concatenate([np.tile(self.wp, 2), np.tile(self.wq, 2)]))),
-                                    shape=(n, 2 * n))
-        self._rhs_0 = np.bincount(ends, rs * cqg2, n) + gamma * zp
         self.L.has_sorted_indices = True
         self.has = [x.astype(np.float64) for x in (has_r, has_l, has_d, has_u)]
         self.c_u, self.c_v, self.g_u, self.g_v = c_u, c_v, g_u, g_v
@@ -95,8 +73,16 @@ class IRLSSystem:
 
     def assemble(self, w: np.ndarray) -> tuple[sp.csr_matrix, np.ndarray]:
         """(2N,) weights ``[w_u; w_v]`` -> the system matrix (updated in place, same object) and rhs."""
-        self.L.data[:] = self._data_w @ w + self._data_0
-        return self.L, self._rhs_w @ w + self._rhs_0
+        n = self.n
+        wp, wq1 = w[self.wp], 1.0 - w[self.wq]
+        alpha = wp * self.cp2 + wq1 * self.cq2
+        beta = wp * self.cpg + wq1 * self.cqg
+        a2 = np.concatenate([alpha, alpha])
+        data = self.L.data
+        data[self.off] = -a2
+        data[self.diag] = np.bincount(self.ends, a2, n) + self.gamma
+        rhs = np.bincount(self.ends, np.concatenate([-beta, beta]), n) + self.gzp
+        return self.L, rhs
 
     def one_sided(self, z: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """``A_u^+ z, A_u^- z, A_v^+ z, A_v^- z`` (each (N,), zero where the neighbour is missing)."""
