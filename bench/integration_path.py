@@ -85,21 +85,16 @@ class Recorder:
 
 def run_path(n, m, K, gt, method: str, iterations: int) -> dict:
     """One IRLS run without the stopping rule, scored after every iteration."""
-    import stages.depth.bini as bini
+    from stages.depth.bini import BilateralIntegrator
     from stages.depth.grid import pixel_graph
     from stages.depth.solvers import make_solver
 
     inner = Damped(float(method.split("=")[1])) if "+damp=" in method else make_solver(method)
     rec = Recorder(inner)
-    integ = bini.BilateralIntegrator(m, K=K)
-    made_solver = bini.make_solver
-    bini.make_solver = lambda name, rtol=1e-3, **kw: rec       # the integrator asks by name
-    try:
-        t = time.perf_counter()
-        res = integ.integrate(n, k=2.0, max_iter=iterations, tol=0.0, solver="path", nonpositive="clamp")
-        seconds = time.perf_counter() - t
-    finally:
-        bini.make_solver = made_solver
+    integ = BilateralIntegrator(m, K=K)
+    t = time.perf_counter()
+    res = integ.integrate(n, k=2.0, max_iter=iterations, tol=0.0, solver=rec, nonpositive="clamp")
+    seconds = time.perf_counter() - t
     g = pixel_graph(res.valid)
     zero = np.zeros(g.n)
     made = [made_scaled(g.scatter(np.exp(-integ._fix_offsets(x, g, zero))), gt, m) for x in rec.iterates]

@@ -427,3 +427,12 @@ def test_integration_path_bench_scores_the_same_iterates_the_stopping_rule_keeps
         assert p["best"] <= p["made_stop"] + 1e-12 and p["frozen_from"] in (None, *range(2, 26))
     damped = run_path(n, mask, K, gt, "amg+damp=0.0001", 5)
     assert damped["cg_path"][0] == run_path(n, mask, K, gt, "amg", 5)["cg_path"][0]   # first system undamped
+
+
+def test_a_solver_object_is_used_as_given():
+    n, mask, _, s = sphere_ortho(H=20, W=20)
+    by_name = bilateral_integration(n, mask, pixel_size=s, solver="direct", max_iter=4)
+    obj = make_solver("direct")
+    by_object = bilateral_integration(n, mask, pixel_size=s, solver=obj, max_iter=4)
+    assert obj.setups == by_object.iterations and by_object.solver == "direct"
+    assert np.array_equal(by_name.depth[mask], by_object.depth[mask])

@@ -304,7 +304,7 @@ class BilateralIntegrator:
         gamma = gamma_img[valid]
         zp = zp_img[valid]
         system = IRLSSystem(g, c_u, c_v, g_u, g_v, gamma, zp)
-        lin = make_solver(solver, rtol=rtol)
+        lin = make_solver(solver, rtol=rtol) if isinstance(solver, str) else solver
 
         z = np.zeros(g.n) if z0 is None else np.asarray(z0, dtype=np.float64)[valid]
         wu = np.full(g.n, 0.5) if w0 is None else w0[0][valid]
@@ -420,8 +420,12 @@ def bilateral_integration(normal_map: np.ndarray, mask: np.ndarray, *, pixel_siz
     max_iter : int                   IRLS iteration limit
     tol : float                      stop when |S_i - S_{i-1}| / S_{i-1} < tol, S the stacked-system
                                      energy (module docstring)
-    solver : str                     "amg" (default), "cg-jacobi" (published baseline), "amg-jacobi"
-                                     (amg first solve, then cg-jacobi; see solvers) or "direct"
+    solver : str or solver object    "amg" (default), "cg-jacobi" (published baseline), "amg-jacobi"
+                                     (amg first solve, then cg-jacobi; see solvers) or "direct"; or an
+                                     object with ``solve(L, rhs, x0) -> (x, iterations)``, ``name`` and
+                                     ``setups`` (as :func:`stages.depth.solvers.make_solver` returns),
+                                     used as it is for every system of this integration (and of its
+                                     coarse-to-fine levels)
     rtol : float                     relative residual of each CG solve
     prior : (H, W) float or None     prior depth in the output convention (NaN = none)
     prior_weight : float >= 0        weight of the prior term (0: no prior)
