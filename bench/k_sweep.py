@@ -1,18 +1,20 @@
-"""Sweep of the completion's band limit k over a whole dataset, through the real pipeline.
+"""Sweep of one parameter (default: the completion's band limit k) over a whole dataset,
+through the real pipeline.
 
 ``bench/complete.py`` measures one person in depth (exact against fast, memory, the bulge test);
-this one asks which ``complete.k`` is best on *every* sample, by the evaluation protocol itself
-(DESIGN §4: Chamfer, P2S, normal-image error). For each k it runs
-``python -m pipeline run DATASET --set complete.k=K`` with the ``ours`` and ``linear`` variants
-only and no previews or pictures (the upstream stages come from the cache and are shared by all
-k; ``linear`` does not depend on k and is the reference), into a separate report folder, and
-reads that report's ``summary.csv``.
+this one asks which ``complete.k`` (or any ``--param STAGE.KEY``) is best on *every* sample, by
+the evaluation protocol itself (DESIGN §4: Chamfer, P2S, normal-image error). For each value it
+runs ``python -m pipeline run DATASET --set complete.k=VALUE`` with the ``ours`` and ``linear``
+variants only and no previews or pictures (the stages upstream of the parameter come from the
+cache and are shared by all values; for k, ``linear`` does not depend on the value and is the
+reference), into a separate report folder, and reads that report's ``summary.csv``.
 
     .venv/bin/python -m bench.k_sweep [--dataset synthetic] [--k 200 400 1000] [-j 2]
+    .venv/bin/python -m bench.k_sweep --param depth.prior_weight --k 0 0.01 0.1 --name prior_sweep
 
-Prints a table (k, mean and median of each metric over the samples, the number of samples for
-which this k gives the lowest Chamfer, wall seconds of the run) and writes
-``bench/results/k_sweep.json`` (one record per k and variant, with the per-sample values).
+Prints a table (value, mean and median of each metric over the samples, the number of samples
+for which this value gives the lowest Chamfer, wall seconds of the run) and writes
+``bench/results/<name>.json`` (one record per value and variant, with the per-sample values).
 The runs leave their entries in the cache; ``python -m pipeline gc`` after the next default run
 drops them.
 """
@@ -34,17 +36,17 @@ ROOT = Path(__file__).resolve().parents[1]
 METRICS = ("chamfer_cm", "p2s_cm", "normal")
 
 
-def run_k(dataset: str, k: int, jobs: int, reports: Path) -> tuple[dict[str, dict[str, dict[str, float]]], float]:
-    """One pipeline run at ``complete.k = k``; -> ({variant: {sample: {metric: value}}}, seconds)."""
+def run_k(dataset: str, k, jobs: int, reports: Path, param: str = "complete.k") -> tuple[dict[str, dict[str, dict[str, float]]], float]:
+    """One pipeline run at ``param = k``; -> ({variant: {sample: {metric: value}}}, seconds)."""
     cmd = [sys.executable, "-m", "pipeline", "run", dataset, "-j", str(jobs), "--reports", str(reports),
-           "--set", f"complete.k={k}", "--set", "complete.variants=ours,linear",
+           "--set", f"{param}={k}", "--set", "complete.variants=ours,linear",
            "--set", "evaluate.variants=ours,linear", "--set", "complete.preview=false",
            "--set", "evaluate.pictures=false"]
     t = time.perf_counter()
     proc = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True)
     seconds = time.perf_counter() - t
     if proc.returncode != 0:
-        raise SystemExit(f"pipeline run at k={k} failed (exit {proc.returncode}):\n{proc.stdout[-3000:]}\n{proc.stderr[-3000:]}")
+        raise SystemExit(f"pipeline run at {param}={k} failed (exit {proc.returncode}):\n{proc.stdout[-3000:]}\n{proc.stderr[-3000:]}")
     out: dict[str, dict[str, dict[str, float]]] = {}
     with open(reports / dataset / "summary.csv", newline="") as fh:
         for row in csv.DictReader(fh):
@@ -55,15 +57,17 @@ def run_k(dataset: str, k: int, jobs: int, reports: Path) -> tuple[dict[str, dic
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--dataset", default="synthetic")
-    ap.add_argument("--k", type=int, nargs="+", default=[200, 400, 1000])
+    ap.add_argument("--param", default="complete.k", help="the swept parameter, STAGE.KEY")
+    ap.add_argument("--k", type=float, nargs="+", default=[200, 400, 1000], help="its values")
     ap.add_argument("-j", "--jobs", type=int, default=2)
     ap.add_argument("--name", default="k_sweep")
     args = ap.parse_args()
+    args.k = [int(v) if float(v).is_integer() and args.param == "complete.k" else v for v in args.k]
     runs = {}
     with tempfile.TemporaryDirectory(prefix="k_sweep_") as tmp:
         for k in args.k:
-            runs[k] = run_k(args.dataset, k, args.jobs, Path(tmp) / f"k{k}")
-            print(f"k = {k}: {runs[k][1]:.0f} s", flush=True)
+            runs[k] = run_k(args.dataset, k, args.jobs, Path(tmp) / f"k{k}", args.param)
+            print(f"{args.param} = {k}: {runs[k][1]:.0f} s", flush=True)
     samples = sorted(runs[args.k[0]][0]["ours"])
     chamfer = np.array([[runs[k][0]["ours"][s]["chamfer_cm"] for s in samples] for k in args.k])
     wins = np.bincount(np.argmin(chamfer, axis=0), minlength=len(args.k))
@@ -71,7 +75,7 @@ def main() -> None:
     for i, k in enumerate(args.k):
         for variant in ("ours", "linear"):
             per = runs[k][0][variant]
-            r = dict(case=args.dataset, method=variant, k=k, seconds=runs[k][1] if variant == "ours" else None,
+            r = dict(case=args.dataset, method=variant, param=args.param, k=k, seconds=runs[k][1] if variant == "ours" else None,
                      samples=len(per), best_chamfer_samples=int(wins[i]) if variant == "ours" else None,
                      per_sample={s: per[s] for s in samples})
             for m in METRICS:
@@ -80,8 +84,8 @@ def main() -> None:
             rec.append(r)
     cols = ("method", "k", "samples", "chamfer_cm_mean", "chamfer_cm_median", "p2s_cm_mean", "p2s_cm_median",
             "normal_mean", "normal_median", "best_chamfer_samples", "seconds")
-    print_table(rec, cols, title=f"complete.k sweep on {args.dataset} (DESIGN §4 metrics; linear does not depend on k)")
-    write_results(args.name, rec, extra={"k": args.k})
+    print_table(rec, cols, title=f"{args.param} sweep on {args.dataset} (column k = its value; DESIGN §4 metrics)")
+    write_results(args.name, rec, extra={"param": args.param, "values": args.k})
 
 
 if __name__ == "__main__":

@@ -45,7 +45,12 @@ class DepthParams:
     solver : "amg" (fast default), "cg-jacobi" (published baseline), "amg-jacobi" (amg first solve, then
              the baseline's: its DiLiGenT figures, a little faster) or "direct" (small inputs)
     rtol : relative residual of each linear solve
-    prior_weight : weight of the prior depth term (reads prior_*.exr when > 0)
+    prior_weight : weight of the prior depth term (reads prior_*.exr when > 0). Off by default: the
+                   bundled prior is the *naked* body, ~2.3 cm inside the clothes of p00_skirt, and
+                   every weight tried pulls the surface onto it (``bench/k_sweep.py --param
+                   depth.prior_weight``: ``ours`` Chamfer 2.41 / 2.65 / 2.85 cm at 1e-3 / 1e-2 / 1e-1
+                   against 0.652 at 0; on p00_skirt's back map the offset-aligned depth error
+                   improves from 20.1 to 12.6 mm at 1e-5, but the front's worsens from 5.2 to 6.7)
     nonpositive : "clamp" normals that face away from the camera (counted in log.json) or "raise"
     clamp_nz : the facing component a clamped normal gets
     perspective : perspective coefficients, "bini" (the reference implementation's) or "exact"
