@@ -57,6 +57,15 @@ def test_list_params_take_a_yaml_list_or_comma_separated_words():
         load_config(stages, None, ["complete.variants=3"])
 
 
+def test_float_params_take_exponents_without_a_dot():
+    from pipeline.stage import STAGE_MODULES
+    stages = load_stages(STAGE_MODULES)
+    assert load_config(stages, None, ["depth.prior_weight=1e-5"])["depth"].prior_weight == 1e-5
+    assert load_config(stages, None, ["depth.prior_weight=2.5E-3"])["depth"].prior_weight == 2.5e-3
+    with pytest.raises(ConfigError, match="depth.prior_weight: expected a number, got 'abc'"):
+        load_config(stages, None, ["depth.prior_weight=abc"])
+
+
 def test_config_file_unknown_section_and_key(tmp_path):
     stages = load_stages(MODULES)
     f = tmp_path / "params.yaml"
