@@ -45,12 +45,15 @@ class DepthParams:
     solver : "amg" (fast default), "cg-jacobi" (published baseline), "amg-jacobi" (amg first solve, then
              the baseline's: its DiLiGenT figures, a little faster) or "direct" (small inputs)
     rtol : relative residual of each linear solve
-    prior_weight : weight of the prior depth term (reads prior_*.exr when > 0). Off by default: the
-                   bundled prior is the *naked* body, ~2.3 cm inside the clothes of p00_skirt, and
-                   every weight tried pulls the surface onto it (``bench/k_sweep.py --param
-                   depth.prior_weight``: ``ours`` Chamfer 2.41 / 2.65 / 2.85 cm at 1e-3 / 1e-2 / 1e-1
-                   against 0.652 at 0; on p00_skirt's back map the offset-aligned depth error
-                   improves from 20.1 to 12.6 mm at 1e-5, but the front's worsens from 5.2 to 6.7)
+    prior_weight : weight of the prior depth term (reads prior_*.exr when > 0). Off by default. The
+                   bundled prior is the *naked* body (~2.3 cm inside the clothes of p00_skirt), and
+                   ``bench/k_sweep.py --param depth.prior_weight`` on the 8 people at 512^2 gives
+                   ``ours`` Chamfer mean / median 0.652 / 0.573 cm at 0, 0.624 / 0.586 at 1e-6,
+                   0.622 / 0.579 at 2e-6, 0.530 / 0.570 at 3e-6, 0.569 / 0.582 at 5e-6, 0.690 /
+                   0.646 at 1e-5 and 2.4-2.8 cm at 1e-3..1e-1. A tiny weight repairs
+                   BiNI's offsets across occlusions (p05_walk_skirt 1.67 -> 0.78 cm at 3e-6) but
+                   pulls well-integrated people onto the body (p01_dress 0.21 -> 0.39 cm), the
+                   curve is not monotone, and the medians barely move, so it is not a default
     nonpositive : "clamp" normals that face away from the camera (counted in log.json) or "raise"
     clamp_nz : the facing component a clamped normal gets
     perspective : perspective coefficients, "bini" (the reference implementation's) or "exact"
