@@ -69,6 +69,8 @@ stages:
     - stages/depth/__init__.py
     - stages/depth/bini.py
     - stages/depth/grid.py
+    - stages/depth/jacobi_pcg.c
+    - stages/depth/native.py
     - stages/depth/reference.py
     - stages/depth/solvers.py
     - stages/depth/stage.py

@@ -385,8 +385,9 @@ def test_back_views_agree_and_the_front_integrator_is_reused():
 
 
 def test_amg_jacobi_is_amg_first_then_the_baseline():
-    """``amg-jacobi``: its first system is solved exactly as ``amg`` does, every later one exactly
-    as ``cg-jacobi`` does; on a small problem its depth is the baseline's to 1e-3 of the range."""
+    """``amg-jacobi``: its first system is solved exactly as ``amg`` does, every later one as
+    ``cg-jacobi`` does (by the compiled kernel: the same iterations, equal to rounding); on a small
+    problem its depth is the baseline's to 1e-3 of the range."""
     from stages.depth.solvers import AMGCG, CGJacobi
     from stages.depth.system import IRLSSystem
     from stages.depth.grid import pixel_graph
@@ -401,7 +402,8 @@ def test_amg_jacobi_is_amg_first_then_the_baseline():
     L2, rhs2 = sysm.assemble(rng.uniform(0.05, 0.95, 2 * g.n))
     x2, it2 = hyb.solve(L2, rhs2, x1)
     xj, itj = CGJacobi().solve(L2, rhs2, x1)
-    assert np.array_equal(x2, xj) and it2 == itj and hyb.setups == 1 and hyb.name == "amg-jacobi"
+    assert it2 == itj and hyb.setups == 1 and hyb.name == "amg-jacobi"
+    assert np.max(np.abs(x2 - xj)) <= 1e-9 * np.max(np.abs(xj))
     n, mask, z, ramp = ramp_scene(48, 48)
     a = bilateral_integration(n, mask, solver="cg-jacobi")
     b = bilateral_integration(n, mask, solver="amg-jacobi")

@@ -36,3 +36,20 @@ def test_bear_cg_jacobi_reproduces_published():
     exact = bilateral_integration(n, m, K=K, k=2.0, max_iter=100, tol=1e-4, solver="cg-jacobi",
                                   nonpositive="clamp", perspective="exact")
     assert made_scaled(exact.depth, gt, m) > 1.1 * made
+
+
+@pytest.mark.skipif(DATA is None, reason="DiLiGenT data not found at ../shared/data/diligent")
+def test_bear_compiled_kernel_follows_the_baselines_path():
+    """``cg-jacobi-c`` is the baseline's iteration compiled: on bear, the most sensitive path, it
+    takes the same IRLS and CG iteration counts and lands on the same MADE."""
+    from bench.integration import load_diligent, made_scaled
+    from stages.depth import bilateral_integration, make_solver
+    n, m, K, gt = load_diligent(DATA / "bear")
+    kw = dict(K=K, k=2.0, max_iter=100, tol=1e-4, nonpositive="clamp")
+    base = bilateral_integration(n, m, solver="cg-jacobi", **kw)
+    fast = make_solver("cg-jacobi-c", threads=2)
+    r = bilateral_integration(n, m, solver=fast, **kw)
+    if fast.kernel != "c":
+        pytest.skip("no C compiler: the compiled kernel cannot be built")
+    assert np.array_equal(r.linear_iterations, base.linear_iterations)
+    assert abs(made_scaled(r.depth, gt, m) - made_scaled(base.depth, gt, m)) < 1e-4

@@ -12,6 +12,20 @@ Solvers (``make_solver(name)``):
     The published behaviour (Cao et al. 2022): Jacobi-preconditioned conjugate gradients, warm
     started from the previous IRLS iterate, ``rtol = 1e-3``, at most 5000 iterations. The
     baseline.
+``cg-jacobi-c``
+    The same iteration as ``cg-jacobi``, operation for operation, run by a compiled kernel
+    (``jacobi_pcg.c``, built on first use by :mod:`stages.depth.native`; without a C compiler it
+    falls back to the Python loop, with a warning): the matrix is read as five coefficients per
+    row (the pattern is the 5-point stencil), an iteration is three passes over memory instead of
+    about ten, and it may use several threads (``threads``, default ``OMP_NUM_THREADS`` or the
+    usable cores; POSIX threads started and joined by each call, so forked tasks are safe). Only
+    the dot products are summed in another order, so it lands on the baseline's numbers: DiLiGenT
+    bear 0.3339, cat 0.0742, buddha 1.0971, pot2 0.2198 mm with the same IRLS and CG iteration
+    counts, person 512^2 12.92 mm. Its speed is bounded by memory traffic, not arithmetic: on the
+    2-core development machine ~175 us per CG iteration on a 40k-row system with one thread (the
+    Python loop ~360-430 us: one scipy CSR product ~150 us plus eight numpy passes), ~105 us with
+    two, i.e. 1.9-2.2x faster than the baseline end to end on one thread and 2.6-4.6x on two
+    (``bench/integration.py``), not more.
 ``amg``  (the default)
     Conjugate gradients preconditioned by one symmetric V-cycle of smoothed-aggregation
     algebraic multigrid (pyamg; symmetric Gauss-Seidel smoothing, so the preconditioner is
@@ -40,7 +54,7 @@ Solvers (``make_solver(name)``):
     baseline (0.334, 0.074). Only the later loose Jacobi solves matter: "Jacobi first, then amg"
     lands where amg does, "amg first, then Jacobi" where the baseline does (bear 0.283, cat 0.0743,
     buddha 1.096, pot2 0.2196, person 512^2 12.92 mm). It saves the first, longest Jacobi solve
-    only: ~1.3-2x faster than ``cg-jacobi`` on DiLiGenT, about as slow on the person. Cheaper
+    only (~10-35 % of the CG iterations); the later ones run on ``cg-jacobi-c``'s compiled kernel. Cheaper
     "smoothing-only" later solves were measured and rejected (``bench/integration.py`` notes):
     fixed Gauss-Seidel / Chebyshev sweeps and capped CG (20, 50 its) make the IRLS wander
     (bear 0.68-1.19 mm); truncated V-cycles and an AMG solve with its coarse-space part
@@ -66,7 +80,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import scipy.sparse as sp
 
-SOLVERS = ("amg", "cg-jacobi", "amg-jacobi", "direct")
+SOLVERS = ("amg", "cg-jacobi", "cg-jacobi-c", "amg-jacobi", "direct")
 DEFAULT_SOLVER = "amg"
 
 
@@ -131,15 +145,53 @@ class CGJacobi:
 
 
 @dataclass
+class CGJacobiC:
+    """``cg-jacobi``'s iteration run by the compiled kernel (:mod:`stages.depth.native`); see the module docstring.
+
+    ``threads`` defaults to :func:`stages.depth.native.default_threads` at each solve; systems
+    under ``min_rows_per_thread`` rows per thread use fewer threads. ``kernel`` says what ran the
+    last solve: ``"c"``, or ``"python"`` (no compiler, or a matrix without the 5-point form).
+    """
+
+    rtol: float = 1e-3
+    maxiter: int = 5000
+    threads: int | None = None
+    min_rows_per_thread: int = 10000
+    name: str = "cg-jacobi-c"
+    setups: int = 0
+    kernel: str = ""
+    _st: object = field(default=None, repr=False)
+
+    def solve(self, L: sp.csr_matrix, rhs: np.ndarray, x0: np.ndarray) -> tuple[np.ndarray, int]:
+        from . import native
+
+        fn = native.load()
+        if fn is not None and L.dtype == np.float64:
+            L = _int32(L)
+            if self._st is None or self._st.indices is not L.indices:
+                self._st = native.Stencil5(L)
+            coeffs = self._st.coefficients(L) if self._st.ok else None
+            if coeffs is not None:
+                threads = self.threads or native.default_threads()
+                threads = max(1, min(threads, L.shape[0] // self.min_rows_per_thread))
+                self.kernel = "c"
+                return native.jacobi_pcg5(fn, self._st, coeffs, rhs, x0, self.rtol, self.maxiter, threads)
+        self.kernel = "python"
+        return CGJacobi(rtol=self.rtol, maxiter=self.maxiter).solve(L, rhs, x0)
+
+
+@dataclass
 class AMGThenJacobi:
     """``amg`` for the first system, ``cg-jacobi`` for every later one; see the module docstring."""
 
     rtol: float = 1e-3
     maxiter: int = 5000
+    threads: int | None = None
     name: str = "amg-jacobi"
     setups: int = 0
     calls: int = 0
     _amg: object = field(default=None, repr=False)
+    _jacobi: object = field(default=None, repr=False)
 
     def solve(self, L: sp.csr_matrix, rhs: np.ndarray, x0: np.ndarray) -> tuple[np.ndarray, int]:
         self.calls += 1
@@ -148,7 +200,9 @@ class AMGThenJacobi:
             x, it = self._amg.solve(L, rhs, x0)
             self.setups = self._amg.setups
             return x, it
-        return CGJacobi(rtol=self.rtol, maxiter=self.maxiter).solve(L, rhs, x0)
+        if self._jacobi is None:
+            self._jacobi = CGJacobiC(rtol=self.rtol, maxiter=self.maxiter, threads=self.threads)
+        return self._jacobi.solve(L, rhs, x0)
 
 
 @dataclass
@@ -291,6 +345,8 @@ def make_solver(name: str, rtol: float = 1e-3, **options):
         return CGJacobi(rtol=rtol, **options)
     if name == "amg":
         return AMGCG(rtol=rtol, **options)
+    if name == "cg-jacobi-c":
+        return CGJacobiC(rtol=rtol, **options)
     if name == "amg-jacobi":
         return AMGThenJacobi(rtol=rtol, **options)
     if name == "direct":

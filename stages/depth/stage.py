@@ -42,8 +42,10 @@ class DepthParams:
 
     k : sigmoid sharpness of the bilateral weights (0 = plain least squares)
     max_iter, tol : IRLS limit and relative-energy stop
-    solver : "amg" (fast default), "cg-jacobi" (published baseline), "amg-jacobi" (amg first solve, then
-             the baseline's: its DiLiGenT figures, a little faster) or "direct" (small inputs)
+    solver : "amg" (fast default), "cg-jacobi" (published baseline), "cg-jacobi-c" (the baseline's
+             iteration in compiled C, threaded: the same numbers, 2-3x faster), "amg-jacobi" (amg
+             first solve, then the baseline's, compiled: its DiLiGenT figures, fastest of the
+             faithful ones) or "direct" (small inputs)
     rtol : relative residual of each linear solve
     prior_weight : weight of the prior depth term (reads prior_*.exr when > 0). Off by default. The
                    bundled prior is the *naked* body (~2.3 cm inside the clothes of p00_skirt), and
@@ -63,7 +65,7 @@ class DepthParams:
     k: float = 2.0
     max_iter: int = 100
     tol: float = 1e-4
-    solver: Literal["amg", "cg-jacobi", "amg-jacobi", "direct"] = DEFAULT_SOLVER
+    solver: Literal["amg", "cg-jacobi", "cg-jacobi-c", "amg-jacobi", "direct"] = DEFAULT_SOLVER
     rtol: float = 1e-3
     prior_weight: float = 0.0
     nonpositive: Literal["clamp", "raise"] = "clamp"
