@@ -1,5 +1,7 @@
-"""Benchmark of bilateral normal integration: solvers ``cg-jacobi`` (baseline), ``amg`` (default) and
-``amg-jacobi`` (amg first solve, then the baseline's; see :mod:`stages.depth.solvers`), in one run.
+"""Benchmark of bilateral normal integration: solvers ``cg-jacobi`` (baseline), ``amg`` (default),
+``cg-jacobi-c`` (the baseline's iteration, compiled) and ``amg-jacobi`` (amg first solve, then the
+baseline's, compiled; see :mod:`stages.depth.solvers`), in one run. ``NAME@2`` is that solver with
+two threads (the compiled kernel's; everything else keeps one).
 
 Cases: the DiLiGenT objects of ``--data`` (default ``../shared/data/diligent``; perspective, K.txt;
 MADE as the data README computes it: median-ratio scaling, then mean |error| in mm) and the
@@ -36,7 +38,7 @@ import numpy as np
 from bench.common import print_table, write_results
 
 ROOT = Path(__file__).resolve().parents[1]
-SOLVERS = ("cg-jacobi", "amg", "amg-jacobi")
+SOLVERS = ("cg-jacobi", "amg", "cg-jacobi-c", "cg-jacobi-c@2", "amg-jacobi", "amg-jacobi@2")
 PUBLISHED = {"bear": 0.334, "buddha": 1.098, "cat": 0.074, "pot2": 0.220}   # ../shared/data/README.md
 
 
@@ -67,6 +69,13 @@ def person(size: int):
     mesh = load_mesh(ROOT / "data/synthetic/meshes/p00_skirt.ply")
     cam = Camera.look_from_front(size, size, mesh.V.min(0), mesh.V.max(0))
     return render(mesh.V, mesh.F, cam), cam
+
+
+def solver_for(method: str):
+    """A fresh solver for a method name: a solver of ``stages.depth``, ``NAME@T`` for T threads."""
+    from stages.depth import make_solver
+    name, _, threads = method.partition("@")
+    return make_solver(name, threads=int(threads)) if threads else make_solver(name)
 
 
 def _loadavg() -> list[float]:
@@ -106,13 +115,14 @@ def main() -> None:
     warm = np.zeros((32, 32, 3))
     warm[..., 2] = 1.0
     for s in SOLVERS:
-        bilateral_integration(warm, np.ones((32, 32), bool), solver=s)
+        bilateral_integration(warm, np.ones((32, 32), bool), solver=solver_for(s))
     data = Path(args.data)
     if data.is_dir() and not args.skip_diligent:
         for obj in sorted(p for p in data.iterdir() if (p / "normal_map.png").is_file()):
             n, m, K, gt = load_diligent(obj)
-            runs = _timed(lambda s: bilateral_integration(n, m, K=K, k=2.0, max_iter=100, tol=1e-4, solver=s,
-                                                          nonpositive="clamp"), SOLVERS, max(1, args.repeat - 1))
+            runs = _timed(lambda s: bilateral_integration(n, m, K=K, k=2.0, max_iter=100, tol=1e-4,
+                                                          solver=solver_for(s), nonpositive="clamp"),
+                          SOLVERS, max(1, args.repeat - 1))
             for s, (best, allt, r) in runs.items():
                 rec.append(dict(case=obj.name, method=s, pixels=int(m.sum()), iterations=r.iterations,
                                 linear_iterations=int(r.linear_iterations.sum()), seconds=best, seconds_all=allt,
@@ -126,12 +136,12 @@ def main() -> None:
             methods = SOLVERS + ("amg+c2f",)
 
             def both(method):
-                solver, c2f = (method.split("+")[0], 2 if method.endswith("c2f") else 0)
-                kw = dict(pixel_size=cam.pixel_size, k=2.0, max_iter=100, tol=1e-4, solver=solver,
-                          nonpositive="clamp", coarse_to_fine=c2f)
+                name, c2f = method.split("+")[0], (2 if method.endswith("c2f") else 0)
+                kw = dict(k=2.0, max_iter=100, tol=1e-4, nonpositive="clamp", coarse_to_fine=c2f)
                 integ = BilateralIntegrator(R.mask, pixel_size=cam.pixel_size)   # as the depth stage does
-                kw.pop("pixel_size")
-                return integ.integrate(R.normal_front, **kw), integrate_back(R.normal_back, R.mask, integrator=integ, **kw)
+                # a fresh solver per map, as the stage's solver name gives (solvers keep state)
+                return (integ.integrate(R.normal_front, solver=solver_for(name), **kw),
+                        integrate_back(R.normal_back, R.mask, integrator=integ, solver=solver_for(name), **kw))
 
             runs = _timed(both, methods, args.repeat if size <= 512 else 1)
             for s, (best, allt, (rf, rb)) in runs.items():
