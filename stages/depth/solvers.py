@@ -54,11 +54,12 @@ Solvers (``make_solver(name)``):
     baseline (0.334, 0.074). Only the later loose Jacobi solves matter: "Jacobi first, then amg"
     lands where amg does, "amg first, then Jacobi" where the baseline does (bear 0.283, cat 0.0743,
     buddha 1.096, pot2 0.2196, person 512^2 12.92 mm). It saves the first, longest Jacobi solve
-    only (~10-35 % of the CG iterations); the later ones run on ``cg-jacobi-c``'s compiled kernel. Cheaper
-    "smoothing-only" later solves were measured and rejected (``bench/integration.py`` notes):
-    fixed Gauss-Seidel / Chebyshev sweeps and capped CG (20, 50 its) make the IRLS wander
-    (bear 0.68-1.19 mm); truncated V-cycles and an AMG solve with its coarse-space part
-    removed land anywhere from 0.11 to 0.42 mm on bear depending on details.
+    only (~10-35 % of the CG iterations); the later ones run on ``cg-jacobi-c``'s compiled
+    kernel, and the AMG set-up costs about what it saves. Cheaper "smoothing-only" later solves
+    were measured and rejected (``bench/integration.py`` notes): fixed Gauss-Seidel / Chebyshev
+    sweeps and capped CG (20, 50 its) make the IRLS wander (bear 0.68-1.19 mm); truncated
+    V-cycles and an AMG solve with its coarse-space part removed land anywhere from 0.11 to
+    0.42 mm on bear depending on details.
     Where the paths end (``bench/integration_path.py``: the stopping rule off, every iterate
     scored): on bear the baseline's MADE passes 0.082 mm at iteration 3 and settles at 0.334 by
     iteration 7; from iteration 26 on its warm start meets ``rtol`` and CG does not iterate at
@@ -150,7 +151,8 @@ class CGJacobiC:
 
     ``threads`` defaults to :func:`stages.depth.native.default_threads` at each solve; systems
     under ``min_rows_per_thread`` rows per thread use fewer threads. ``kernel`` says what ran the
-    last solve: ``"c"``, or ``"python"`` (no compiler, or a matrix without the 5-point form).
+    last solve: ``"c"``, or ``"python"`` (no compiler, or a matrix that is not a float64
+    symmetric 5-point one).
     """
 
     rtol: float = 1e-3

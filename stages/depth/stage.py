@@ -43,9 +43,9 @@ class DepthParams:
     k : sigmoid sharpness of the bilateral weights (0 = plain least squares)
     max_iter, tol : IRLS limit and relative-energy stop
     solver : "amg" (fast default), "cg-jacobi" (published baseline), "cg-jacobi-c" (the baseline's
-             iteration in compiled C, threaded: the same numbers, 2-3x faster), "amg-jacobi" (amg
-             first solve, then the baseline's, compiled: its DiLiGenT figures, fastest of the
-             faithful ones) or "direct" (small inputs)
+             iteration in compiled C: the same numbers, ~2x faster on one thread, 2.6-4.6x on
+             two), "amg-jacobi" (amg first solve, then the baseline's, compiled: the published
+             DiLiGenT figures or better) or "direct" (small inputs)
     rtol : relative residual of each linear solve
     prior_weight : weight of the prior depth term (reads prior_*.exr when > 0). Off by default. The
                    bundled prior is the *naked* body (~2.3 cm inside the clothes of p00_skirt), and
