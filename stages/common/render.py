@@ -77,8 +77,6 @@ def _mul(P: np.ndarray, M: np.ndarray) -> np.ndarray:
     return P[:, 0:1] * M[:, 0] + P[:, 1:2] * M[:, 1] + P[:, 2:3] * M[:, 2]
 
 
-
-
 def vertex_normals(V: np.ndarray, F: np.ndarray) -> np.ndarray:
     """Area-weighted vertex normals (sum of the incident faces' cross products, normalised).
 

@@ -420,8 +420,9 @@ def bilateral_integration(normal_map: np.ndarray, mask: np.ndarray, *, pixel_siz
     max_iter : int                   IRLS iteration limit
     tol : float                      stop when |S_i - S_{i-1}| / S_{i-1} < tol, S the stacked-system
                                      energy (module docstring)
-    solver : str or solver object    "amg" (default), "cg-jacobi" (published baseline), "amg-jacobi"
-                                     (amg first solve, then cg-jacobi; see solvers) or "direct"; or an
+    solver : str or solver object    "amg" (default), "cg-jacobi" (published baseline), "cg-jacobi-c"
+                                     (the same, compiled), "amg-jacobi" (amg first solve, then
+                                     cg-jacobi; see solvers) or "direct"; or an
                                      object with ``solve(L, rhs, x0) -> (x, iterations)``, ``name`` and
                                      ``setups`` (as :func:`stages.depth.solvers.make_solver` returns),
                                      used as it is for every system of this integration (and of its

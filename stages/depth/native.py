@@ -145,11 +145,12 @@ class Stencil5:
         return dg, rt, dw, uc
 
 
-def jacobi_pcg5(fn, st: Stencil5, coeffs, b: np.ndarray, x0: np.ndarray, rtol: float, maxiter: int,
-                threads: int) -> tuple[np.ndarray, int]:
-    """Run the compiled kernel on one system; same contract as :func:`stages.depth.solvers.pcg`."""
+def jacobi_pcg5(fn, st: Stencil5, coeffs, inv: np.ndarray, b: np.ndarray, x0: np.ndarray, rtol: float,
+                maxiter: int, threads: int) -> tuple[np.ndarray, int]:
+    """Run the compiled kernel on one system (``inv``: the (n,) Jacobi preconditioner, float64);
+    same contract as :func:`stages.depth.solvers.pcg`."""
     dg, rt, dw, uc = coeffs
-    inv = 1.0 / np.maximum(dg, 1e-5)
+    inv = np.ascontiguousarray(inv, dtype=np.float64)
     x = np.array(x0, dtype=np.float64, copy=True)
     b = np.ascontiguousarray(b, dtype=np.float64)
     work = np.empty(3 * st.n + 2)

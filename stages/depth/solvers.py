@@ -131,6 +131,11 @@ def pcg(A: sp.csr_matrix, b: np.ndarray, x0: np.ndarray, precond, rtol: float, m
     return x, it
 
 
+def jacobi_inverse(diag: np.ndarray) -> np.ndarray:
+    """(n,) the Jacobi preconditioner ``1 / max(diag, 1e-5)`` of ``cg-jacobi`` (and its compiled kernel)."""
+    return 1.0 / np.maximum(diag, 1e-5)
+
+
 @dataclass
 class CGJacobi:
     """Jacobi-preconditioned CG per system; see the module docstring."""
@@ -141,7 +146,7 @@ class CGJacobi:
     setups: int = 0
 
     def solve(self, L: sp.csr_matrix, rhs: np.ndarray, x0: np.ndarray) -> tuple[np.ndarray, int]:
-        d = 1.0 / np.maximum(L.diagonal(), 1e-5)
+        d = jacobi_inverse(L.diagonal())
         return pcg(L, rhs, x0, lambda r: d * r, self.rtol, self.maxiter)
 
 
@@ -177,7 +182,8 @@ class CGJacobiC:
                 threads = self.threads or native.default_threads()
                 threads = max(1, min(threads, L.shape[0] // self.min_rows_per_thread))
                 self.kernel = "c"
-                return native.jacobi_pcg5(fn, self._st, coeffs, rhs, x0, self.rtol, self.maxiter, threads)
+                return native.jacobi_pcg5(fn, self._st, coeffs, jacobi_inverse(coeffs[0]), rhs, x0, self.rtol,
+                                          self.maxiter, threads)
         self.kernel = "python"
         return CGJacobi(rtol=self.rtol, maxiter=self.maxiter).solve(L, rhs, x0)
 
