@@ -19,6 +19,10 @@ one subject gives 3 samples ``<subject>_000``, ``<subject>_120``, ``<subject>_24
            +Z (front, towards the camera)
 
 ``pose.txt`` is used when both lists exist (the ``subset`` argument picks one explicitly).
+Subject names become sample names as :func:`data.adapters.unique_names` makes them (letters of
+any script kept, clashes told apart by ``-2``, ...). The dataset's name is ``cape`` for the
+default folder and list, else a slug plus a hash of the resolved folder (and subset), as
+:mod:`data.adapters` describes.
 """
 from __future__ import annotations
 
@@ -27,7 +31,7 @@ from pathlib import Path
 from pipeline.errors import InputError
 from pipeline.stage import Sample
 
-from .adapters import Adapter, slug
+from .adapters import Adapter, unique_names
 
 YAWS = (0, 120, 240)
 SUBJECT_LISTS = ("pose.txt", "all.txt")
@@ -71,7 +75,8 @@ class CapeAdapter(Adapter):
         default = Path(__file__).resolve().parent / "cape"
         if spec is None:
             spec = "cape" if self.root.resolve() == default else f"cape:{self.root}"
-        super().__init__(spec)
+        identity = f"cape:{self.root.resolve()}" + (f"#{subset}" if subset else "")
+        super().__init__(spec, "cape" if self.root.resolve() == default and subset is None else identity)
 
     def subject_list(self) -> Path:
         """The subject list file to read (see the class docstring)."""
@@ -96,15 +101,10 @@ class CapeAdapter(Adapter):
     def samples(self) -> list[Sample]:
         """3 samples per listed subject, ``Sample(files={"scan", "body"}, extra={yaw_deg, up, front})``."""
         out: list[Sample] = []
-        seen: dict[str, str] = {}
-        lst = self.subject_list()
-        for subject in read_subject_list(lst):
+        subjects = read_subject_list(self.subject_list())
+        for subject, base in zip(subjects, unique_names(subjects)):
             scan = self._mesh("scans", subject, "scan")
             body = self._mesh("smpl", subject, "SMPL body fit")
-            base = slug(subject)
-            if base in seen:
-                raise InputError(lst, f"subjects {seen[base]!r} and {subject!r} would share the sample name {base!r}")
-            seen[base] = subject
             for yaw in YAWS:
                 out.append(Sample(dataset=self.spec, name=f"{base}_{yaw:03d}",
                                   files={"scan": str(scan.resolve()), "body": str(body.resolve())},

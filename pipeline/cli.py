@@ -82,11 +82,7 @@ def _setup(args: argparse.Namespace) -> tuple[dict, dict, Any, list, Cache]:
     adapter = open_dataset(args.dataset)
     samples = adapter.samples()
     if getattr(args, "only", None):
-        names = {s.name for s in samples}
-        unknown = [o for o in args.only if o not in names]
-        if unknown:
-            raise PipelineError(f"--only: unknown sample(s) {unknown} in {args.dataset}; samples are {sorted(names)}")
-        samples = [s for s in samples if s.name in args.only]
+        samples = adapter.select(args.only, samples)
     return stages, params, adapter, samples, Cache(args.cache)
 
 

@@ -101,11 +101,11 @@ def test_missing_and_empty_folders(tmp_path):
         open_dataset(f"images:{tmp_path}").samples()
 
 
-def test_duplicate_sample_names(tmp_path):
+def test_duplicate_sample_names_get_a_suffix(tmp_path):
     _mesh(tmp_path / "a.ply")
     _mesh(tmp_path / "a.obj")
-    with pytest.raises(InputError, match="two samples would be named 'a'"):
-        open_dataset(f"meshes:{tmp_path}").samples()
+    names = {s.name: s.files["scan"] for s in open_dataset(f"meshes:{tmp_path}").samples()}
+    assert names == {"a": str((tmp_path / "a.obj").resolve()), "a-2": str((tmp_path / "a.ply").resolve())}
 
 
 def test_synthetic_points_at_bundled_folder():
@@ -129,3 +129,4 @@ def test_slug():
     assert slug("meshes:/a b/c") == "meshes-a-b-c"
     assert slug("synthetic") == "synthetic"
     assert slug("::") == "dataset"
+    assert slug("my scan é") == "my-scan-é" and slug("人") == "人" and slug("!!", "sample") == "sample"
