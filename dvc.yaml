@@ -16,6 +16,7 @@ stages:
     - stages/common/meshcheck.py
     - stages/common/render.py
     - stages/prepare/__init__.py
+    - stages/prepare/checks.py
     - stages/prepare/stage.py
     - data/synthetic/meshes
     params:

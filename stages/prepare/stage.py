@@ -4,6 +4,10 @@ Mesh samples (``Sample.files["scan"]``, datasets ``synthetic`` / ``meshes:`` / `
 
     scan (any units, any frame) --scale--> world frame, metres --> gt.ply
     body prior (optional)       --scale--> world frame, metres --> body.ply
+    checks: scan and body 0.3-3 m tall along 'up' after the scale (else an error that names
+            dataset.json's 'scale'); the scan's topology --> sample.json
+            {"gt": {"watertight", "height_m", "components", "boundary_edges", "nonmanifold_edges"}}
+            and a warning line in the task log when it is not watertight
     camera: Camera.look_from_front framing the scan (orthographic), or a pinhole camera
             on the front axis at the distance that fits the person into fov_deg (perspective)
     render of the scan --> mask.png (ray hits), image.png (Lambertian, vertex colours if any)
@@ -11,13 +15,19 @@ Mesh samples (``Sample.files["scan"]``, datasets ``synthetic`` / ``meshes:`` / `
 Image samples (``Sample.files["image"]``, dataset ``images:``), kept at their own resolution::
 
     NAME.png                    --> image.png (RGB uint8)
-    NAME_mask.png or alpha      --> mask.png  (an empty mask is an error)
+    mask.png, the first of      1. NAME_mask.png            (an explicit mask always wins)
+                                2. the image's alpha        (unless fully opaque: no silhouette)
+                                3. the front map's alpha, 4. the back map's alpha
+                                an empty mask is an error; it is the silhouette of the image
+                                and of both maps (a map's own alpha only says where it holds data)
     camera.json: orthographic, identity world_to_camera, pixel size 2 / H, so the image is
                  2.0 units high and centred on the camera axis (x right, y up, z to the viewer)
     NAME_normal_front/back.*    --> normal_front_in.exr / normal_back_in.exr (float32 "RGB",
-                 camera frame, unit inside the map's mask — its alpha, else the image mask —
-                 zeros outside); validated: same (H, W) as the image, no NaN inside the mask,
-                 unit length within 1e-2 after decoding (8-bit PNG quantisation is ~1/255)
+                 camera frame, unit inside mask.png, zeros outside); validated
+                 (:func:`stages.prepare.checks.clean_normal_map`): same (H, W) as the image, no
+                 NaN inside the mask; a PNG ((n + 1) / 2, ICON / ECON) renormalised, its
+                 anti-aliased rim filled; an EXR unit within 1e-2; mean n_z > 0 on the front
+                 and < 0 on the back (swapped maps are named as such)
     NAME_body.*                 --> body.ply (must already be in the camera frame above)
 """
 from __future__ import annotations
@@ -29,13 +39,19 @@ from typing import Literal
 import numpy as np
 
 from pipeline.camera import Camera
-from pipeline.errors import ConfigError, InputError
+from pipeline.errors import InputError
 from pipeline.io import (load_mesh, read_mask, read_normal_map, read_ply, read_png, write_exr, write_json,
                          write_mask, write_ply, write_png)
 from pipeline.stage import Inputs, stage
 from stages.common.render import Renderer, shade
 
-UNIT_TOL = 1e-2
+from .checks import (MAX_HEIGHT_M, MIN_HEIGHT_M, NormalMapError, clean_normal_map, facing_problem, mean_nz,
+                     mesh_height, mesh_stats, suggest_scale)
+
+# The smallest image: a standing person fills ~90 % of the rows and is ~1/5 as wide as tall,
+# so at 16 rows the silhouette is ~14 x 3 px, the least that still has inside pixels for the
+# mask and the network's input. Everything downstream works at normals.resolution.
+MIN_RESOLUTION = 16
 
 
 @dataclass(frozen=True)
@@ -46,6 +62,18 @@ class PrepareParams:
     projection: Literal["orthographic", "perspective"] = "orthographic"
     margin: float = 0.05                                           # fraction of the image left free
     fov_deg: float = 30.0                                          # vertical field of view (perspective)
+
+    def __post_init__(self) -> None:
+        if isinstance(self.resolution, bool) or not isinstance(self.resolution, int) \
+                or self.resolution < MIN_RESOLUTION:
+            raise ValueError(f"prepare.resolution must be an integer >= {MIN_RESOLUTION} (a person ~3 px wide), "
+                             f"got {self.resolution!r}")
+        if self.projection not in ("orthographic", "perspective"):
+            raise ValueError(f"prepare.projection must be 'orthographic' or 'perspective', got {self.projection!r}")
+        if not 0.0 <= self.margin < 0.5:
+            raise ValueError(f"prepare.margin must be in [0, 0.5), got {self.margin!r}")
+        if not 0.0 < self.fov_deg < 180.0:
+            raise ValueError(f"prepare.fov_deg must be in (0, 180), got {self.fov_deg!r}")
 
 
 # --------------------------------------------------------------------------- mesh samples
@@ -110,6 +138,32 @@ def perspective_from_front(width: int, height: int, bounds_min: np.ndarray, boun
                   world_to_camera=tuple(map(tuple, T.tolist())))
 
 
+def check_height(path: Path, V: np.ndarray, sample) -> float:
+    """Height in metres of ``V`` (n, 3), already scaled, along the sample's up axis.
+
+    Raises
+    ------
+    InputError
+        Outside 0.3-3 m; names ``dataset.json`` and its ``scale`` (and the unit that would
+        fit) for a ``meshes:`` / ``synthetic`` sample, whose ``extra`` carries the scale.
+    """
+    extra = dict(sample.extra)
+    up, scale = str(extra.get("up", "z")), float(extra.get("scale", 1.0))
+    h = mesh_height(V, up)
+    if MIN_HEIGHT_M <= h <= MAX_HEIGHT_M:
+        return h
+    got = f"{path.name} is {h:.4g} m tall along +{up}"
+    want = f"expected a person {MIN_HEIGHT_M:g}-{MAX_HEIGHT_M:g} m tall"
+    if "scale" not in extra:  # not a folder with a dataset.json (e.g. CAPE, in metres)
+        raise InputError(path, f"{got}; {want}: the mesh must be in metres")
+    js = path.parent / "dataset.json"
+    fit = suggest_scale(h / scale)
+    fix = (f'set "scale": {fit[0]:g} in {js} if the meshes are in {fit[1]}' if fit
+           else f'set "scale" in {js} to the factor that turns the coordinates into metres (0.001 for millimetres)')
+    where = f"after dataset.json's scale {scale:g}" if js.is_file() else "with scale 1 (there is no dataset.json)"
+    raise InputError(js if js.is_file() else path, f"{got} {where}; {want}: {fix}")
+
+
 def _prepare_mesh(sample, params: PrepareParams, out: Path) -> None:
     extra = dict(sample.extra)
     scale = float(extra.get("scale", 1.0))
@@ -117,6 +171,13 @@ def _prepare_mesh(sample, params: PrepareParams, out: Path) -> None:
     scan = Path(sample.files["scan"])
     V, F, colors = load_scan(scan)
     V = V * scale
+    height = check_height(scan, V, sample)
+    body = Vb = Fb = None
+    if sample.files.get("body"):
+        body = Path(sample.files["body"])
+        Vb, Fb, _ = load_scan(body)
+        Vb = Vb * scale
+        check_height(body, Vb, sample)
     res = params.resolution
     if params.projection == "orthographic":
         cam = Camera.look_from_front(res, res, V.min(0), V.max(0), yaw_deg=yaw, up=up, front=front,
@@ -127,11 +188,17 @@ def _prepare_mesh(sample, params: PrepareParams, out: Path) -> None:
     r = Renderer(V, F, colors).render(cam)
     if not r.mask.any():
         raise InputError(scan, f"the scan renders to an empty mask at {res}x{res} (degenerate or flat mesh?)")
+    stats = mesh_stats(V, F)
+    if not stats.watertight:
+        print(f"warning: the ground truth {scan} is not watertight ({stats.boundary_edges} boundary edges, "
+              f"{stats.nonmanifold_edges} edges with 3+ faces, {stats.components} component(s)): P2S and Chamfer "
+              f"against it measure an open surface", flush=True)
+    write_json(out / "sample.json", {"gt": {"watertight": stats.watertight, "height_m": round(height, 6),
+                                            "components": stats.components, "boundary_edges": stats.boundary_edges,
+                                            "nonmanifold_edges": stats.nonmanifold_edges}})
     write_ply(out / "gt.ply", V, F, colors=colors)
-    if sample.files.get("body"):
-        body = Path(sample.files["body"])
-        Vb, Fb, _ = load_scan(body)
-        write_ply(out / "body.ply", Vb * scale, Fb)
+    if body is not None:
+        write_ply(out / "body.ply", Vb, Fb)
     write_json(out / "camera.json", cam.to_json())
     write_mask(out / "mask.png", r.mask)
     write_png(out / "image.png", shade(r))
@@ -159,40 +226,75 @@ def load_image_rgb(path: Path) -> tuple[np.ndarray, np.ndarray | None]:
     return np.ascontiguousarray(img), alpha
 
 
-def load_normal_map(path: Path, shape: tuple[int, int], image_mask: np.ndarray,
-                    image: Path) -> np.ndarray:
-    """Read and validate a normal map that comes with an image (EXR "RGB" or ICON PNG).
-
-    Parameters
-    ----------
-    path : Path of the map
-    shape : (H, W) of the image it belongs to
-    image_mask : (H, W) bool, used as the map's mask when the map has no alpha channel
-    image : Path of the image (for messages)
+def read_given_normals(path: Path, shape: tuple[int, int], image: Path) -> tuple[np.ndarray, np.ndarray | None]:
+    """A normal map that came with an image, decoded, and its alpha (EXR "RGB" or ICON PNG).
 
     Returns
     -------
-    (H, W, 3) float32, unit inside the map's mask, zeros outside.
+    n : (H, W, 3) float32, camera frame, as stored (not yet normalised)
+    alpha : (H, W) bool or None when the file carries none
+
+    Raises
+    ------
+    InputError
+        Not (H, W, 3) like the image, or an alpha channel with no pixel inside.
     """
     n, alpha = read_normal_map(path)
     if n.ndim != 3 or n.shape[2] != 3 or n.shape[:2] != tuple(shape):
         raise InputError(path, f"normal map must be {shape[0]}x{shape[1]}x3 like the image {image.name}, "
                                f"got shape {n.shape}")
-    region = image_mask if alpha is None else alpha
-    if not region.any():
+    if alpha is not None and not alpha.any():
         raise InputError(path, "normal map's alpha mask is empty (no pixel inside)")
-    inside = n[region].astype(np.float64)
-    bad = ~np.isfinite(inside).all(axis=1)
-    if bad.any():
-        raise InputError(path, f"normal map has {int(bad.sum())} NaN/inf pixels inside the mask; expected none")
-    length = np.linalg.norm(inside, axis=1)
-    off = np.abs(length - 1.0) > UNIT_TOL
-    if off.any():
-        raise InputError(path, f"normals must be unit length within {UNIT_TOL} inside the mask; {int(off.sum())} of "
-                               f"{len(length)} pixels are not (|n| from {length.min():.3g} to {length.max():.3g})")
-    out = np.zeros(n.shape, np.float32)
-    out[region] = inside / length[:, None]
-    return out
+    return n, alpha
+
+
+def choose_mask(files, image: Path, shape: tuple[int, int], image_alpha: np.ndarray | None,
+                map_alpha: dict[str, tuple[Path, np.ndarray | None]]) -> tuple[np.ndarray, Path, str]:
+    """The sample's mask by the precedence of the module docstring.
+
+    Returns
+    -------
+    mask : (H, W) bool, not empty
+    path : the file it came from
+    what : how it is named in messages ("mask", "alpha channel", ...)
+    """
+    H, W = shape
+    opaque = image_alpha is not None and bool(image_alpha.all())
+    if files.get("mask"):
+        path, what = Path(files["mask"]), "mask"
+        mask = read_mask(path)
+        if mask.shape != (H, W):
+            raise InputError(path, f"mask must be {H}x{W} like the image {image.name}, "
+                                   f"got {mask.shape[0]}x{mask.shape[1]}")
+    elif image_alpha is not None and not opaque:
+        path, mask, what = image, image_alpha, "alpha channel (the mask)"
+    else:
+        given = [(p, a) for p, a in map_alpha.values() if a is not None]
+        if not given:
+            why = " (its alpha channel is fully opaque, so it outlines nothing)" if opaque else ""
+            raise InputError(image, f"no mask: expected {image.stem}_mask.png beside the image, an alpha channel in "
+                                    f"it or normal maps with alpha{why}")
+        (path, mask), what = given[0], "normal map's alpha (the mask)"
+    if not mask.any():
+        raise InputError(path, f"{what} is empty: no pixel inside, expected the person's silhouette")
+    return mask, path, what
+
+
+def _facing_error(problem: str, maps: dict[str, Path], z: dict[str, float]) -> InputError:
+    rule = "(DESIGN §2: both maps in the front camera frame; the back map holds the farthest surface)"
+    if problem == "swapped":
+        f, b = maps["normal_front"], maps["normal_back"]
+        return InputError(f, f"the front and back normal maps look swapped: mean n_z inside the mask is "
+                             f"{z['normal_front']:+.3f} in {f.name} (expected > 0, facing the viewer) and "
+                             f"{z['normal_back']:+.3f} in {b.name} (expected < 0) {rule}; exchange the two files")
+    if problem == "back":
+        b = maps["normal_back"]
+        return InputError(b, f"the back normal map faces the viewer: mean n_z inside the mask is "
+                             f"{z['normal_back']:+.3f}, expected < 0 {rule}; a map rendered from behind must be "
+                             f"mirrored left-right with x and z negated")
+    f = maps["normal_front"]
+    return InputError(f, f"the front normal map faces away from the viewer: mean n_z inside the mask is "
+                         f"{z['normal_front']:+.3f}, expected > 0 {rule}")
 
 
 def _prepare_image(sample, out: Path) -> None:
@@ -200,23 +302,29 @@ def _prepare_image(sample, out: Path) -> None:
     image = Path(files["image"])
     img, alpha = load_image_rgb(image)
     H, W = img.shape[:2]
-    if files.get("mask"):
-        mpath = Path(files["mask"])
-        mask = read_mask(mpath)
-        if mask.shape != (H, W):
-            raise InputError(mpath, f"mask must be {H}x{W} like the image {image.name}, "
-                                    f"got {mask.shape[0]}x{mask.shape[1]}")
-    elif alpha is not None:
-        mpath, mask = image, alpha
-    else:
-        raise InputError(image, f"no mask: expected {image.stem}_mask.png beside the image or an alpha channel")
-    if not mask.any():
-        what = "mask" if mpath != image else "alpha channel (the mask)"
-        raise InputError(mpath, f"{what} is empty: no pixel inside, expected the person's silhouette")
+    raw: dict[str, tuple[Path, np.ndarray, np.ndarray | None]] = {}
     for role in ("normal_front", "normal_back"):
         if files.get(role):
-            n = load_normal_map(Path(files[role]), (H, W), mask, image)
-            write_exr(out / f"{role}_in.exr", {"RGB": n})
+            p = Path(files[role])
+            raw[role] = (p, *read_given_normals(p, (H, W), image))
+    mask, _, _ = choose_mask(files, image, (H, W), alpha, {r: (p, a) for r, (p, _, a) in raw.items()})
+    maps: dict[str, Path] = {}
+    z: dict[str, float] = {}
+    cleaned: dict[str, np.ndarray] = {}
+    for role, (p, n, a) in raw.items():
+        try:
+            cm = clean_normal_map(n, a, mask, "exr" if p.suffix.lower() == ".exr" else "png")
+        except NormalMapError as exc:
+            raise InputError(p, str(exc)) from None
+        if cm.renormalised or cm.filled:
+            print(f"{p.name}: {cm.renormalised} pixels renormalised, {cm.filled} rim pixels without a normal "
+                  f"filled from their neighbours", flush=True)
+        maps[role], z[role], cleaned[role] = p, mean_nz(cm.normals, mask), cm.normals
+    problem = facing_problem(z.get("normal_front"), z.get("normal_back"))
+    if problem is not None:
+        raise _facing_error(problem, maps, z)
+    for role, n in cleaned.items():
+        write_exr(out / f"{role}_in.exr", {"RGB": n})
     if files.get("body"):
         Vb, Fb, _ = load_scan(Path(files["body"]))
         write_ply(out / "body.ply", Vb, Fb)
@@ -227,15 +335,11 @@ def _prepare_image(sample, out: Path) -> None:
 
 
 # --------------------------------------------------------------------------- stage
-@stage(name="prepare", after=(), params=PrepareParams, outputs=("image.png", "mask.png", "camera.json"))
+@stage(name="prepare", after=(), params=PrepareParams,
+       outputs=("image.png", "mask.png", "camera.json", "sample.json?", "gt.ply?", "body.ply?",
+                "normal_front_in.exr?", "normal_back_in.exr?"))
 def run(inputs: Inputs, params: PrepareParams, out: Path) -> None:
     """Render or copy a sample into image.png, mask.png, camera.json (+ gt.ply, body.ply, normal maps)."""
-    if params.resolution < 8:
-        raise ConfigError(f"prepare.resolution must be >= 8, got {params.resolution}")
-    if not 0.0 <= params.margin < 0.5:
-        raise ConfigError(f"prepare.margin must be in [0, 0.5), got {params.margin}")
-    if params.projection == "perspective" and not 0.0 < params.fov_deg < 180.0:
-        raise ConfigError(f"prepare.fov_deg must be in (0, 180), got {params.fov_deg}")
     sample = inputs.sample
     if sample.files.get("scan"):
         _prepare_mesh(sample, params, out)
