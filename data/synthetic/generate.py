@@ -89,6 +89,23 @@ POSES: dict[str, dict[str, list]] = {
                    "upperarm01.R": [["y", 5], ["x", 15]], "lowerarm01.R": [["y", -75]]},
 }
 
+# Extra poses for training people only (``training_spec``); the bundled people and
+# ``random_spec`` never draw them, so the committed dataset regenerates unchanged.
+TRAIN_POSES: dict[str, dict[str, list]] = {
+    "arms_across": {"upperarm01.R": [["y", -20], ["x", -30]], "lowerarm01.R": [["z", 95], ["x", -15]],
+                    "upperarm01.L": [["y", 20], ["x", -30]], "lowerarm01.L": [["z", -95], ["x", -15]]},
+    "sit_like": {"upperleg01.L": [["x", -55]], "lowerleg01.L": [["x", 50]],
+                 "upperleg01.R": [["x", -50]], "lowerleg01.R": [["x", 45]],
+                 "upperarm01.L": [["y", 10], ["x", -20]], "upperarm01.R": [["y", -10], ["x", -20]]},
+    "reach": {"upperarm01.L": [["y", 110]], "upperarm01.R": [["y", 10], ["x", -35]],
+              "lowerarm01.R": [["x", -25]]},
+    "lunge": {"upperleg01.L": [["x", -35]], "lowerleg01.L": [["x", 30]],
+              "upperleg01.R": [["x", 20]], "lowerleg01.R": [["x", 25]],
+              "upperarm01.L": [["y", 35], ["x", 25]], "upperarm01.R": [["y", -35], ["x", -25]]},
+    "hands_front": {"upperarm01.L": [["y", 10], ["x", -45]], "lowerarm01.L": [["x", -50]],
+                    "upperarm01.R": [["y", -10], ["x", -45]], "lowerarm01.R": [["x", -50]]},
+}
+
 
 @dataclass(frozen=True)
 class PosedBody:
@@ -184,8 +201,9 @@ def picture(views: list[tuple], path: Path, height: int = 400) -> None:
 
 
 # --------------------------------------------------------------------------- garments
-GARMENTS = ("skirt", "dress", "trousers", "top")
-CLOTH = {"skirt": (60, 90, 160), "dress": (150, 50, 70), "trousers": (70, 70, 80), "top": (220, 200, 120)}
+GARMENTS = ("skirt", "dress", "trousers", "shorts", "top")
+CLOTH = {"skirt": (60, 90, 160), "dress": (150, 50, 70), "trousers": (70, 70, 80), "shorts": (90, 110, 70),
+         "top": (220, 200, 120)}
 SKIN = (225, 185, 160)
 
 
@@ -216,10 +234,13 @@ def garment_solids(body: PosedBody, kind: str, g: dict) -> list[tuple[np.ndarray
     if kind == "dress":
         hem = lv["knee"] + (lv["ankle"] - lv["knee"]) * (0.3 + 0.55 * ln)
         return [G.fitted_solid(lower, lv["chest"], hem, mg, flare=fl, monotone_below=lv["hip"] + 0.02, tuck=0.9)]
-    if kind == "trousers":
+    if kind in ("trousers", "shorts"):
         crotch = lv["hip"] - 0.085 * lv["scale"] / 1.5
         out = [G.fitted_solid(lower, lv["waist"], crotch - 0.02, mg, flare=0.0, smooth=2)]
-        hem = lv["ankle"] + 0.06 + (lv["knee"] - lv["ankle"]) * 0.6 * (1 - ln)
+        if kind == "trousers":
+            hem = lv["ankle"] + 0.06 + (lv["knee"] - lv["ankle"]) * 0.6 * (1 - ln)
+        else:   # shorts: the hem between 25 % and 85 % of the way from the crotch to the knee
+            hem = crotch + (lv["knee"] - crotch) * (0.25 + 0.6 * ln)
         for side in "LR":
             leg = body.V[part == "leg" + side]
             margin = np.linspace(mg, mg + 0.5 * fl, max(int(np.ceil((crotch + 0.05 - hem) / 0.01)) + 1, 2))
@@ -250,6 +271,38 @@ def random_spec(seed: int) -> dict:
     for kind in outfit:
         gs.append({"kind": kind, "margin": u(0.015, 0.035), "flare": u(0.03, 0.14), "length": u(0, 1)})
     return {"phenotype": phen, "pose": str(rng.choice(list(POSES))), "pose_jitter": 4.0, "garments": gs}
+
+
+TRAIN_OUTFITS = OUTFITS + (("shorts", "top"), ("shorts",), ("skirt", "top"), ("trousers", "top"), ("dress",))
+SKIN_TONES = ((241, 194, 167), (224, 172, 138), (198, 134, 98), (160, 105, 72), (112, 72, 50), (80, 52, 38))
+
+
+def training_spec(seed: int) -> dict:
+    """A random training person: wider poses, shorts, random garment colours and patterns, skin tones.
+
+    Like :func:`random_spec` (which the bundled ``p07_random`` rests on and which stays as it is),
+    drawn from ``seed`` alone and JSON-serialisable.
+    """
+    rng = np.random.default_rng([seed, 7])
+    u = lambda a, b: round(float(rng.uniform(a, b)), 3)  # noqa: E731
+    colour = lambda: [int(x) for x in rng.integers(20, 236, 3)]  # noqa: E731
+    phen = {"gender": u(0, 1), "age": u(0.4, 0.9), "muscle": u(0.1, 0.9), "weight": u(0.1, 0.9),
+            "height": u(0.2, 0.85), "proportions": u(0.25, 0.75)}
+    outfit = TRAIN_OUTFITS[int(rng.integers(len(TRAIN_OUTFITS)))]
+    gs = []
+    for kind in outfit:
+        loose = rng.random() < 0.5
+        g = {"kind": kind, "margin": u(0.02, 0.045) if loose else u(0.008, 0.02),
+             "flare": u(0.06, 0.2) if loose else u(0.0, 0.05), "length": u(0, 1), "color": colour()}
+        r = rng.random()
+        if r < 0.45:
+            g["pattern"] = {"kind": str(rng.choice(["stripes", "checks", "dots"])), "period": u(0.03, 0.12),
+                            "color": colour(), "axis": str(rng.choice(["z", "x"]))}
+        gs.append(g)
+    poses = list(POSES) + list(TRAIN_POSES)
+    skin = SKIN_TONES[int(rng.integers(len(SKIN_TONES)))]
+    return {"phenotype": phen, "pose": str(rng.choice(poses)), "pose_jitter": 8.0, "garments": gs,
+            "skin": [int(c) for c in skin]}
 
 
 def _jitter(pose: dict, deg: float, rng: np.random.Generator) -> dict:
@@ -307,35 +360,62 @@ def generate_person(model, seed: int, spec: dict | None = None, max_faces: int =
     """
     spec = random_spec(seed) if spec is None else spec
     rng = np.random.default_rng([seed, 1])
-    pose = POSES[spec["pose"]] if isinstance(spec["pose"], str) else spec["pose"]
+    poses = {**POSES, **TRAIN_POSES}
+    pose = poses[spec["pose"]] if isinstance(spec["pose"], str) else spec["pose"]
     if spec.get("pose_jitter", 0):
         pose = _jitter(pose, float(spec["pose_jitter"]), rng)
     body = pose_body(model, spec.get("phenotype", {}), pose)
-    solids, colours = [(body.V, body.F)], [SKIN]
+    solids, colours = [(body.V, body.F)], [tuple(spec.get("skin", SKIN))]
+    patterns = [None]
     for g in spec["garments"]:
         for sol in garment_solids(body, g["kind"], g):
             solids.append(sol)
-            colours.append(CLOTH[g["kind"]])
+            colours.append(tuple(g.get("color", CLOTH[g["kind"]])))
+            patterns.append(g.get("pattern"))
     V, F, source = G.union(solids)
     V, F = _decimate(V, F, max_faces)
-    colors = _colour_vertices(V, solids, colours)
+    colors = _colour_vertices(V, solids, colours, patterns)
     desc = {"seed": int(seed), "spec": spec, "clothed": mesh_stats(V, F), "body": mesh_stats(body.V, body.F),
             "height_m": round(float(body.V[:, 2].max() - body.V[:, 2].min()), 3), "colors": colors}
     return (V, F), (body.V, body.F), desc
 
 
-def _colour_vertices(V, solids, colours) -> np.ndarray:
+def pattern_colours(V: np.ndarray, colour, pattern: dict | None) -> np.ndarray:
+    """Per-vertex colour of a garment: plain, or a procedural pattern in 3-D (so it stays on the cloth).
+
+    V : (n, 3) float64 metres -> (n, 3) uint8. ``pattern``: ``{"kind": "stripes" | "checks" | "dots",
+    "period": metres, "color": [r, g, b], "axis": "z" | "x"}`` or None (plain ``colour``).
+    """
+    base = np.tile(np.asarray(colour, np.uint8), (len(V), 1))
+    if not pattern:
+        return base
+    per = float(pattern["period"])
+    second = np.asarray(pattern["color"], np.uint8)
+    a = 2 if pattern.get("axis", "z") == "z" else 0
+    if pattern["kind"] == "stripes":
+        on = np.floor(V[:, a] / (per / 2)) % 2 == 1
+    elif pattern["kind"] == "checks":
+        on = (np.floor(V[:, 0] / (per / 2)) + np.floor(V[:, 1] / (per / 2)) + np.floor(V[:, 2] / (per / 2))) % 2 == 1
+    else:  # dots: a cubic lattice of balls of radius period / 4
+        q = V / per - np.round(V / per)
+        on = np.linalg.norm(q, axis=1) < 0.25
+    base[on] = second
+    return base
+
+
+def _colour_vertices(V, solids, colours, patterns=None) -> np.ndarray:
     """Colour each vertex by the input solid whose vertices lie nearest (skin or a garment)."""
     from scipy.spatial import cKDTree
 
+    patterns = patterns or [None] * len(solids)
     # Later solids (garments) win ties: a vertex on a garment's surface is cloth.
     best = np.full(len(V), np.inf)
     out = np.zeros((len(V), 3), dtype=np.uint8)
-    for (Vs, Fs), col in zip(solids, colours):
+    for (Vs, Fs), col, pat in zip(solids, colours, patterns):
         pts = np.vstack([Vs, Vs[Fs].mean(axis=1)])
         d, _ = cKDTree(pts).query(V)
         take = d <= best + 1e-4
-        out[take] = col
+        out[take] = pattern_colours(V[take], col, pat)
         best = np.minimum(best, d)
     return out
 

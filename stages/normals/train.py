@@ -59,7 +59,7 @@ class TrainConfig:
     seed: int = 0
     yaw_deg: float = 180.0
     vgg: str = ""
-    gan: bool = False
+    gan: bool = True               # pix2pixHD's LSGAN + feature matching (eq. 2's perceptual stand-in without VGG)
     w_normal: float = 1.0
     w_perceptual: float = 1.0
     w_mask: float = 1.0
@@ -71,6 +71,9 @@ class TrainConfig:
     val_yaws: tuple[float, ...] = (0.0, 90.0, 180.0, 270.0)
     threads: int = 0               # 0 = torch's default
     device: str = "auto"
+    precision: str = "auto"        # auto: fp16 autocast on CUDA, bf16 on a CPU with AVX512-BF16/AMX, else fp32
+    workers: int = 0               # processes rendering batches ahead (0 = in the training process)
+    prefetch: int = 4              # batches rendered ahead per worker
 
 
 def _progress(step: int, total: int, t0: float, start: int, msg: str) -> None:
@@ -124,6 +127,77 @@ def _device(name: str):
     if name == "auto":
         return torch.device("cuda" if torch.cuda.is_available() else "cpu")
     return torch.device(name)
+
+
+def resolve_precision(name: str, device) -> str:
+    """'fp32', 'bf16' or 'fp16' for a ``--precision`` value on ``device``.
+
+    ``auto`` picks fp16 autocast on CUDA (with a gradient scaler) and bf16 autocast on a CPU whose
+    oneDNN has native bf16 (AVX512-BF16 / AMX: measured 2.5x faster per step here), else fp32.
+    """
+    import torch
+
+    if name not in ("auto", "fp32", "bf16", "fp16"):
+        raise ValueError(f"precision must be auto, fp32, bf16 or fp16, got {name!r}")
+    if name != "auto":
+        if name == "fp16" and device.type != "cuda":
+            raise ValueError("precision fp16 needs a CUDA device; use bf16 or fp32 on the CPU")
+        return name
+    if device.type == "cuda":
+        return "fp16"
+    try:
+        ok = bool(torch.backends.mkldnn.is_available() and torch.ops.mkldnn._is_mkldnn_bf16_supported())
+    except (AttributeError, RuntimeError):
+        ok = False
+    return "bf16" if ok else "fp32"
+
+
+class _Prefetcher:
+    """Batches ``ds.batch(step, ...)`` rendered ahead by worker processes, in step order.
+
+    Each batch depends on (seed, step) only, so the workers give exactly what the training
+    process would render itself; at most ``workers * depth`` batches wait in memory.
+    """
+
+    def __init__(self, people, size: int, augment, batch: int, seed: int, workers: int, depth: int):
+        import multiprocessing as mp
+        from collections import deque
+
+        self.batch_size, self.seed = batch, seed
+        self.pool = mp.get_context("spawn").Pool(workers, initializer=_worker_init, initargs=(people, size, augment))
+        self.window = max(1, workers * depth)
+        self.pending: "deque" = deque()
+        self.next_step = None
+
+    def get(self, step: int) -> dict:
+        if self.next_step != step:          # first call or a jump: restart the window
+            self.pending.clear()
+            self.next_step = step
+        while len(self.pending) < self.window:
+            self.pending.append(self.pool.apply_async(_worker_batch, (self.next_step, self.batch_size, self.seed)))
+            self.next_step += 1
+        return self.pending.popleft().get()
+
+    def close(self) -> None:
+        self.pool.terminate()
+        self.pool.join()
+
+
+_WORKER_DS = None
+
+
+def _worker_init(people, size, augment) -> None:
+    global _WORKER_DS
+    import torch
+
+    from .dataset import NormalDataset
+
+    torch.set_num_threads(1)
+    _WORKER_DS = NormalDataset(people, size, augment)
+
+
+def _worker_batch(step: int, batch: int, seed: int) -> dict:
+    return _WORKER_DS.batch(step, batch, seed)
 
 
 def _lr_at(cfg: TrainConfig, step: int) -> float:
@@ -195,8 +269,16 @@ def train(cfg: TrainConfig, resume: bool = False, people: tuple | None = None, q
         step, elapsed = ck.step, float(ck.meta.get("train_seconds", 0.0))
         cpu_elapsed = float(ck.meta.get("train_cpu_seconds", 0.0))
         say(f"resumed {ck_path} at step {step}")
+    precision = resolve_precision(cfg.precision, dev)
+    amp_dtype = {"bf16": torch.bfloat16, "fp16": torch.float16}.get(precision)
+    scaler = torch.amp.GradScaler("cuda") if precision == "fp16" else None
+    scaler_d = torch.amp.GradScaler("cuda") if precision == "fp16" and disc is not None else None
+    net = net.to(memory_format=torch.channels_last)
+    if disc is not None:
+        disc = disc.to(memory_format=torch.channels_last)
     say(f"normals network: {count_parameters(net):,} parameters, {len(ds)} training / {len(val_people)} held-out "
-        f"people, {cfg.size}^2, device {dev}, {torch.get_num_threads()} threads")
+        f"people, {cfg.size}^2, device {dev}, {torch.get_num_threads()} threads, precision {precision}, "
+        f"GAN {'on' if disc is not None else 'off'}, {cfg.workers} render workers")
     say(f"perceptual loss {perceptual}")
     write_json(out / "config.json", {**asdict(cfg), "perceptual": perceptual})
 
@@ -216,6 +298,7 @@ def train(cfg: TrainConfig, resume: bool = False, people: tuple | None = None, q
                 "perceptual": perceptual, "vgg": cfg.vgg or None, "gan": cfg.gan, "train_config": json.dumps(asdict(cfg)),
                 "train_seconds": elapsed + (time.time() - t0),
                 "train_cpu_seconds": cpu_elapsed + (time.process_time() - c0), "device": str(dev), "threads": torch.get_num_threads(),
+                "precision": precision, "batch": cfg.batch, "steps": cfg.steps,
                 "torch": torch.__version__, "machine": platform.processor() or platform.machine()}
 
     def validate() -> tuple[float, float]:
@@ -236,81 +319,115 @@ def train(cfg: TrainConfig, resume: bool = False, people: tuple | None = None, q
     net.train()
     acc: dict[str, list[float]] = {}
     stop = cfg.steps if until is None else min(until, cfg.steps)
-    while step < stop:
-        for g in opt.param_groups:
-            g["lr"] = _lr_at(cfg, step)
-        b = ds.batch(step, cfg.batch, cfg.seed)
-        tb = {k: torch.from_numpy(v).to(dev) for k, v in b.items() if k != "image"}
-        o = net(tb["input"])
-        loss, parts = generator_loss(o, tb, weights, vgg)
-        if disc is not None:
-            m = tb["mask"]
-            fake = torch.cat([tb["input"], o["front"] * m, o["back"] * m], 1)
-            real = torch.cat([tb["input"], tb["target_front"], tb["target_back"]], 1)
-            pf, pr = disc(fake), disc(real)
-            l_adv, l_fm = lsgan_loss(pf, True), feature_matching(pf, pr)
-            loss = loss + weights.adversarial * l_adv + weights.feature_matching * l_fm
-            parts.update(l_adv=float(l_adv.detach()), l_fm=float(l_fm.detach()))
-        opt.zero_grad(set_to_none=True)
-        loss.backward()
-        opt.step()
-        if disc is not None:
-            for g in opt_d.param_groups:
+    fetch = None
+    if cfg.workers > 0:
+        fetch = _Prefetcher(train_people, cfg.size, Augment(yaw_deg=cfg.yaw_deg), cfg.batch, cfg.seed,
+                            cfg.workers, cfg.prefetch)
+
+    def autocast():
+        return torch.autocast(dev.type, dtype=amp_dtype, enabled=amp_dtype is not None)
+
+    def backward_step(loss_, optimiser, sc) -> None:
+        optimiser.zero_grad(set_to_none=True)
+        if sc is None:
+            loss_.backward()
+            optimiser.step()
+        else:
+            sc.scale(loss_).backward()
+            sc.step(optimiser)
+            sc.update()
+
+    try:
+        while step < stop:
+            for g in opt.param_groups:
                 g["lr"] = _lr_at(cfg, step)
-            l_d = 0.5 * (lsgan_loss(disc(fake.detach()), False) + lsgan_loss(disc(real), True))
-            opt_d.zero_grad(set_to_none=True)
-            l_d.backward()
-            opt_d.step()
-            parts["l_disc"] = float(l_d.detach())
-        step += 1
-        parts["loss"] = float(loss.detach())
-        for k, v in parts.items():
-            acc.setdefault(k, []).append(v)
-        row: dict[str, Any] | None = None
-        if step % cfg.log_every == 0 or step == cfg.steps:
-            row = {"step": step, "seconds": round(elapsed + time.time() - t0, 2)}
-            row.update({k: f"{np.mean(v):.6g}" for k, v in acc.items()})
-            acc = {}
-            if not quiet:
-                _progress(step, cfg.steps, t0, t_start, f"loss {row['loss']}")
-        if step % cfg.grid_every == 0 or step == cfg.steps:
-            with torch.no_grad():
-                gf = o["front"].permute(0, 2, 3, 1).detach().cpu().numpy()
-                gb = o["back"].permute(0, 2, 3, 1).detach().cpu().numpy()
-            write_png(out / "grids" / f"step_{step:06d}.png", grid_image(b, gf, gb))
-            if val_views:
-                vb = {k: np.stack([v[k] for v in val_views[:4]]) for k in ("input", "mask", "target_front",
-                                                                          "target_back", "image")}
-                vf, vbk = run_network(net, vb["input"])
-                write_png(out / "grids" / f"val_{step:06d}.png", grid_image(vb, vf, vbk))
-        if step % cfg.ckpt_every == 0 or step == stop:
-            ef, eb = validate()
-            row = row or {"step": step, "seconds": round(elapsed + time.time() - t0, 2)}
-            row.update(val_front_deg=f"{ef:.4f}", val_back_deg=f"{eb:.4f}")
-            save_checkpoint(ck_path, net, step=step, optimizer=opt, disc=disc, disc_optimizer=opt_d,
-                            meta={**meta(), "val_front_deg": ef, "val_back_deg": eb})
-            say(f"step {step}: held-out angular error front {ef:.2f} deg, back {eb:.2f} deg; saved {ck_path}")
-        if row is not None:
-            with open(log_path, "a", newline="") as f:
-                csv.DictWriter(f, LOG_FIELDS).writerow(row)
+            b = fetch.get(step) if fetch is not None else ds.batch(step, cfg.batch, cfg.seed)
+            tb = {k: torch.from_numpy(v).to(dev) for k, v in b.items() if k != "image"}
+            tb["input"] = tb["input"].contiguous(memory_format=torch.channels_last)
+            with autocast():
+                o = net(tb["input"])
+            o = {k: v.float() for k, v in o.items()}      # the losses in fp32 whatever the autocast
+            loss, parts = generator_loss(o, tb, weights, vgg)
+            if disc is not None:
+                m = tb["mask"]
+                fake = torch.cat([tb["input"], o["front"] * m, o["back"] * m], 1)
+                real = torch.cat([tb["input"], tb["target_front"], tb["target_back"]], 1)
+                with autocast():
+                    pf, pr = disc(fake), disc(real)
+                pf = [[t.float() for t in d] for d in pf]
+                pr = [[t.float() for t in d] for d in pr]
+                l_adv, l_fm = lsgan_loss(pf, True), feature_matching(pf, pr)
+                loss = loss + weights.adversarial * l_adv + weights.feature_matching * l_fm
+                parts.update(l_adv=float(l_adv.detach()), l_fm=float(l_fm.detach()))
+            backward_step(loss, opt, scaler)
+            if disc is not None:
+                for g in opt_d.param_groups:
+                    g["lr"] = _lr_at(cfg, step)
+                with autocast():
+                    df, dr = disc(fake.detach()), disc(real)
+                l_d = 0.5 * (lsgan_loss([[t.float() for t in d] for d in df], False)
+                             + lsgan_loss([[t.float() for t in d] for d in dr], True))
+                backward_step(l_d, opt_d, scaler_d)
+                parts["l_disc"] = float(l_d.detach())
+            step += 1
+            parts["loss"] = float(loss.detach())
+            for k, v in parts.items():
+                acc.setdefault(k, []).append(v)
+            row: dict[str, Any] | None = None
+            if step % cfg.log_every == 0 or step == cfg.steps:
+                row = {"step": step, "seconds": round(elapsed + time.time() - t0, 2)}
+                row.update({k: f"{np.mean(v):.6g}" for k, v in acc.items()})
+                acc = {}
+                if not quiet:
+                    _progress(step, cfg.steps, t0, t_start, f"loss {row['loss']}")
+            if step % cfg.grid_every == 0 or step == cfg.steps:
+                with torch.no_grad():
+                    gf = o["front"].permute(0, 2, 3, 1).detach().cpu().numpy()
+                    gb = o["back"].permute(0, 2, 3, 1).detach().cpu().numpy()
+                write_png(out / "grids" / f"step_{step:06d}.png", grid_image(b, gf, gb))
+                if val_views:
+                    vb = {k: np.stack([v[k] for v in val_views[:4]]) for k in ("input", "mask", "target_front",
+                                                                              "target_back", "image")}
+                    vf, vbk = run_network(net, vb["input"])
+                    write_png(out / "grids" / f"val_{step:06d}.png", grid_image(vb, vf, vbk))
+            if step % cfg.ckpt_every == 0 or step == stop:
+                ef, eb = validate()
+                row = row or {"step": step, "seconds": round(elapsed + time.time() - t0, 2)}
+                row.update(val_front_deg=f"{ef:.4f}", val_back_deg=f"{eb:.4f}")
+                save_checkpoint(ck_path, net, step=step, optimizer=opt, disc=disc, disc_optimizer=opt_d,
+                                meta={**meta(), "val_front_deg": ef, "val_back_deg": eb})
+                say(f"step {step}: held-out angular error front {ef:.2f} deg, back {eb:.2f} deg; saved {ck_path}")
+            if row is not None:
+                with open(log_path, "a", newline="") as f:
+                    csv.DictWriter(f, LOG_FIELDS).writerow(row)
+    finally:
+        if fetch is not None:
+            fetch.close()
     return ck_path
 
 
 # --------------------------------------------------------------------------- generate
-def generate(count: int, out: str | Path, seed: int = 1000, quiet: bool = False) -> list[Path]:
+def generate(count: int, out: str | Path, seed: int = 1000, quiet: bool = False, variety: bool = True) -> list[Path]:
     """Write ``count`` synthetic-style people (``<name>.ply`` + ``<name>_body.ply``) into ``out``.
 
     Uses ``data.synthetic.generate`` (the anny body model: ~55 s to build once). People already
-    in ``out`` are kept (the command can be rerun to add more). Seeds start at ``seed``, far from
-    the bundled people's, so generated people never coincide with the bundled test people.
+    in ``out`` are kept (the command can be rerun to add more, or to resume). Seeds start at
+    ``seed``, far from the bundled people's, so generated people never coincide with the
+    bundled test people. ``variety`` draws :func:`data.synthetic.generate.training_spec` (more
+    poses, shorts, random colours, patterns and skin tones); without it the bundled people's
+    :func:`random_spec`. A seed whose garments fail to form a closed solid is skipped and
+    listed in ``out/failed.json``.
     """
     from data.synthetic import generate as gen
     from pipeline.io import write_json, write_ply
 
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    model = gen.build_model()
-    paths = []
+    model = None
+    paths, failed = [], {}
+    fail_p = out / "failed.json"
+    if fail_p.is_file():
+        failed = json.loads(fail_p.read_text())
     for k in range(count):
         s = seed + k
         name = f"gen_{s:05d}"
@@ -318,15 +435,29 @@ def generate(count: int, out: str | Path, seed: int = 1000, quiet: bool = False)
         if scan_p.is_file() and body_p.is_file():
             paths.append(scan_p)
             continue
+        if str(s) in failed:
+            continue
+        model = model or gen.build_model()
         t = time.time()
-        (V, F), (Vb, Fb), desc = gen.generate_person(model, s)
+        spec = gen.training_spec(s) if variety else None
+        try:
+            (V, F), (Vb, Fb), desc = gen.generate_person(model, s, spec)
+            if not desc["clothed"]["watertight"] or desc["clothed"]["components"] != 1:
+                raise ValueError(f"not one closed solid: {desc['clothed']}")
+        except Exception as e:  # noqa: BLE001 - a failed random person is skipped, not fatal
+            failed[str(s)] = f"{type(e).__name__}: {e}"
+            write_json(fail_p, failed)
+            if not quiet:
+                print(f"[{k + 1}/{count}] {name}: skipped ({failed[str(s)][:120]})", flush=True)
+            continue
         colors = desc.pop("colors", None)
-        write_ply(body_p, Vb, Fb)
+        write_ply(body_p, Vb, Fb)   # body first: a scan without its body is not a person yet
         write_ply(scan_p, V, F, colors=None if colors is None else np.asarray(colors, np.uint8))
         write_json(out / f"{name}.json", {"seed": s, "description": desc})
         paths.append(scan_p)
         if not quiet:
-            print(f"[{k + 1}/{count}] {name}: {len(V)} vertices, {time.time() - t:.1f} s", flush=True)
+            print(f"[{k + 1}/{count}] {name}: {len(V)} vertices, {desc['spec']['pose']}, "
+                  f"{'+'.join(g['kind'] for g in desc['spec']['garments'])}, {time.time() - t:.1f} s", flush=True)
     return paths
 
 
@@ -420,6 +551,8 @@ def main(argv: list[str] | None = None) -> int:
     g.add_argument("--count", type=int, required=True)
     g.add_argument("--out", default="cache/train_people")
     g.add_argument("--seed", type=int, default=1000)
+    g.add_argument("--variety", action=argparse.BooleanOptionalAction, default=True,
+                   help="training_spec (more poses, shorts, colours, patterns); --no-variety: random_spec")
     e = sub.add_parser("evaluate", help="angular error on held-out people vs body prior and oracle")
     e.add_argument("--checkpoint", default="", help="'' = the shipped checkpoint")
     e.add_argument("--data", default="synthetic")
@@ -436,7 +569,7 @@ def main(argv: list[str] | None = None) -> int:
         kw = {k: v for k, v in vars(a).items() if k in TrainConfig.__dataclass_fields__}
         train(TrainConfig(**kw), resume=a.resume)
     elif a.cmd == "generate":
-        generate(a.count, a.out, a.seed)
+        generate(a.count, a.out, a.seed, variety=a.variety)
     elif a.cmd == "evaluate":
         import torch
 
