@@ -7,7 +7,10 @@
       solver: amg
 
 Unknown sections and unknown keys are errors, values are checked against the field types, and
-``--set depth.k=3`` overrides (the value is parsed as YAML) are applied on top.
+``--set depth.k=3`` overrides (the value is parsed as YAML) are applied on top. A params file
+that is named must exist (no path = all defaults). A params dataclass may check its values in
+``__post_init__``; a ValueError, TypeError or ConfigError raised there becomes a ConfigError
+naming the file (and the ``--set`` overrides) and the stage section, before any task runs.
 """
 from __future__ import annotations
 
@@ -83,8 +86,14 @@ def _coerce(value: Any, tp: Any, where: str) -> Any:
     raise ConfigError(f"{where}: unsupported parameter type {tp!r}")
 
 
-def make_params(stage: Stage, section: Mapping[str, Any] | None, source: str = "params.yaml") -> Any:
-    """Build the frozen params object of ``stage`` from its config section."""
+def make_params(stage: Stage, section: Mapping[str, Any] | None, source: str = "params.yaml",
+                overridden: Sequence[str] = ()) -> Any:
+    """Build the frozen params object of ``stage`` from its config section.
+
+    ``overridden`` names the keys that came from ``--set`` (the messages say so). Raises
+    ConfigError for an unknown key, a wrong type, or a value the dataclass's ``__post_init__``
+    refuses (ValueError, TypeError or ConfigError), naming ``source`` and the section.
+    """
     section = dict(section or {})
     hints = typing.get_type_hints(stage.params)
     fields = {f.name: f for f in dataclasses.fields(stage.params)}
@@ -92,11 +101,13 @@ def make_params(stage: Stage, section: Mapping[str, Any] | None, source: str = "
     if unknown:
         raise ConfigError(f"{source}: unknown key(s) {', '.join(stage.name + '.' + u for u in unknown)}; "
                           f"{stage.name} has {', '.join(sorted(fields)) or 'no parameters'}")
-    kwargs = {k: _coerce(v, hints[k], f"{source}: {stage.name}.{k}") for k, v in section.items()}
+    kwargs = {k: _coerce(v, hints[k], f"--set {stage.name}.{k}" if k in overridden else f"{source}: {stage.name}.{k}")
+              for k, v in section.items()}
     try:
         return stage.params(**kwargs)
-    except (TypeError, ValueError) as exc:
-        raise ConfigError(f"{source}: {stage.name}: {exc}") from None
+    except (TypeError, ValueError, ConfigError) as exc:
+        label = source + (f" with --set {', '.join(stage.name + '.' + k for k in overridden)}" if overridden else "")
+        raise ConfigError(f"{label}: {stage.name}: {exc}") from None
 
 
 def parse_override(text: str) -> tuple[str, str, Any]:
@@ -112,26 +123,41 @@ def parse_override(text: str) -> tuple[str, str, Any]:
     return section.strip(), name.strip(), value
 
 
-def load_config(stages: Mapping[str, Stage], path: str | Path | None = "params.yaml",
+def _read_params_file(path: Path) -> dict[str, Any]:
+    """The mapping in a params YAML file; ConfigError naming the file otherwise."""
+    if not path.exists():
+        raise ConfigError(f"{path}: params file not found (--params must name an existing YAML file)")
+    if not path.is_file():
+        raise ConfigError(f"{path}: expected a params YAML file, got a folder")
+    try:
+        raw = yaml.safe_load(path.read_text()) or {}
+    except yaml.YAMLError as exc:
+        raise ConfigError(f"{path}: not valid YAML ({exc})") from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise ConfigError(f"{path}: cannot read the params file ({exc})") from None
+    if not isinstance(raw, dict):
+        raise ConfigError(f"{path}: expected a mapping of stage sections, got {type(raw).__name__}")
+    return raw
+
+
+def load_config(stages: Mapping[str, Stage], path: str | Path | None = None,
                 overrides: Sequence[str] = ()) -> dict[str, Any]:
-    """Read ``params.yaml`` (absent = all defaults), apply ``--set`` overrides, validate.
+    """Read the params file ``path`` (None = all defaults; a path that does not exist is an
+    error), apply ``--set`` overrides, validate every section.
 
     Returns
     -------
     dict stage name -> frozen params object, for every registered stage.
     """
-    raw: dict[str, Any] = {}
-    src = str(path) if path else "<defaults>"
-    if path is not None and Path(path).exists():
-        try:
-            raw = yaml.safe_load(Path(path).read_text()) or {}
-        except yaml.YAMLError as exc:
-            raise ConfigError(f"{path}: not valid YAML ({exc})") from None
-        if not isinstance(raw, dict):
-            raise ConfigError(f"{path}: expected a mapping of stage sections, got {type(raw).__name__}")
+    raw: dict[str, Any] = _read_params_file(Path(path)) if path is not None else {}
+    src = str(path) if path is not None else "<defaults>"
     unknown = sorted(set(raw) - set(stages))
     if unknown:
         raise ConfigError(f"{src}: unknown section(s) {unknown}; stages are {list(stages)}")
+    for n, sec in raw.items():
+        if sec is not None and not isinstance(sec, dict):
+            raise ConfigError(f"{src}: section {n!r} must be a mapping of keys, got {sec!r}")
+    overridden: dict[str, list[str]] = {}
     for ov in overrides:
         section, name, value = parse_override(ov)
         if section not in stages:
@@ -139,10 +165,9 @@ def load_config(stages: Mapping[str, Stage], path: str | Path | None = "params.y
         if raw.get(section) is None:
             raw[section] = {}
         raw[section][name] = value
-    for n, sec in raw.items():
-        if sec is not None and not isinstance(sec, dict):
-            raise ConfigError(f"{src}: section {n!r} must be a mapping of keys, got {sec!r}")
-    return {n: make_params(s, raw.get(n), src) for n, s in stages.items()}
+        if name not in overridden.setdefault(section, []):
+            overridden[section].append(name)
+    return {n: make_params(s, raw.get(n), src, overridden.get(n, ())) for n, s in stages.items()}
 
 
 def params_dict(params: Any) -> dict[str, Any]:

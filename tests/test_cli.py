@@ -21,9 +21,10 @@ def cli(tmp_path):
         (data / f"{n}.obj").write_text(CUBE)
     env = dict(os.environ, SPECTRAL_STAGES=TOY, SPECTRAL_CACHE=str(tmp_path / "cache"),
                SPECTRAL_REPORTS=str(tmp_path / "reports"))
+    (tmp_path / "empty.yaml").write_text("")  # an empty params file: all defaults
 
     def run(*args: str) -> subprocess.CompletedProcess:
-        return subprocess.run([sys.executable, "-m", "pipeline", *args, "--params", str(tmp_path / "none.yaml")],
+        return subprocess.run([sys.executable, "-m", "pipeline", *args, "--params", str(tmp_path / "empty.yaml")],
                               cwd=ROOT, env=env, capture_output=True, text=True, timeout=120)
 
     run.spec = f"meshes:{data}"
