@@ -3,34 +3,44 @@
 ::
 
     python -m pipeline run DATASET [--until STAGE] [--only SAMPLE ...] [--force STAGE]
-                                   [--dry-run] [-j N] [--set STAGE.KEY=VALUE ...]
-    python -m pipeline status DATASET        fresh / stale (and why) per stage and sample
+                                   [--dry-run] [--verify] [-j N] [--set STAGE.KEY=VALUE ...]
+    python -m pipeline status DATASET [--verify]  fresh / stale (and why) per stage and sample
     python -m pipeline show DATASET SAMPLE   "stage/artifact<TAB>absolute path", one per line
-    python -m pipeline gc [--dry-run]        drop cache entries no dataset refers to
+    python -m pipeline gc [--dry-run]        drop cache entries no ref and no live run names
     python -m pipeline dvc                   print the dvc.yaml generated from the registry
     python -m pipeline params                print every stage's default parameters
+
+Exit codes: 0 ok; 1 a task failed (run) or an artifact is damaged (status --verify); 2 a usage,
+config, input or cache error (one line on stderr: not writable, full, ``--cache`` a file, ...);
+130 / 143 interrupted by SIGINT / SIGTERM (one line; workers stopped, no temporary folder left).
+``--verify`` checks every fresh artifact's files against the sizes and sha256 in its meta.json:
+``status --verify`` reports a damaged one as stale with the reason, ``run --verify`` rebuilds
+it (a plain ``run`` trusts the cache, as a plain ``status`` does, and stays fast).
 """
 from __future__ import annotations
 
 import argparse
 import os
 import shutil
+import signal
 import sys
 import time
 from pathlib import Path
 from typing import Any, Sequence
 
-from .cache import Cache, swap_into_place
+from .cache import Cache, CacheError, os_reason, swap_into_place
 from .config import load_config, write_defaults
 from .errors import PipelineError
+from .executor import Interrupted, restore_signals, stop_on_signals
 from .keys import ROOT
 from .progress import Progress
-from .runner import Plan, artifact_dirs, make_plan, run_plan
+from .runner import Plan, artifact_dirs, make_plan, run_plan, verify_plan
 from .stage import load_stages
 
 
 def _common(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--params", default=str(ROOT / "params.yaml"), help="config file (default: params.yaml)")
+    p.add_argument("--params", default=None,
+                   help="config file; must exist (default: params.yaml when present, else the defaults)")
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="STAGE.KEY=VALUE",
                    help="override one parameter (repeatable)")
     p.add_argument("--cache", default=os.environ.get("SPECTRAL_CACHE", str(ROOT / "cache")),
@@ -50,12 +60,16 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--force", action="append", default=[], metavar="STAGE",
                    help="rerun this stage (and what follows) even if fresh")
     r.add_argument("--dry-run", action="store_true", help="list what would run, run nothing")
+    r.add_argument("--verify", action="store_true",
+                   help="check fresh artifacts against their recorded sha256 first; rebuild damaged ones")
     r.add_argument("-j", "--jobs", type=int, default=1, help="parallel task processes")
     _common(r)
     s = sub.add_parser("status", help="fresh / stale per stage and sample")
     s.add_argument("dataset")
     s.add_argument("--until")
     s.add_argument("--only", nargs="+", default=None)
+    s.add_argument("--verify", action="store_true",
+                   help="check every fresh artifact's files against their recorded size and sha256")
     _common(s)
     sh = sub.add_parser("show", help="paths of every artifact of a sample")
     sh.add_argument("dataset")
@@ -74,16 +88,35 @@ def build_parser() -> argparse.ArgumentParser:
     return ap
 
 
+def _params_path(given: str | None) -> Path | None:
+    """The ``--params`` file (it must exist: load_config says so), else params.yaml when there."""
+    if given is not None:
+        return Path(given)
+    default = ROOT / "params.yaml"
+    return default if default.is_file() else None
+
+
+def _open_cache(path: str) -> Cache:
+    """The cache at ``--cache``; CacheError (naming the option) when it is a file."""
+    cache = Cache(path)
+    try:
+        cache.check_root()
+    except CacheError as exc:
+        raise CacheError(f"--cache / $SPECTRAL_CACHE: {exc}") from None
+    return cache
+
+
 def _setup(args: argparse.Namespace) -> tuple[dict, dict, Any, list, Cache]:
     from data.adapters import open_dataset
 
     stages = load_stages()
-    params = load_config(stages, args.params, args.overrides)
+    params = load_config(stages, _params_path(args.params), args.overrides)
+    cache = _open_cache(args.cache)
     adapter = open_dataset(args.dataset)
     samples = adapter.samples()
     if getattr(args, "only", None):
         samples = adapter.select(args.only, samples)
-    return stages, params, adapter, samples, Cache(args.cache)
+    return stages, params, adapter, samples, cache
 
 
 def _plan(args: argparse.Namespace, force: Sequence[str] = ()) -> tuple[dict, dict, Any, Plan, Cache]:
@@ -94,16 +127,23 @@ def _plan(args: argparse.Namespace, force: Sequence[str] = ()) -> tuple[dict, di
 
 def cmd_status(args: argparse.Namespace) -> int:
     stages, params, adapter, plan, cache = _plan(args)
+    check = verify_plan(plan, cache) if args.verify else None
+    unverified = {t.id for t in check.unverified} if check else set()
     samples = sorted({t.sample.name for t in plan.tasks.values()})
     w = max([len(s) for s in samples] + [6])
     print(f"dataset {args.dataset}: {len(samples)} samples, cache {cache.root}")
     for s in samples:
         for t in plan.for_sample(s):
-            print(f"{s:<{w}}  {t.stage:<12} {'fresh' if t.fresh else 'stale'}"
-                  + ("" if t.fresh else f"  ({t.reason})"))
+            note = f"  ({t.reason})" if not t.fresh else ("  (unverified: no checksums in meta.json)"
+                                                            if t.id in unverified else "")
+            print(f"{s:<{w}}  {t.stage:<12} {'fresh' if t.fresh else 'stale'}{note}")
     n = len(plan.stale)
     print(f"{n} of {len(plan.tasks)} tasks stale" if n else "all fresh")
-    return 0
+    if check is None:
+        return 0
+    print(f"verified {check.checked} artifact(s)" + (f", {len(unverified)} without checksums" if unverified else "")
+          + (f"; {len(check.damaged)} damaged: `run --verify` rebuilds them" if check.damaged else "; none damaged"))
+    return 1 if check.damaged else 0
 
 
 def cmd_show(args: argparse.Namespace) -> int:
@@ -153,37 +193,63 @@ def _report(plan: Plan, cache: Cache, adapter: Any, reports: Path) -> None:
     print(f"report: {out / 'index.html'}")
 
 
+def _remove_own_tmp(folder: Path) -> None:
+    """Remove the hidden ``.tmp-*-<this pid>`` folders this process left in ``folder``."""
+    for p in folder.glob(f".tmp-*-{os.getpid()}"):
+        shutil.rmtree(p, ignore_errors=True)
+
+
 def cmd_run(args: argparse.Namespace) -> int:
     stages, params, adapter, plan, cache = _plan(args, force=args.force)
+    check = verify_plan(plan, cache) if args.verify else None
     stale = plan.stale
     if args.dry_run:
         for t in stale:
             print(f"would run {t.id:<40} {t.reason}")
         print(f"{len(stale)} of {len(plan.tasks)} tasks would run" if stale else "all fresh: nothing to run")
         return 0
-    if not stale:
-        print(f"all fresh: nothing to run ({len(plan.tasks)} tasks of {args.dataset} up to date)")
-    else:
+    with cache.lease(adapter.name) as lease:  # CacheError here when the cache is not writable
+        if check is not None:
+            print(f"verified {check.checked} artifact(s); {len(check.damaged)} damaged, rebuilt below"
+                  if check.damaged else f"verified {check.checked} artifact(s); none damaged")
+        if not stale:
+            print(f"all fresh: nothing to run ({len(plan.tasks)} tasks of {args.dataset} up to date)")
         for t in stale:
             print(f"run {t.id:<40} {t.reason}")
-        bar = Progress(len(stale))
+        bar = Progress(len(stale)) if stale else None
         t0 = time.perf_counter()
-        result = run_plan(plan, stages, params, cache, jobs=args.jobs, progress=bar.update)
-        bar.close()
-        done = sum(t.state == "done" for t in result.ran)
-        cached = sum(t.state == "cached" for t in result.ran)
+        try:
+            result = run_plan(plan, stages, params, cache, jobs=args.jobs, progress=bar.update if bar else None,
+                              lease=lease)
+        finally:
+            if bar:
+                bar.close()
+    done = sum(t.state == "done" for t in result.ran)
+    cached = sum(t.state == "cached" for t in result.ran)
+    if result.fault:
+        left = sum(t.state in ("failed", "skipped") for t in plan.tasks.values())
+        raise CacheError(f"{result.fault}; the run stopped ({done + cached} task(s) finished in this run are "
+                         f"kept, {left} not built): free space or make the cache writable, then run again")
+    if result.ran:
         print(f"ran {done} task(s)" + (f", {cached} made meanwhile by another run" if cached else "")
               + f" in {time.perf_counter() - t0:.1f} s")
-        if result.failed:
-            print(f"\n{len(result.failed)} task(s) failed or skipped:", file=sys.stderr)
-            for t in result.failed:
-                print(f"  {t.id}: {t.error}" + (f"\n    log: {t.log}" if t.state == "failed" else ""), file=sys.stderr)
+    if result.failed:
+        print(f"\n{len(result.failed)} task(s) failed or skipped:", file=sys.stderr)
+        for t in result.failed:
+            print(f"  {t.id}: {t.error}" + (f"\n    log: {t.log}" if t.state == "failed" else ""), file=sys.stderr)
     last = plan.stages[-1]
     print(f"\noutputs ({last} of each sample; all artifacts: python -m pipeline show {args.dataset} SAMPLE):")
     for s in sorted({t.sample.name for t in plan.tasks.values()}):
         t = plan.tasks[(s, last)]
         print(f"  {s}\t{cache.artifact(last, t.key) if cache.exists(last, t.key) else '(not built)'}")
-    _report(plan, cache, adapter, Path(args.reports))
+    try:
+        _report(plan, cache, adapter, Path(args.reports))
+    except BaseException as exc:  # a full disk or a signal: no .tmp-* left in reports/
+        _remove_own_tmp(Path(args.reports))
+        if isinstance(exc, OSError):
+            raise PipelineError(f"report of {adapter.name} not written to {args.reports} ({os_reason(exc)}); "
+                                "the cache is complete: run again to build the report") from None
+        raise
     failed = [t for t in plan.tasks.values() if t.state in ("failed", "skipped")]
     return 1 if failed else 0
 
@@ -201,35 +267,65 @@ def cmd_manifest(args: argparse.Namespace) -> int:
 
 
 def cmd_gc(args: argparse.Namespace) -> int:
-    cache = Cache(args.cache)
-    dropped = cache.gc(dry_run=args.dry_run)
-    for p in dropped:
+    cache = _open_cache(args.cache)
+    res = cache.gc(dry_run=args.dry_run)
+    for p in res.dropped:
         print(("would drop " if args.dry_run else "dropped ") + str(p))
-    print(f"{len(dropped)} cache entr{'y' if len(dropped) == 1 else 'ies'} {'to drop' if args.dry_run else 'dropped'}")
+    for p, why in res.failed:
+        print(f"could not drop {p}: {why}", file=sys.stderr)
+    live = (f"; {res.kept_live} more named only by {len(res.live_runs)} live run(s) "
+            f"(pid {', '.join(map(str, res.live_runs))})" if res.live_runs else "")
+    print(f"kept {res.kept_refs} named by refs{live}")
+    n = len(res.dropped)
+    print(f"{n} cache entr{'y' if n == 1 else 'ies'} {'to drop' if args.dry_run else 'dropped'}")
+    if res.failed:
+        raise CacheError(f"{len(res.failed)} cache entr{'y' if len(res.failed) == 1 else 'ies'} could not be "
+                         f"dropped and are still there ({res.failed[0][1]})")
     return 0
 
 
+def _dispatch(args: argparse.Namespace) -> int:
+    if args.cmd == "run":
+        return cmd_run(args)
+    if args.cmd == "status":
+        return cmd_status(args)
+    if args.cmd == "show":
+        return cmd_show(args)
+    if args.cmd == "gc":
+        return cmd_gc(args)
+    if args.cmd == "manifest":
+        return cmd_manifest(args)
+    if args.cmd == "dvc":
+        from .dvc import dvc_yaml
+        sys.stdout.write(dvc_yaml(load_stages()))
+        return 0
+    if args.cmd == "params":
+        sys.stdout.write(write_defaults(load_stages()))
+        return 0
+    return 2
+
+
 def main(argv: Sequence[str] | None = None) -> int:
+    """Run one command; every way it can end is one line on stderr and an exit code (see the
+    module docstring), never a traceback for a user error, a cache fault or a signal."""
     args = build_parser().parse_args(argv)
+    old = stop_on_signals()
     try:
-        if args.cmd == "run":
-            return cmd_run(args)
-        if args.cmd == "status":
-            return cmd_status(args)
-        if args.cmd == "show":
-            return cmd_show(args)
-        if args.cmd == "gc":
-            return cmd_gc(args)
-        if args.cmd == "manifest":
-            return cmd_manifest(args)
-        if args.cmd == "dvc":
-            from .dvc import dvc_yaml
-            sys.stdout.write(dvc_yaml(load_stages()))
-            return 0
-        if args.cmd == "params":
-            sys.stdout.write(write_defaults(load_stages()))
-            return 0
+        return _dispatch(args)
+    except Interrupted as exc:
+        for sig in old:
+            signal.signal(sig, signal.SIG_IGN)
+        print(f"interrupted by {exc.name}: {exc.detail or 'no task was running'}; run again to continue",
+              file=sys.stderr)
+        return 128 + exc.signum
     except PipelineError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
-    return 2
+    except BrokenPipeError:  # `... | head`: the reader left; say nothing more
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return 141
+    except OSError as exc:
+        print(f"error: {os_reason(exc)}", file=sys.stderr)
+        return 2
+    finally:
+        restore_signals(old)

@@ -1,14 +1,31 @@
 """Local parallel executor: one forked process per task, ``jobs`` at a time.
 
 Each task runs in its own process, so a crash (or SIGKILL) takes only that task down, and its
-peak memory is its own. Inside the child::
+peak memory is its own. Inside the child (its stdout/stderr go to the task's log, never to the
+terminal)::
 
     lock(stage, key)                       # a second run waits here, then finds the artifact
-      artifact exists? -> "cached"
+      artifact exists? -> record the ref, "cached"
       remove .tmp-<key>-* left by killed attempts
-      run the stage into cache/<stage>/.tmp-<key>-<pid>/   (stdout/stderr -> the task's log)
-      check the declared outputs, write meta.json, copy the log in
+      run the stage into cache/<stage>/.tmp-<key>-<pid>/
+      check the declared outputs; size + sha256 of every file -> meta.json["outputs"]
+      -- SIGINT/SIGTERM blocked from here on --
+      write meta.json, record the ref in refs/<dataset>.json
       rename .tmp-<key>-<pid> -> <key>     # the artifact appears complete or not at all
+
+The ref is written before the rename: a kill between the two leaves a ref to a missing key
+(harmless: the task reruns), never a visible artifact no ref names.
+
+Signals. SIGINT or SIGTERM to the parent raise :class:`Interrupted` there (once the CLI has
+installed :func:`stop_on_signals`): the parent ignores further ones, sends SIGTERM to every
+running worker, waits up to ``GRACE_S`` seconds, SIGKILLs the rest, removes their temporary
+folders and re-raises; the CLI prints one line and exits 128 + the signal. A worker that gets
+the signal itself (Ctrl-C reaches the whole foreground process group) removes its temporary
+folder and exits. A worker whose parent dies (SIGKILL) gets SIGTERM (Linux PR_SET_PDEATHSIG).
+
+Environment faults. A task failing on a full disk, an exceeded quota or a read-only file system
+sets ``plan.fault``: no further task starts (they would all fail the same way), the running
+ones finish, finished work stays.
 """
 from __future__ import annotations
 
@@ -17,21 +34,71 @@ import os
 import platform
 import resource
 import shutil
+import signal
 import sys
 import time
 import traceback
+from contextlib import contextmanager
 from multiprocessing.connection import wait
 from pathlib import Path
-from typing import Any, Callable, Mapping
+from typing import Any, Callable, Iterator, Mapping
 
-from .cache import Cache
+from .cache import Cache, environment_fault, output_records, write_json_atomic
 from .config import params_dict
 from .errors import PipelineError
-from .io import write_json
 from .stage import Inputs, Stage
 
 _LIBS = ("numpy", "scipy", "trimesh", "embreex", "OpenEXR", "cv2", "pymeshlab", "pyvista", "vtk",
          "robust_laplacian", "pyamg", "manifold3d", "torch")
+STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM)
+GRACE_S = 3.0  # how long stopped workers get to clean up before SIGKILL
+
+
+class Interrupted(BaseException):
+    """SIGINT or SIGTERM reached this process (a BaseException, like KeyboardInterrupt, so no
+    ``except Exception`` swallows it).
+
+    Attributes
+    ----------
+    signum : int
+        The signal; the CLI exits with 128 + signum (130 for SIGINT, 143 for SIGTERM).
+    detail : str
+        What the executor stopped, for the one line the CLI prints.
+    """
+
+    def __init__(self, signum: int, detail: str = ""):
+        super().__init__(signum, detail)
+        self.signum = signum
+        self.detail = detail
+
+    @property
+    def name(self) -> str:
+        return signal.Signals(self.signum).name
+
+
+def _raise_interrupted(signum: int, frame: Any) -> None:
+    raise Interrupted(signum)
+
+
+def stop_on_signals() -> dict[int, Any]:
+    """Make SIGINT and SIGTERM raise :class:`Interrupted` in this process; returns the previous
+    handlers (give them back with :func:`restore_signals`)."""
+    return {s: signal.signal(s, _raise_interrupted) for s in STOP_SIGNALS}
+
+
+def restore_signals(old: Mapping[int, Any]) -> None:
+    for s, h in old.items():
+        signal.signal(s, h)
+
+
+@contextmanager
+def _signals_blocked() -> Iterator[None]:
+    """Hold SIGINT/SIGTERM back (they are delivered when the block ends)."""
+    old = signal.pthread_sigmask(signal.SIG_BLOCK, STOP_SIGNALS)
+    try:
+        yield
+    finally:
+        signal.pthread_sigmask(signal.SIG_SETMASK, old)
 
 
 def library_versions() -> dict[str, str]:
@@ -57,66 +124,160 @@ def _missing_outputs(stage: Stage, out: Path) -> list[str]:
     return missing
 
 
-def _child(stage: Stage, params: Any, task_id: str, key: str, sample: Any, dirs: Mapping[str, Path],
-           parts: dict, cache_root: str, log_path: str, conn: Any) -> None:
-    """Body of the task process; sends one (state, payload) message back."""
-    cache = Cache(cache_root)
-    Path(log_path).parent.mkdir(parents=True, exist_ok=True)
-    log = open(log_path, "w", buffering=1)
-    os.dup2(log.fileno(), 1)
-    os.dup2(log.fileno(), 2)
+# ----------------------------------------------------------------------------- the child
+def _say(text: str) -> None:
+    """One line to the task's log; a log that cannot be written (a full disk) is not an error."""
+    try:
+        print(f"[{time.strftime('%H:%M:%S')}] {text}", flush=True)
+    except (OSError, ValueError):
+        pass
+
+
+def _redirect_output(log_path: str) -> None:
+    """stdout/stderr -> /dev/null, then -> the task's log (raises if the log cannot be made)."""
+    null = os.open(os.devnull, os.O_WRONLY)
+    os.dup2(null, 1)
+    os.dup2(null, 2)
+    os.close(null)
     sys.stdout = os.fdopen(1, "w", buffering=1, closefd=False)
     sys.stderr = os.fdopen(2, "w", buffering=1, closefd=False)
-    print(f"[{time.strftime('%H:%M:%S')}] task {task_id} key {key} pid {os.getpid()}", flush=True)
-    try:
-        with cache.lock(stage.name, key):
-            if cache.exists(stage.name, key) and parts.get("_force") is None:
-                print("artifact already made by another run", flush=True)
-                conn.send(("cached", {}))
-                return
-            n = cache.clear_partials(stage.name, key)
-            if n:
-                print(f"removed {n} partial folder(s) left by an interrupted attempt", flush=True)
-            tmp = cache.tmp_dir(stage.name, key)
-            tmp.mkdir(parents=True)
-            t0 = time.perf_counter()
-            stage.run(Inputs(sample, dict(dirs)), params, tmp)
-            wall = time.perf_counter() - t0
-            missing = _missing_outputs(stage, tmp)
-            if missing:
-                raise PipelineError(f"stage {stage.name} did not write its declared outputs {missing}")
-            peak_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
-            clean_parts = {k: v for k, v in parts.items() if not k.startswith("_")}
-            meta = {"stage": stage.name, "sample": sample.name, "dataset": sample.dataset, "key": key,
-                    "key_parts": clean_parts, "params": params_dict(params),
-                    "inputs": {k: str(v) for k, v in dirs.items()}, "libraries": library_versions(),
-                    "wall_s": round(wall, 4), "peak_mb": round(peak_mb, 1),
-                    "finished": time.strftime("%Y-%m-%dT%H:%M:%S"), "host": platform.node()}
-            print(f"[{time.strftime('%H:%M:%S')}] done in {wall:.2f} s, peak {peak_mb:.0f} MB", flush=True)
-            sys.stdout.flush()
-            shutil.copyfile(log_path, tmp / "log.txt")
-            write_json(tmp / "meta.json", meta)
-            cache.commit(tmp, stage.name, key)
-        conn.send(("done", {"wall_s": wall, "peak_mb": peak_mb}))
-    except BaseException as exc:  # report everything, including KeyboardInterrupt
-        traceback.print_exc()
-        tmp = cache.tmp_dir(stage.name, key)
-        if tmp.exists():
-            shutil.rmtree(tmp, ignore_errors=True)
-        sys.stdout.flush()
-        sys.stderr.flush()
-        msg = str(exc) if isinstance(exc, PipelineError) else f"{type(exc).__name__}: {exc}"
+    Path(log_path).parent.mkdir(parents=True, exist_ok=True)
+    fd = os.open(log_path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o644)
+    os.dup2(fd, 1)
+    os.dup2(fd, 2)
+    os.close(fd)
+
+
+def _die_with_parent(parent_pid: int) -> None:
+    """Ask the kernel for SIGTERM when the parent dies (Linux); already orphaned -> SIGTERM now."""
+    if sys.platform.startswith("linux"):
         try:
-            conn.send(("failed", {"error": msg}))
-        except (BrokenPipeError, OSError):
+            import ctypes
+
+            ctypes.CDLL(None, use_errno=True).prctl(1, int(signal.SIGTERM), 0, 0, 0)  # PR_SET_PDEATHSIG
+        except (OSError, AttributeError):
             pass
-    finally:
-        log.flush()
+    if os.getppid() != parent_pid:
+        os.kill(os.getpid(), signal.SIGTERM)
+
+
+def _build(stage: Stage, params: Any, task: Any, dirs: Mapping[str, Path], cache: Cache, dataset: str,
+           log_path: str) -> tuple[str, dict]:
+    """The task proper, under its key lock; returns the message for the parent."""
+    key, sample = task.key, task.sample
+    ref = {sample.name: {stage.name: {"key": key, "parts": task.parts}}}
+    with cache.lock(stage.name, key):
+        if cache.exists(stage.name, key) and not task.replace:
+            _say("artifact already made by another run")
+            cache.update_refs(dataset, ref)
+            return "cached", {}
+        n = cache.clear_partials(stage.name, key)
+        if n:
+            _say(f"removed {n} partial folder(s) left by an interrupted attempt")
+        tmp = cache.tmp_dir(stage.name, key)
+        tmp.mkdir(parents=True)
+        t0 = time.perf_counter()
+        stage.run(Inputs(sample, dict(dirs)), params, tmp)
+        wall = time.perf_counter() - t0
+        missing = _missing_outputs(stage, tmp)
+        if missing:
+            raise PipelineError(f"stage {stage.name} did not write its declared outputs {missing}")
+        peak_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+        meta = {"stage": stage.name, "sample": sample.name, "dataset": sample.dataset, "key": key,
+                "key_parts": task.parts, "params": params_dict(params),
+                "inputs": {k: str(v) for k, v in dirs.items()}, "libraries": library_versions(),
+                "wall_s": round(wall, 4), "peak_mb": round(peak_mb, 1),
+                "finished": time.strftime("%Y-%m-%dT%H:%M:%S"), "host": platform.node()}
+        _say(f"done in {wall:.2f} s, peak {peak_mb:.0f} MB")
+        shutil.copyfile(log_path, tmp / "log.txt")
+        meta["outputs"] = output_records(tmp)
+        signal.pthread_sigmask(signal.SIG_BLOCK, STOP_SIGNALS)  # until this process ends
+        write_json_atomic(tmp / "meta.json", meta)
+        cache.update_refs(dataset, ref)
+        cache.commit(tmp, stage.name, key)
+    return "done", {"wall_s": wall, "peak_mb": peak_mb}
+
+
+def _child(stage: Stage, params: Any, task: Any, dirs: Mapping[str, Path], cache_root: str, dataset: str,
+           log_path: str, conn: Any, parent_pid: int) -> None:
+    """Body of the task process (started with SIGINT/SIGTERM blocked); sends one
+    (state, payload) message back: done | cached | failed | interrupted."""
+    for s in STOP_SIGNALS:
+        signal.signal(s, _raise_interrupted)
+    cache = Cache(cache_root)
+    try:
+        _redirect_output(log_path)
+        _say(f"task {task.id} key {task.key} pid {os.getpid()}")
+        _die_with_parent(parent_pid)
+        signal.pthread_sigmask(signal.SIG_UNBLOCK, STOP_SIGNALS)
+        msg = _build(stage, params, task, dirs, cache, dataset, log_path)
+    except BaseException as exc:  # everything, a signal included, ends as one message
+        signal.pthread_sigmask(signal.SIG_BLOCK, STOP_SIGNALS)
+        if isinstance(exc, Interrupted):
+            _say(f"interrupted by {exc.name}")
+        else:
+            try:
+                traceback.print_exc()
+                sys.stderr.flush()
+            except (OSError, ValueError):
+                pass
+        shutil.rmtree(cache.tmp_dir(stage.name, task.key), ignore_errors=True)
+        if isinstance(exc, Interrupted):
+            msg = ("interrupted", {"error": f"interrupted by {exc.name}"})
+        else:
+            err = str(exc) if isinstance(exc, PipelineError) else f"{type(exc).__name__}: {exc}"
+            msg = ("failed", {"error": err, "fault": environment_fault(exc)})
+    try:
+        conn.send(msg)
+    except (BrokenPipeError, OSError):
+        pass
+    for stream in (sys.stdout, sys.stderr):
+        try:
+            stream.flush()
+        except (OSError, ValueError):
+            pass
+    sys.stdout = sys.stderr = open(os.devnull, "w")  # nothing left to flush at exit
+
+
+# ----------------------------------------------------------------------------- the parent
+def _stop_workers(running: Mapping[Any, tuple[Any, Any, Any]], cache: Cache) -> list[Any]:
+    """SIGTERM every worker, SIGKILL those still alive after GRACE_S, remove their temporary
+    folders; returns the tasks that did not finish."""
+    for s in STOP_SIGNALS:
+        signal.signal(s, signal.SIG_IGN)  # a second Ctrl-C changes nothing
+    for p, _, _ in running.values():
+        try:
+            os.kill(p.pid, signal.SIGTERM)
+        except ProcessLookupError:
+            pass
+    deadline = time.monotonic() + GRACE_S
+    stopped = []
+    for p, conn, t in running.values():
+        p.join(max(0.0, deadline - time.monotonic()))
+        if p.is_alive():
+            p.kill()
+            p.join()
+        msg = None
+        try:
+            if conn.poll():
+                msg = conn.recv()
+        except (EOFError, OSError):
+            pass
+        conn.close()
+        shutil.rmtree(cache.tmp_dir(t.stage, t.key, pid=p.pid), ignore_errors=True)
+        if msg is not None and msg[0] in ("done", "cached"):
+            t.state = msg[0]
+        else:
+            t.state, t.error = "failed", "interrupted"
+            stopped.append(t)
+    return stopped
 
 
 def execute_tasks(plan: Any, stages: Mapping[str, Stage], params: Mapping[str, Any], cache: Cache, jobs: int = 1,
                   progress: Callable[[Any, Any], None] | None = None) -> list[Any]:
-    """Run every stale task of ``plan`` respecting per-sample dependencies; returns the tasks run."""
+    """Run every stale task of ``plan`` respecting per-sample dependencies; returns the tasks
+    run. Sets ``plan.fault`` on an environment fault; re-raises :class:`Interrupted` (and
+    KeyboardInterrupt) after stopping the workers."""
     ctx = mp.get_context("fork")
     todo = [t for t in plan.tasks.values() if not t.fresh]
     for t in todo:
@@ -125,6 +286,7 @@ def execute_tasks(plan: Any, stages: Mapping[str, Stage], params: Mapping[str, A
     running: dict[Any, tuple[Any, Any, Any]] = {}  # sentinel -> (proc, conn, task)
     ran: list[Any] = []
     jobs = max(1, int(jobs))
+    parent_pid = os.getpid()
 
     def dep_state(t: Any) -> str:
         states = [by_id[(t.sample.name, d)] for d in t.deps if (t.sample.name, d) in by_id]
@@ -138,18 +300,35 @@ def execute_tasks(plan: Any, stages: Mapping[str, Stage], params: Mapping[str, A
         dirs = {d: cache.artifact(d, by_id[(t.sample.name, d)].key) for d in t.deps}
         log_path = cache.log_path(plan.dataset, t.sample.name, t.stage)
         t.log = str(log_path)
-        parts = dict(t.parts)
-        if t.reason == "forced":
-            parts["_force"] = True
         parent, child = ctx.Pipe(duplex=False)
-        p = ctx.Process(target=_child, args=(stages[t.stage], params[t.stage], t.id, t.key, t.sample, dirs,
-                                             parts, str(cache.root), str(log_path), child), daemon=False)
-        p.start()
-        child.close()
-        t.state = "running"
-        t._t0 = time.perf_counter()
-        running[p.sentinel] = (p, parent, t)
-        ran.append(t)
+        p = ctx.Process(target=_child, args=(stages[t.stage], params[t.stage], t, dirs, str(cache.root),
+                                             plan.dataset, str(log_path), child, parent_pid), daemon=False)
+        with _signals_blocked():  # the child starts blocked; the parent registers it first
+            p.start()
+            child.close()
+            t.state = "running"
+            t._t0 = time.perf_counter()
+            running[p.sentinel] = (p, parent, t)
+            ran.append(t)
+
+    def finish(p: Any, conn: Any, t: Any) -> None:
+        msg = None
+        try:
+            if conn.poll():
+                msg = conn.recv()
+        except (EOFError, OSError):
+            msg = None
+        p.join()
+        conn.close()
+        t.wall_s = time.perf_counter() - t._t0
+        if msg is None:
+            t.state = "failed"
+            t.error = f"worker process died (exit code {p.exitcode})"
+        else:
+            t.state = "failed" if msg[0] == "interrupted" else msg[0]
+            t.error = msg[1].get("error", "")
+            if msg[1].get("fault") and not plan.fault:
+                plan.fault = f"{t.id}: {msg[1]['fault']}"
 
     try:
         while True:
@@ -158,10 +337,13 @@ def execute_tasks(plan: Any, stages: Mapping[str, Stage], params: Mapping[str, A
                 if t.state != "pending":
                     continue
                 ds = dep_state(t)
-                if ds == "blocked":
+                if ds == "blocked" or (plan.fault and ds == "ready"):
                     t.state = "skipped"
-                    bad = [d for d in t.deps if by_id[(t.sample.name, d)].state in ("failed", "skipped")]
-                    t.error = f"skipped: upstream {', '.join(bad)} failed"
+                    if ds == "blocked":
+                        bad = [d for d in t.deps if by_id[(t.sample.name, d)].state in ("failed", "skipped")]
+                        t.error = f"skipped: upstream {', '.join(bad)} failed"
+                    else:
+                        t.error = f"not started after {plan.fault}"
                     progressed = True
                     if progress:
                         progress(plan, t)
@@ -175,30 +357,17 @@ def execute_tasks(plan: Any, stages: Mapping[str, Stage], params: Mapping[str, A
                     continue
                 break
             for s in wait(list(running)):
-                p, conn, t = running.pop(s)
-                msg = None
-                try:
-                    if conn.poll():
-                        msg = conn.recv()
-                except (EOFError, OSError):
-                    msg = None
-                p.join()
-                conn.close()
-                t.wall_s = time.perf_counter() - t._t0
-                if msg is None:
-                    t.state = "failed"
-                    t.error = f"worker process died (exit code {p.exitcode})"
-                else:
-                    t.state = msg[0]
-                    t.error = msg[1].get("error", "")
-                if progress:
-                    progress(plan, t)
-    except KeyboardInterrupt:
-        for p, _, t in running.values():
-            p.terminate()
-            t.state = "failed"
-            t.error = "interrupted"
-        for p, _, _ in running.values():
-            p.join()
+                with _signals_blocked():
+                    p, conn, t = running.pop(s)
+                    finish(p, conn, t)
+                    if progress:
+                        progress(plan, t)
+    except (Interrupted, KeyboardInterrupt) as exc:
+        stopped = _stop_workers(running, cache)
+        if isinstance(exc, Interrupted):
+            done = sum(t.state in ("done", "cached") for t in ran)
+            ids = ", ".join(t.id for t in stopped[:4]) + (", ..." if len(stopped) > 4 else "")
+            exc.detail = (f"stopped {len(stopped)} running task(s)" + (f" ({ids})" if stopped else "")
+                          + f"; {done} task(s) finished in this run are kept in the cache")
         raise
     return ran

@@ -4,15 +4,23 @@ A task is one (stage, sample). Its key depends only on its code, params and inpu
 :mod:`pipeline.keys`), so the whole plan is known before anything runs. Stale tasks go to the
 local process executor (:mod:`pipeline.executor`); a failed task skips what depends on it, the
 other samples go on, and the run ends with a summary.
+
+Before anything executes, the run holds a lease on every key of its plan (``gc`` keeps them),
+checks again that the artifacts it called fresh are still there (a ``gc`` may have run between
+planning and leasing), and records the fresh ones in the dataset's refs; each task then records
+its own ref as it finishes (see :mod:`pipeline.executor`). :func:`verify_plan` checks fresh
+artifacts against the sizes and sha256 in their ``meta.json`` and turns damaged ones into
+tasks that rebuild them under the same key.
 """
 from __future__ import annotations
 
 import dataclasses
+from contextlib import ExitStack
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable, Mapping, Sequence
 
-from .cache import Cache
+from .cache import Cache, CacheError, Lease, os_reason
 from .errors import ConfigError
 from .keys import code_hash, key_parts, make_key
 from .stage import Sample, Stage, upstream_closure
@@ -33,6 +41,7 @@ class Task:
     error: str = ""
     log: str = ""
     wall_s: float = 0.0
+    replace: bool = False  # rebuild even though the artifact exists (forced, or damaged)
 
     @property
     def id(self) -> str:
@@ -46,6 +55,7 @@ class Plan:
     dataset: str
     stages: list[str]
     tasks: dict[tuple[str, str], Task] = field(default_factory=dict)  # (sample, stage) -> Task
+    fault: str = ""  # set by the executor on a full disk / read-only cache: the run stopped
 
     def for_sample(self, name: str) -> list[Task]:
         return [self.tasks[(name, s)] for s in self.stages if (name, s) in self.tasks]
@@ -118,8 +128,46 @@ def make_plan(stages: Mapping[str, Stage], params: Mapping[str, Any], samples: S
                 fresh, reason = False, explain(old.get("parts") if old.get("key") != key else None, parts)
                 if old.get("key") == key:
                     reason = "missing (artifact deleted)"
-            plan.tasks[(s.name, n)] = Task(n, s, key, parts, tuple(st.after), fresh, reason)
+            plan.tasks[(s.name, n)] = Task(n, s, key, parts, tuple(st.after), fresh, reason,
+                                           replace=n in forced)
     return plan
+
+
+@dataclass(frozen=True)
+class Verification:
+    """What :func:`verify_plan` found among the fresh tasks.
+
+    Attributes
+    ----------
+    checked : int
+        Fresh tasks whose outputs matched their recorded sizes and sha256.
+    damaged : tuple of Task
+        Tasks now stale, ``reason`` ``"damaged: <file> <problem>"``, ``replace`` set.
+    unverified : tuple of Task
+        Fresh tasks whose ``meta.json`` has no checksums (built by an older version).
+    """
+
+    checked: int
+    damaged: tuple[Task, ...]
+    unverified: tuple[Task, ...]
+
+
+def verify_plan(plan: Plan, cache: Cache) -> Verification:
+    """Check every fresh task's artifact against ``meta.json["outputs"]``; a damaged one
+    becomes stale (reason names the file and the problem) and is rebuilt by a run."""
+    checked, damaged, unverified = 0, [], []
+    for t in plan.tasks.values():
+        if not t.fresh:
+            continue
+        state, detail = cache.verify(t.stage, t.key)
+        if state == "damaged":
+            t.fresh, t.reason, t.replace = False, detail, True
+            damaged.append(t)
+        elif state == "unverified":
+            unverified.append(t)
+        else:
+            checked += 1
+    return Verification(checked, tuple(damaged), tuple(unverified))
 
 
 @dataclass
@@ -132,19 +180,44 @@ class RunResult:
     def ok(self) -> bool:
         return not self.failed
 
+    @property
+    def fault(self) -> str:
+        return self.plan.fault
 
-def run_plan(plan: Plan, stages: Mapping[str, Stage], params: Mapping[str, Any], cache: Cache, jobs: int = 1,
-             progress: Callable[[Plan, Task | None], None] | None = None) -> RunResult:
-    """Execute the stale tasks of ``plan`` (upstream first) with ``jobs`` processes."""
-    from .executor import execute_tasks
 
-    ran = execute_tasks(plan, stages, params, cache, jobs=jobs, progress=progress)
+def _hold(plan: Plan, cache: Cache, lease: Lease) -> None:
+    """Lease every key of the plan, re-check the fresh artifacts, record them in the refs."""
+    lease.hold((t.stage, t.key) for t in plan.tasks.values())
+    for t in plan.tasks.values():
+        if t.fresh and not cache.exists(t.stage, t.key):
+            t.fresh, t.reason = False, "missing (artifact deleted)"
     entries: dict[str, dict[str, Any]] = {}
     for t in plan.tasks.values():
-        if t.state in ("done", "cached") or t.fresh:
+        if t.fresh:
             entries.setdefault(t.sample.name, {})[t.stage] = {"key": t.key, "parts": t.parts}
     if entries:
-        cache.update_refs(plan.dataset, entries)
+        try:
+            cache.update_refs(plan.dataset, entries)
+        except OSError as exc:
+            raise CacheError(f"cache {cache.root}: cannot record the refs of {plan.dataset} "
+                             f"({os_reason(exc)})") from None
+
+
+def run_plan(plan: Plan, stages: Mapping[str, Stage], params: Mapping[str, Any], cache: Cache, jobs: int = 1,
+             progress: Callable[[Plan, Task | None], None] | None = None, lease: Lease | None = None) -> RunResult:
+    """Execute the stale tasks of ``plan`` (upstream first) with ``jobs`` processes.
+
+    ``lease`` is the run's lease from :meth:`Cache.lease` (one is taken for the call when
+    None). Raises CacheError when the cache is not writable; a fault during the run (full disk)
+    stops it and is in ``RunResult.fault``.
+    """
+    from .executor import execute_tasks
+
+    with ExitStack() as stack:
+        if lease is None:
+            lease = stack.enter_context(cache.lease(plan.dataset))
+        _hold(plan, cache, lease)
+        ran = execute_tasks(plan, stages, params, cache, jobs=jobs, progress=progress)
     failed = [t for t in plan.tasks.values() if t.state in ("failed", "skipped")]
     return RunResult(plan, failed, ran)
 
@@ -156,6 +229,10 @@ def artifact_dirs(plan: Plan, cache: Cache, sample: str) -> dict[str, Path]:
 
 
 def replace_params(params: Mapping[str, Any], stage: str, **changes: Any) -> dict[str, Any]:
+    """``params`` with some fields of one stage changed (checked by its ``__post_init__``)."""
     out = dict(params)
-    out[stage] = dataclasses.replace(out[stage], **changes)
+    try:
+        out[stage] = dataclasses.replace(out[stage], **changes)
+    except (TypeError, ValueError, ConfigError) as exc:
+        raise ConfigError(f"{stage}: {exc}") from None
     return out

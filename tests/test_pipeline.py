@@ -180,7 +180,9 @@ def test_gc_drops_unreferenced(tmp_path):
     toy(tmp_path, samples=("s1",), overrides=["b.times=5"])  # refs now point at the new b and c
     c = Cache(tmp_path)
     before = {(s, k) for s, k, _ in c.entries()}
-    dropped = c.gc()
+    assert len(c.gc(dry_run=True).dropped) == 2
+    assert {(s, k) for s, k, _ in c.entries()} == before  # a dry run drops nothing
+    dropped = c.gc().dropped
     assert len(dropped) == 2  # the old b and c of s1
     after = {(s, k) for s, k, _ in c.entries()}
     assert after == before - {(p.parent.name, p.name) for p in dropped}
