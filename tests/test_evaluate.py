@@ -262,3 +262,129 @@ def test_ring_distance_is_an_upper_bound_equal_to_exact_almost_everywhere():
     assert np.all(fast >= exact - 1e-12)
     assert np.mean(np.abs(fast - exact) < 1e-9) > 0.98
     assert np.max(fast - exact) < 0.05
+
+
+# --------------------------------------------------------------------------- compiled distance kernel
+@pytest.fixture(scope="module")
+def distance_kernel():
+    from stages.evaluate import distance as D
+
+    if D.load() is None:   # no C compiler: the numpy paths are what runs, and what the tests above check
+        pytest.skip("no C compiler: the compiled distance kernel cannot be built")
+    return D
+
+
+def _bumpy_sphere_with_slivers(seed: int = 0, subdivisions: int = 2):
+    rng = np.random.default_rng(seed)
+    m = trimesh.creation.icosphere(subdivisions=subdivisions)
+    V = m.vertices * (1.0 + 0.05 * rng.standard_normal((len(m.vertices), 1)))
+    F = np.asarray(m.faces)
+    # a long sliver, a zero-area triangle, a far-away one and a duplicated vertex
+    n = len(V)
+    V = np.vstack([V, [[-3, 0, 1.5], [3, 0.01, 1.5], [0, 0, 1.6], [2, 2, 2], [2, 2, 2], [2.5, 2, 2], [5, 5, 5],
+                       [5.1, 5, 5], [5, 5.1, 5]], V[:1]])
+    F = np.vstack([F, [[n, n + 1, n + 2], [n + 3, n + 4, n + 5], [n + 6, n + 7, n + 8], [n + 9, F[0, 1], F[0, 2]]]])
+    return V, F
+
+
+def test_compiled_closest_points_are_numpys_bit_for_bit(distance_kernel):
+    D = distance_kernel
+    rng = np.random.default_rng(5)
+    k = 5000
+    A, B, C = rng.normal(size=(3, k, 3))
+    B[:200] = A[:200]
+    C[200:400] = A[200:400] + 0.5 * (B[200:400] - A[200:400])
+    P = rng.normal(size=(k, 3)) * 2
+    Q = np.empty((k, 3))
+    d2 = np.empty(k)
+    D.load().closest_pairs(k, *[D._ptr(np.ascontiguousarray(x)) for x in (P, A, B, C)], D._ptr(Q), D._ptr(d2))
+    Q_np = M.closest_points_on_triangles(P, A, B, C)
+    # the same operations in the same order: equal to rounding (bit for bit with numpy 2.4's einsum)
+    np.testing.assert_allclose(Q, Q_np, rtol=0, atol=1e-14)
+    np.testing.assert_allclose(d2, ((P - Q_np) ** 2).sum(1), rtol=1e-14, atol=0)
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_bvh_search_equals_numpy_search_and_brute_force(distance_kernel, seed):
+    D = distance_kernel
+    V, F = _bumpy_sphere_with_slivers(seed)
+    rng = np.random.default_rng(seed)
+    # points near the surface, inside, far outside, and exactly on vertices
+    P = np.vstack([rng.standard_normal((600, 3)) * rng.uniform(0.2, 3.0, (600, 1)), V[rng.choice(len(V), 50)]])
+    fast = D.point_mesh_distance(P, V, F, kernel="c")
+    slow = D.point_mesh_distance(P, V, F, kernel="numpy")
+    np.testing.assert_allclose(fast.distance, slow.distance, rtol=0, atol=1e-15)
+    sub = np.arange(0, len(P), 13)
+    np.testing.assert_allclose(fast.distance[sub], D.point_mesh_distance_reference(P[sub], V, F), atol=1e-12)
+    # a prebuilt hierarchy gives the same answer; ties go to the smallest face index
+    bvh = D.TriangleBVH(V, F)
+    again = D.point_mesh_distance(P, V, F, bvh=bvh)
+    assert np.array_equal(again.face, fast.face) and np.array_equal(again.distance, fast.distance)
+    face, d2 = bvh.nearest(P)
+    pi, fi = np.repeat(np.arange(len(P)), len(F)), np.tile(np.arange(len(F)), len(P))   # every pair
+    T = V[F[fi]]
+    all_d2 = ((P[pi] - M.closest_points_on_triangles(P[pi], T[:, 0], T[:, 1], T[:, 2])) ** 2).sum(1)
+    np.testing.assert_allclose(d2, all_d2.reshape(len(P), len(F)).min(1), rtol=1e-12, atol=1e-300)
+
+
+def test_bvh_handles_a_single_triangle_and_no_points(distance_kernel):
+    D = distance_kernel
+    V = np.array([[0.0, 0, 0], [1, 0, 0], [0, 1, 0]])
+    F = np.array([[0, 1, 2]])
+    cp = D.point_mesh_distance(np.array([[0.2, 0.2, 3.0], [-1.0, -1.0, 0.0]]), V, F, kernel="c")
+    np.testing.assert_allclose(cp.distance, [3.0, np.sqrt(2.0)])
+    assert D.point_mesh_distance(np.zeros((0, 3)), V, F, kernel="c").distance.shape == (0,)
+
+
+@pytest.mark.parametrize("k", [1, 4])
+def test_compiled_ring_distance_is_the_numpy_one(distance_kernel, k):
+    D = distance_kernel
+    V, F = _bumpy_sphere_with_slivers(1)
+    rng = np.random.default_rng(2)
+    P = np.vstack([rng.standard_normal((2000, 3)) * rng.uniform(0.5, 2.0, (2000, 1)), V])
+    assert np.array_equal(D.ring_distance(P, V, F, k=k, kernel="c"), D.ring_distance(P, V, F, k=k, kernel="numpy"))
+
+
+def test_distance_kernel_choice_is_validated(monkeypatch):
+    from stages.evaluate import distance as D
+
+    V, F = plate(2)
+    with pytest.raises(ValueError, match="kernel must be one of"):
+        D.point_mesh_distance(np.zeros((1, 3)), V, F, kernel="fortran")
+    monkeypatch.setattr(D, "_state", {"lib": None})       # as if no compiler were found
+    with pytest.raises(RuntimeError, match="could not be built"):
+        D.point_mesh_distance(np.zeros((1, 3)), V, F, kernel="c")
+    # "auto" falls back to numpy and gives the exact numbers
+    np.testing.assert_allclose(D.point_mesh_distance(np.array([[0.1, 0.2, 0.5]]), V, F).distance, [0.5])
+    np.testing.assert_allclose(D.ring_distance(np.array([[0.1, 0.2, 0.5]]), V, F), [0.5])
+
+
+def test_no_compiler_warns_once_and_falls_back(tmp_path, monkeypatch):
+    from stages.evaluate import distance as D
+
+    monkeypatch.setenv("CC", str(tmp_path / "no-such-cc"))
+    monkeypatch.setenv("SPECTRAL_HUMAN_NATIVE_DIR", str(tmp_path / "native"))
+    monkeypatch.setattr(D, "_state", {})
+    with pytest.warns(RuntimeWarning, match="no-such-cc"):
+        assert D.load() is None
+    V, F = plate(4)
+    np.testing.assert_allclose(D.point_mesh_distance(np.array([[0.1, 0.2, -0.25]]), V, F).distance, [0.25])
+
+
+def test_error_maps_colour_each_variant_by_its_error():
+    from stages.evaluate import pictures
+
+    V, F = person_box()
+    cams = M.view_cameras(V.min(0), V.max(0), size=64)
+    zero, big = np.zeros(len(V)), np.full(len(V), 50.0)
+    img = pictures.error_maps(V, F, [("a", V, F, zero, big), ("b", V, F, big, zero)], (cams[0], cams[2]),
+                              clim_cm=5.0, tile=(40, 60))
+    assert img.shape == (4 * 60, 2 * 40, 3) and img.dtype == np.uint8
+    centre = lambda i, j: img[i * 60 + 20, j * 40 + 20].astype(int)  # noqa: E731  (on the box, above the bar)
+    assert np.all(img[0, 0] == 255)                                     # white background
+    for i, j, low in ((0, 0, True), (1, 0, True), (2, 0, False), (3, 0, False), (0, 1, False), (2, 1, True)):
+        c = centre(i, j)
+        # viridis: 0 is dark purple (blue > green), the top of the scale yellow (red, green > blue)
+        assert (c[2] > c[1]) if low else (c[0] > c[2] and c[1] > c[2]), (i, j, c)
+    with pytest.raises(ValueError, match="at least one mesh"):
+        pictures.error_maps(V, F, [], (cams[0], cams[2]))

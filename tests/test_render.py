@@ -220,3 +220,44 @@ def test_smooth_normals_match_slow_interpolation(projection):
     for depth, faces, n in ((r.depth_front, r.face_front, r.normal_front), (r.depth_back, r.face_back, r.normal_back)):
         ref = _slow_smooth_normals(V, F, cam, depth, faces, r.mask)
         assert np.abs(n - ref)[r.mask].max() < 1e-4
+
+
+def _every_ray(r: Renderer, cam: Camera):
+    """Slow, obviously-complete casting: both casts over every pixel's ray (no culling)."""
+    o, d = cam.rays()
+    T = cam.T
+    A, b = T[:3, :3], T[:3, 3]
+    Ainv = np.linalg.inv(A)
+    Vc = r.V @ A.T + b
+    ext = float(np.linalg.norm(Vc.max(0) - Vc.min(0))) + 1e-9
+    if cam.projection == "orthographic":
+        of, ob = o.copy(), o.copy()
+        of[:, 2] = Vc[:, 2].max() + 0.01 * ext
+        ob[:, 2] = Vc[:, 2].min() - 0.01 * ext
+    else:
+        of, ob = o, o + (float(np.linalg.norm(Vc, axis=1).max()) + 0.01 * ext) * d
+    dw = d @ Ainv.T
+    ff, _, _ = r._cast((of - b) @ Ainv.T, dw)
+    fb, _, _ = r._cast((ob - b) @ Ainv.T, -dw)
+    return (ff >= 0) & (fb >= 0), ff, fb
+
+
+@pytest.mark.parametrize("projection", ["orthographic", "perspective"])
+@pytest.mark.parametrize("shift", [0.0, 0.7, 5.0])      # centred, half outside the image, outside it
+def test_culled_casting_finds_every_hit(sphere, projection, shift):
+    V, F = sphere
+    V = V + [shift, 0.3 * shift, 0.0]
+    if projection == "orthographic":
+        cam = Camera(48, 40, pixel_size=2.4 * R / 40)
+    else:
+        cam = _perspective(48, 40, 3.0, 40.0)
+    r = Renderer(V, F)
+    out = r.render(cam)
+    mask, ff, fb = _every_ray(r, cam)
+    assert np.array_equal(out.mask.ravel(), mask)
+    assert np.array_equal(out.face_front.ravel()[mask], ff[mask]) and np.array_equal(out.face_back.ravel()[mask], fb[mask])
+    img = r.normal_image(cam)
+    assert np.array_equal(img, np.where(out.mask[..., None], (out.normal_front + 1.0) * 0.5, 0.0).astype(np.float32))
+    h = r.front_hits(cam)
+    assert np.array_equal(h.pixels, np.flatnonzero(mask)) and np.array_equal(h.face, ff[mask])
+    assert np.array_equal(h.normal.astype(np.float32), out.normal_front.reshape(-1, 3)[mask])

@@ -69,6 +69,24 @@ class Render:
     color: np.ndarray | None = None
 
 
+@dataclass(frozen=True)
+class Hits:
+    """What :meth:`Renderer.front_hits` returns: the front hit of every pixel of the mask.
+
+    Attributes
+    ----------
+    pixels : (k,) int64          flat indices ``v * W + u`` of the mask's pixels, increasing
+    face : (k,) int64            the hit triangle
+    bary : (k, 3) float64        barycentric weights of the hit in it (for its corners F[face])
+    normal : (k, 3) float64      camera-frame unit normal there (as ``Render.normal_front``)
+    """
+
+    pixels: np.ndarray
+    face: np.ndarray
+    bary: np.ndarray
+    normal: np.ndarray
+
+
 # --------------------------------------------------------------------------- helpers
 def _mul(P: np.ndarray, M: np.ndarray) -> np.ndarray:
     """``P @ M.T`` for (k, 3) P and (3, 3) M, by broadcasting. Measured here for 512² points:
@@ -159,6 +177,8 @@ class Renderer:
         t : (k,) float64, the world ray parameter of the hit
         w : (k, 3) float64 barycentric weights of the hit in its triangle
         """
+        if len(o) == 0:
+            return np.zeros(0, np.int64), np.zeros(0), np.zeros((0, 3))
         os_ = np.ascontiguousarray((o - self._origin) * self._scale, dtype=np.float32)
         ds = np.ascontiguousarray(d, dtype=np.float32)
         res = self._scene.run(os_, ds, output=1)
@@ -177,33 +197,72 @@ class Renderer:
         return face, t, np.stack([1.0 - u - v, u, v], axis=1)
 
     def _rays(self, camera: Camera) -> dict[str, np.ndarray]:
-        """Forward and reversed rays of every pixel in both frames.
+        """Forward and reversed rays of the pixels that can see the mesh, in both frames.
 
-        Returns camera-frame origins ``oc_f``, ``oc_b`` and direction ``dc`` (forward rays run
-        along ``dc``, reversed ones along ``-dc``) and their world images ``ow_f``, ``ow_b``,
-        ``dw = A^-1 dc`` (not normalised), so that a world point ``ow + t dw`` is the camera
-        point ``oc + t dc`` for the same t, for any affine ``world_to_camera`` (A, b).
+        Returns ``pix``, the flat indices of those pixels (orthographic: the ones whose ray
+        passes within a margin of the box of the mesh's projection; every other ray misses;
+        perspective: all), their camera-frame origins ``oc_f``, ``oc_b`` and direction ``dc``
+        (forward rays run along ``dc``, reversed ones along ``-dc``) and their world images
+        ``ow_f``, ``ow_b``, ``dw = A^-1 dc`` (not normalised), so that a world point
+        ``ow + t dw`` is the camera point ``oc + t dc`` for the same t, for any affine
+        ``world_to_camera`` (A, b). Every quantity is computed per ray, so a ray gets the same
+        numbers whichever others are cast with it.
         """
         o, d = camera.rays()
         T = camera.T
         A, b = T[:3, :3], T[:3, 3]
         Ainv = np.linalg.inv(A)
         Vc = _mul(self.V, A) + b  # mesh in the camera frame
-        ext = float(np.linalg.norm(Vc.max(0) - Vc.min(0))) + 1e-9
+        lo, hi = Vc.min(0), Vc.max(0)
+        ext = float(np.linalg.norm(hi - lo)) + 1e-9
         if camera.projection == "orthographic":
+            # embree casts in float32 on the mesh scaled to ~100 units: 1e-4 of the extent is
+            # thousands of times its rounding, so no ray outside the margin can hit
+            pad = 1e-4 * ext
+            x, y = o[:, 0], o[:, 1]
+            pix = np.flatnonzero((x >= lo[0] - pad) & (x <= hi[0] + pad) & (y >= lo[1] - pad) & (y <= hi[1] + pad))
+            o, d = o[pix], d[pix]
             oc_f = o.copy()
-            oc_f[:, 2] = Vc[:, 2].max() + 0.01 * ext
+            oc_f[:, 2] = hi[2] + 0.01 * ext
             oc_b = o.copy()
-            oc_b[:, 2] = Vc[:, 2].min() - 0.01 * ext
+            oc_b[:, 2] = lo[2] - 0.01 * ext
             ow_f = _mul(oc_f - b, Ainv)
-            ow_b = ow_f + (oc_b[0, 2] - oc_f[0, 2]) * Ainv[:, 2][None, :]
+            ow_b = ow_f + (oc_b[0, 2] - oc_f[0, 2]) * Ainv[:, 2][None, :] if len(pix) else ow_f.copy()
         else:
+            pix = np.arange(len(o))
             far = float(np.linalg.norm(Vc, axis=1).max()) + 0.01 * ext
             oc_f = o
             oc_b = o + far * d
             ow_f = np.broadcast_to(_mul(oc_f[:1] - b, Ainv), o.shape)
             ow_b = _mul(oc_b - b, Ainv)
-        return dict(oc_f=oc_f, oc_b=oc_b, dc=d, ow_f=ow_f, ow_b=ow_b, dw=_mul(d, Ainv), Ainv=Ainv)
+        return dict(pix=pix, oc_f=oc_f, oc_b=oc_b, dc=d, ow_f=ow_f, ow_b=ow_b, dw=_mul(d, Ainv), Ainv=Ainv)
+
+    def _hits(self, camera: Camera) -> tuple[dict[str, np.ndarray], dict[str, tuple], np.ndarray]:
+        """Rays, both casts of the pixels hit from both sides, and those pixels' flat indices.
+
+        The forward cast runs over the rays of :meth:`_rays`, the reversed cast only over the
+        rays the forward one hit (a pixel is in the mask when both hit). Returns
+        ``(rays, {"front": (face, t, w), "back": (face, t, w)}, idx)``, the casts restricted to
+        the rays of the mask (``rays`` restricted to them too) and ``idx`` their flat pixel indices.
+        """
+        R = self._rays(camera)
+        dw = R["dw"]
+        f_face, f_t, f_w = self._cast(R["ow_f"], dw)
+        j = np.flatnonzero(f_face >= 0)
+        b_face, b_t, b_w = self._cast(np.ascontiguousarray(R["ow_b"][j]), -dw[j])
+        k = np.flatnonzero(b_face >= 0)
+        sel = j[k]
+        casts = {"front": (f_face[sel], f_t[sel], f_w[sel]), "back": (b_face[k], b_t[k], b_w[k])}
+        rays = {key: (val[sel] if key in ("oc_f", "oc_b", "dc") else val) for key, val in R.items()}
+        return rays, casts, R["pix"][sel]
+
+    def _normals(self, face: np.ndarray, w: np.ndarray, Ainv: np.ndarray, smooth: bool) -> np.ndarray:
+        """(k, 3) camera-frame unit normals at hits (face, barycentric w)."""
+        if smooth:
+            nw = np.einsum("ij,ijk->ik", w, self.vertex_normals[self.F[face]])
+        else:
+            nw = self.face_normals[face]
+        return _unit(_mul(nw, Ainv.T))  # normals transform with the inverse transpose: n_c = A^-T n_w
 
     def render(self, camera: Camera, smooth: bool = True) -> Render:
         """Render front and back maps through ``camera``.
@@ -220,20 +279,15 @@ class Renderer:
         Render
         """
         H, W = camera.height, camera.width
-        R = self._rays(camera)
-        dw, Ainv = R["dw"], R["Ainv"]
-        casts = {"front": self._cast(R["ow_f"], dw), "back": self._cast(R["ow_b"], -dw)}
-        hit = (casts["front"][0] >= 0) & (casts["back"][0] >= 0)
-        idx = np.flatnonzero(hit)
+        R, casts, idx = self._hits(camera)
+        Ainv = R["Ainv"]
+        hit = np.zeros(H * W, bool)
+        hit[idx] = True
         out = {}
         for side, sgn in (("front", 1.0), ("back", -1.0)):
-            face, t, w = (a[idx] for a in casts[side])
-            if smooth:
-                nw = np.einsum("ij,ijk->ik", w, self.vertex_normals[self.F[face]])
-            else:
-                nw = self.face_normals[face]
-            nc = _unit(_mul(nw, Ainv.T))  # normals transform with the inverse transpose: n_c = A^-T n_w
-            zc = R["oc_" + side[0]][idx, 2] + sgn * t * R["dc"][idx, 2]
+            face, t, w = casts[side]
+            nc = self._normals(face, w, Ainv, smooth)
+            zc = R["oc_" + side[0]][:, 2] + sgn * t * R["dc"][:, 2]
             depth = zc if camera.projection == "orthographic" else -zc
             nmap = np.zeros((H * W, 3), np.float32)
             nmap[idx] = nc
@@ -251,14 +305,21 @@ class Renderer:
                       depth_front=out["front"][1], depth_back=out["back"][1],
                       face_front=out["front"][2], face_back=out["back"][2], color=out.get("color"))
 
+    def front_hits(self, camera: Camera, smooth: bool = True) -> Hits:
+        """The front hits of the pixels of the mask (see :class:`Hits`), without the maps of :meth:`render`."""
+        R, casts, idx = self._hits(camera)
+        face, _, w = casts["front"]
+        return Hits(pixels=idx, face=face, bary=w, normal=self._normals(face, w, R["Ainv"], smooth))
 
     def normal_image(self, camera: Camera, smooth: bool = True) -> np.ndarray:
         """The evaluation normal image (DESIGN §4) through ``camera``: (H, W, 3) float32,
-        ``(n + 1) / 2`` inside the mask, 0 outside."""
-        r = self.render(camera, smooth=smooth)
-        img = (r.normal_front + 1.0) * 0.5
-        img[~r.mask] = 0.0
-        return img.astype(np.float32)
+        ``(n + 1) / 2`` inside the mask, 0 outside; the ``normal_front`` and ``mask`` of
+        :meth:`render`, the same numbers, without its other maps."""
+        H, W = camera.height, camera.width
+        h = self.front_hits(camera, smooth)
+        img = np.zeros((H * W, 3), np.float32)
+        img[h.pixels] = (h.normal.astype(np.float32) + 1.0) * 0.5
+        return img.reshape(H, W, 3)
 
 
 def render(V: np.ndarray, F: np.ndarray, camera: Camera, smooth: bool = True,

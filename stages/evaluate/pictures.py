@@ -7,16 +7,21 @@
     ours         [img]    [img]    [img]    [img]
     linear       ...
 
-``error_maps`` renders with pyvista off-screen (VTK / Mesa EGL) through the evaluation cameras
-(parallel projection, same box), one column per variant::
+``error_maps`` ray-casts each mesh (:class:`stages.common.render.Renderer`, embree) through the
+front and back evaluation cameras (orthographic, same box), colours every pixel by the
+per-vertex error interpolated at its hit (viridis, 0 .. ``clim_cm``), shades it by the normal
+(a light at the camera: ambient 0.35 + diffuse 0.65 |n_z|) on white, one column per variant::
 
     row 1, 2: the variant, front / back, coloured by each vertex's distance to the scan (cm)
     row 3, 4: the scan,    front / back, coloured by each vertex's distance to the variant
               (the per-vertex P2S: where the reconstruction misses the scan)
+
+(It used pyvista / VTK off-screen until the evaluation was made faster: on 4 variants of a
+147k-vertex person that took ~7 s of the stage's ~14, this ~1 s; the pictures look alike and no
+number depends on them.)
 """
 from __future__ import annotations
 
-import os
 from typing import Sequence
 
 import numpy as np
@@ -70,18 +75,41 @@ def views_grid(rows: Sequence[tuple[str, np.ndarray]], view_names: Sequence[str]
     return out
 
 
-def _set_camera(plotter, cam: Camera) -> None:
-    """Point a pyvista renderer through an orthographic :class:`Camera` (world frame)."""
-    T = cam.T
-    R = T[:3, :3]
-    focal = cam.to_world(np.array([[cam.center[0], cam.center[1], 0.0]]))[0]
-    extent = cam.pixel_size * cam.height
-    plotter.camera.focal_point = tuple(focal)
-    plotter.camera.position = tuple(focal + R[2] * 10.0 * extent)  # camera z points at the viewer
-    plotter.camera.up = tuple(R[1])
-    plotter.enable_parallel_projection()
-    plotter.camera.parallel_scale = extent / 2.0
-    plotter.camera.clipping_range = (1e-3 * extent, 100.0 * extent)
+def tile_camera(cam: Camera, width: int, height: int) -> Camera:
+    """An orthographic camera like ``cam`` (same pose and centre) whose ``height`` pixels span the
+    vertical extent of ``cam``'s image; the horizontal extent follows from ``width``."""
+    if cam.projection != "orthographic":
+        raise ValueError(f"error maps need orthographic cameras, got {cam.projection!r}")
+    return Camera(width=int(width), height=int(height), projection="orthographic",
+                  pixel_size=cam.pixel_size * cam.height / int(height), center=cam.center,
+                  world_to_camera=cam.world_to_camera)
+
+
+def colour_error(values_cm: np.ndarray, normal_z: np.ndarray, clim_cm: float) -> np.ndarray:
+    """(k,) errors and (k,) camera-frame n_z -> (k, 3) uint8: viridis over [0, clim_cm], shaded
+    by ``0.35 + 0.65 |n_z|`` (a light at the camera)."""
+    from matplotlib import colormaps
+
+    lut = colormaps["viridis"](np.linspace(0.0, 1.0, 256))[:, :3]
+    t = np.clip(np.nan_to_num(np.asarray(values_cm, np.float64) / float(clim_cm), nan=0.0), 0.0, 1.0)
+    rgb = lut[np.rint(t * 255).astype(np.int64)]
+    shade = 0.35 + 0.65 * np.abs(np.asarray(normal_z, np.float64))
+    return np.clip(rgb * shade[:, None] * 255.0 + 0.5, 0, 255).astype(np.uint8)
+
+
+def _colour_bar(img: np.ndarray, clim_cm: float) -> None:
+    """A horizontal colour bar with 3 labels along the bottom of ``img`` (in place)."""
+    from matplotlib import colormaps
+
+    h, w = img.shape[:2]
+    x0, x1 = int(0.1 * w), int(0.9 * w)
+    y0, y1 = h - 34, h - 24
+    lut = (colormaps["viridis"](np.linspace(0.0, 1.0, max(2, x1 - x0)))[:, :3] * 255 + 0.5).astype(np.uint8)
+    img[y0:y1, x0:x1] = lut[None]
+    for k, frac in enumerate((0.0, 0.5, 1.0)):
+        x = int(x0 + frac * (x1 - x0)) - 12
+        _text(img, f"{frac * clim_cm:.1f}", (max(0, x), h - 8), 0.4, (0, 0, 0))
+    _text(img, "cm", (x1 + 4, y1), 0.4, (0, 0, 0))
 
 
 def error_maps(V_gt: np.ndarray, F_gt: np.ndarray,
@@ -101,38 +129,31 @@ def error_maps(V_gt: np.ndarray, F_gt: np.ndarray,
 
     Returns
     -------
-    (h, w, 3) uint8 RGB
+    (4 * height, len(meshes) * width, 3) uint8 RGB
     """
+    from stages.common.render import Renderer
+
     if not meshes:
         raise ValueError("error_maps needs at least one mesh")
-    os.environ.setdefault("VTK_DEFAULT_OPENGL_WINDOW", "vtkEGLRenderWindow")
-    os.environ.setdefault("MESA_SHADER_CACHE_DISABLE", "true")
-    import pyvista as pv
-
-    pv.OFF_SCREEN = True
-
-    def polydata(V: np.ndarray, F: np.ndarray, scalars: np.ndarray):
-        faces = np.hstack([np.full((len(F), 1), 3, np.int64), np.asarray(F, np.int64)]).ravel()
-        pd = pv.PolyData(np.asarray(V, np.float64), faces)
-        pd.point_data["error_cm"] = np.asarray(scalars, np.float32)
-        return pd
-
-    ncol = len(meshes)
-    pl = pv.Plotter(off_screen=True, shape=(4, ncol), window_size=(tile[0] * ncol, tile[1] * 4),
-                    border=False)
-    pl.set_background("white")
-    bar = {"title": "cm", "n_labels": 3, "fmt": "%.1f", "color": "black", "vertical": False,
-           "width": 0.8, "position_x": 0.1, "position_y": 0.02, "height": 0.05}
+    tw, th = int(tile[0]), int(tile[1])
+    cams = [tile_camera(c, tw, th) for c in cameras]
+    gt_hits = None
+    out = np.full((4 * th, len(meshes) * tw, 3), 255, np.uint8)
     for j, (label, V, F, rec2gt, p2s) in enumerate(meshes):
-        rec = polydata(V, F, rec2gt)
-        gt = polydata(V_gt, F_gt, p2s)
-        for i, (mesh, cam, what) in enumerate(((rec, cameras[0], "to scan, front"), (rec, cameras[1], "to scan, back"),
-                                               (gt, cameras[0], "scan P2S, front"), (gt, cameras[1], "scan P2S, back"))):
-            pl.subplot(i, j)
-            pl.add_mesh(mesh, scalars="error_cm", cmap="viridis", clim=(0.0, float(clim_cm)),
-                        smooth_shading=True, ambient=0.35, diffuse=0.65, show_scalar_bar=(i == 0), scalar_bar_args=dict(bar))
-            pl.add_text(f"{label}: {what}{title_suffix}", font_size=7, color="black")
-            _set_camera(pl, cam)
-    img = pl.screenshot(return_img=True)
-    pl.close()
-    return np.ascontiguousarray(np.asarray(img)[..., :3], dtype=np.uint8)
+        r = Renderer(V, F)
+        rec_hits = [r.front_hits(c) for c in cams]
+        if gt_hits is None:
+            r = Renderer(V_gt, F_gt)
+            gt_hits = [r.front_hits(c) for c in cams]
+        panels = [(rec_hits[0], F, rec2gt, "to scan, front"), (rec_hits[1], F, rec2gt, "to scan, back"),
+                  (gt_hits[0], F_gt, p2s, "scan P2S, front"), (gt_hits[1], F_gt, p2s, "scan P2S, back")]
+        for i, (h, Fm, values, what) in enumerate(panels):
+            panel = np.full((th * tw, 3), 255, np.uint8)
+            vals = np.einsum("ij,ij->i", h.bary, np.asarray(values, np.float64)[np.asarray(Fm)[h.face]])
+            panel[h.pixels] = colour_error(vals, h.normal[:, 2], clim_cm)
+            panel = panel.reshape(th, tw, 3)
+            _text(panel, f"{label}: {what}{title_suffix}"[:40], (4, 14), 0.38, (0, 0, 0))
+            if i == 0:
+                _colour_bar(panel, clim_cm)
+            out[i * th:(i + 1) * th, j * tw:(j + 1) * tw] = panel
+    return out

@@ -1,0 +1,303 @@
+/* Point-to-triangle-mesh distances, compiled (see stages/evaluate/distance.py).
+ *
+ * closest_d2() is closest_points_on_triangles() of distance.py for one (point, triangle) pair,
+ * operation for operation: the same Voronoi-region tests of Ericson (Real-Time Collision
+ * Detection, 5.1.5) in the same priority order, the same divisions guarded by "den != 0", the
+ * same zero-area test and the same three-segment fallback; compiled with -ffp-contract=off (no
+ * fused multiply-adds), so each squared distance is the one numpy computes, bit for bit.
+ *
+ * ring_min_d2(): the fan search of distance.ring_distance (the triangles incident to each point's
+ * k nearest vertices, given), the smallest squared distance per point.
+ *
+ * A bounding-volume hierarchy for the exact search of distance.point_mesh_distance:
+ *
+ *   bvh_build()    nodes over the triangles: median split of the centroids along the longest
+ *                  axis of their box, leaves of at most LEAF triangles; node i has a box
+ *                  (lo, hi) and either two children (left = i + 1, right = child[i]) or a
+ *                  range [start, start + count) of the permutation `order`;
+ *   bvh_nearest()  per point: depth-first, nearer child first, a subtree skipped when the
+ *                  squared distance to its box exceeds the best squared distance so far (the
+ *                  box bound shrunk by a relative 1e-12 so that rounding never skips the true
+ *                  nearest triangle); ties go to the smallest triangle index, so the answer
+ *                  does not depend on the traversal order.
+ *
+ * Every function is pure: arrays in, arrays out, no allocation that outlives the call.
+ */
+#include <math.h>
+#include <stdint.h>
+#include <stdlib.h>
+
+#define LEAF 4
+#define STACK 128
+
+/* the dot products of closest_points_on_triangles: numpy's einsum("ij,ij->i") on contiguous
+ * (k, 3) arrays sums (x0 y0 + x2 y2) + x1 y1 (numpy 2.4 here; measured); matching its order keeps
+ * the closest points bitwise equal, which the tests check to rounding only */
+static inline double dot3(const double *a, const double *b) {
+    return (a[0] * b[0] + a[2] * b[2]) + a[1] * b[1];
+}
+
+static inline double sdiv(double num, double den) { return den != 0.0 ? num / den : 0.0; }
+
+/* closest point of segment a b to p (a point when a == b), as _closest_on_segments */
+static inline void seg_closest(const double *p, const double *a, const double *b, double *q) {
+    double ab[3] = {b[0] - a[0], b[1] - a[1], b[2] - a[2]};
+    double ap[3] = {p[0] - a[0], p[1] - a[1], p[2] - a[2]};
+    double L = dot3(ab, ab);
+    double t = L > 0.0 ? dot3(ap, ab) / L : 0.0;
+    t = t < 0.0 ? 0.0 : (t > 1.0 ? 1.0 : t);
+    q[0] = a[0] + ab[0] * t;
+    q[1] = a[1] + ab[1] * t;
+    q[2] = a[2] + ab[2] * t;
+}
+
+/* squared distance summed in order, as numpy's ((p - q) ** 2).sum(-1) */
+static inline double d2of(const double *p, const double *q) {
+    double e0 = p[0] - q[0], e1 = p[1] - q[1], e2 = p[2] - q[2];
+    return (e0 * e0 + e1 * e1) + e2 * e2;
+}
+
+/* squared distance from p to triangle (a, b, c); the closest point in q */
+static double closest_d2(const double *p, const double *a, const double *b, const double *c, double *q) {
+    double ab[3], ac[3], ap[3], bp[3], cp[3];
+    for (int j = 0; j < 3; j++) {
+        ab[j] = b[j] - a[j];
+        ac[j] = c[j] - a[j];
+        ap[j] = p[j] - a[j];
+        bp[j] = p[j] - b[j];
+        cp[j] = p[j] - c[j];
+    }
+    /* zero-area triangles first (the region tests divide 0 by 0 there): nearest of 3 edges */
+    double n[3] = {ab[1] * ac[2] - ab[2] * ac[1], ab[2] * ac[0] - ab[0] * ac[2], ab[0] * ac[1] - ab[1] * ac[0]};
+    double sab = dot3(ab, ab), sac = dot3(ac, ac);
+    double scale = sab > sac ? sab : sac;
+    if (isnan(sab) || isnan(sac)) scale = NAN;
+    if (dot3(n, n) <= 1e-24 * scale * scale) {
+        double q1[3], q2[3], q3[3];
+        seg_closest(p, a, b, q1);
+        seg_closest(p, b, c, q2);
+        seg_closest(p, c, a, q3);
+        double e1 = d2of(p, q1), e2 = d2of(p, q2), e3 = d2of(p, q3);
+        const double *best = q1;
+        double eb = e1;
+        if (e2 < eb) { best = q2; eb = e2; }
+        if (e3 < eb) { best = q3; }
+        q[0] = best[0]; q[1] = best[1]; q[2] = best[2];
+        return d2of(p, q);
+    }
+    double d1 = dot3(ab, ap), d2 = dot3(ac, ap);
+    double d3 = dot3(ab, bp), d4 = dot3(ac, bp);
+    double d5 = dot3(ab, cp), d6 = dot3(ac, cp);
+    double va = d3 * d6 - d5 * d4;
+    double vb = d5 * d2 - d1 * d6;
+    double vc = d1 * d4 - d3 * d2;
+    if (d1 <= 0.0 && d2 <= 0.0) {                               /* vertex A */
+        q[0] = a[0]; q[1] = a[1]; q[2] = a[2];
+    } else if (d3 >= 0.0 && d4 <= d3) {                         /* vertex B */
+        q[0] = b[0]; q[1] = b[1]; q[2] = b[2];
+    } else if (vc <= 0.0 && d1 >= 0.0 && d3 <= 0.0) {           /* edge AB */
+        double t = sdiv(d1, d1 - d3);
+        for (int j = 0; j < 3; j++) q[j] = a[j] + ab[j] * t;
+    } else if (d6 >= 0.0 && d5 <= d6) {                         /* vertex C */
+        q[0] = c[0]; q[1] = c[1]; q[2] = c[2];
+    } else if (vb <= 0.0 && d2 >= 0.0 && d6 <= 0.0) {           /* edge AC */
+        double t = sdiv(d2, d2 - d6);
+        for (int j = 0; j < 3; j++) q[j] = a[j] + ac[j] * t;
+    } else if (va <= 0.0 && d4 - d3 >= 0.0 && d5 - d6 >= 0.0) { /* edge BC */
+        double t = sdiv(d4 - d3, (d4 - d3) + (d5 - d6));
+        for (int j = 0; j < 3; j++) q[j] = b[j] + (c[j] - b[j]) * t;
+    } else {                                                    /* face */
+        double s = va + vb + vc;
+        double v = sdiv(vb, s), w = sdiv(vc, s);
+        for (int j = 0; j < 3; j++) q[j] = a[j] + ab[j] * v + ac[j] * w;
+    }
+    return d2of(p, q);
+}
+
+/* (k, 3) points P[i] against triangles (A[i], B[i], C[i]): closest points Q and squared distances */
+void closest_pairs(int64_t k, const double *P, const double *A, const double *B, const double *C,
+                   double *Q, double *D2) {
+    for (int64_t i = 0; i < k; i++)
+        D2[i] = closest_d2(P + 3 * i, A + 3 * i, B + 3 * i, C + 3 * i, Q + 3 * i);
+}
+
+/* ring search: for point i, the triangles fan_idx[fan_ptr[v] .. fan_ptr[v + 1]) of each of its k
+ * nearest vertices v = nn[i * k + j]; out[i] = the smallest squared distance (inf when none) */
+void ring_min_d2(int64_t n, const double *P, const double *V, const int64_t *F, int64_t k,
+                 const int64_t *nn, const int64_t *fan_ptr, const int64_t *fan_idx, double *out) {
+    for (int64_t i = 0; i < n; i++) {
+        const double *p = P + 3 * i;
+        double best = INFINITY, q[3];
+        for (int64_t j = 0; j < k; j++) {
+            int64_t v = nn[i * k + j];
+            for (int64_t s = fan_ptr[v]; s < fan_ptr[v + 1]; s++) {
+                const int64_t *f = F + 3 * fan_idx[s];
+                double d = closest_d2(p, V + 3 * f[0], V + 3 * f[1], V + 3 * f[2], q);
+                if (d < best) best = d;
+            }
+        }
+        out[i] = best;
+    }
+}
+
+/* ------------------------------------------------------------------ BVH */
+typedef struct {
+    double *pc;          /* centroids, permuted along with order (sequential access while splitting) */
+    int64_t *order;
+    double *lo, *hi;
+    int64_t *child, *start, *count;
+    const double *tlo, *thi;
+    int64_t used;
+} build_t;
+
+static inline void swap_tri(build_t *B, int64_t i, int64_t j) {
+    int64_t t = B->order[i]; B->order[i] = B->order[j]; B->order[j] = t;
+    for (int a = 0; a < 3; a++) {
+        double c = B->pc[3 * i + a]; B->pc[3 * i + a] = B->pc[3 * j + a]; B->pc[3 * j + a] = c;
+    }
+}
+
+/* quickselect: reorder [s, e) so that every centroid before mid is <= the one at mid <= every one
+ * after it, along axis ax (Hoare partition around a median of three) */
+static void select_mid(build_t *B, int64_t s, int64_t e, int64_t mid, int ax) {
+    const double *pc = B->pc;
+    while (e - s > 1) {
+        int64_t m = s + (e - s) / 2;
+        double pa = pc[3 * s + ax], pb = pc[3 * (e - 1) + ax], pm = pc[3 * m + ax];
+        double piv = pa < pb ? (pb < pm ? pb : (pa < pm ? pm : pa)) : (pa < pm ? pa : (pb < pm ? pm : pb));
+        int64_t i = s, j = e - 1;
+        while (i <= j) {
+            while (pc[3 * i + ax] < piv) i++;
+            while (pc[3 * j + ax] > piv) j--;
+            if (i <= j) {
+                swap_tri(B, i, j);
+                i++; j--;
+            }
+        }
+        if (mid <= j) e = j + 1;
+        else if (mid >= i) s = i;
+        else return;
+    }
+}
+
+/* node over [s, e) of the permutation; boxes bottom-up (a parent's box is its children's union) */
+static int64_t build_node(build_t *B, int64_t s, int64_t e) {
+    int64_t id = B->used++;
+    double *lo = B->lo + 3 * id, *hi = B->hi + 3 * id;
+    if (e - s <= LEAF) {
+        for (int j = 0; j < 3; j++) { lo[j] = INFINITY; hi[j] = -INFINITY; }
+        for (int64_t i = s; i < e; i++) {
+            int64_t t = B->order[i];
+            for (int j = 0; j < 3; j++) {
+                if (B->tlo[3 * t + j] < lo[j]) lo[j] = B->tlo[3 * t + j];
+                if (B->thi[3 * t + j] > hi[j]) hi[j] = B->thi[3 * t + j];
+            }
+        }
+        B->child[id] = -1;
+        B->start[id] = s;
+        B->count[id] = e - s;
+        return id;
+    }
+    double clo[3] = {INFINITY, INFINITY, INFINITY}, chi[3] = {-INFINITY, -INFINITY, -INFINITY};
+    for (int64_t i = s; i < e; i++)
+        for (int j = 0; j < 3; j++) {
+            double c = B->pc[3 * i + j];
+            if (c < clo[j]) clo[j] = c;
+            if (c > chi[j]) chi[j] = c;
+        }
+    int ax = 0;
+    for (int j = 1; j < 3; j++)
+        if (chi[j] - clo[j] > chi[ax] - clo[ax]) ax = j;
+    int64_t mid = s + (e - s) / 2;
+    select_mid(B, s, e, mid, ax);
+    B->start[id] = s;
+    B->count[id] = 0;
+    int64_t l = build_node(B, s, mid);     /* = id + 1 */
+    int64_t r = build_node(B, mid, e);
+    B->child[id] = r;
+    for (int j = 0; j < 3; j++) {
+        lo[j] = B->lo[3 * l + j] < B->lo[3 * r + j] ? B->lo[3 * l + j] : B->lo[3 * r + j];
+        hi[j] = B->hi[3 * l + j] > B->hi[3 * r + j] ? B->hi[3 * l + j] : B->hi[3 * r + j];
+    }
+    return id;
+}
+
+/* m triangles T (m, 3, 3) -> nodes (at most 2 m): lo, hi (N, 3), child, start, count (N,), order (m,);
+ * tlo, thi, cen (m, 3) are work space. Returns the number of nodes. Recursion depth ~ log2(m / LEAF). */
+int64_t bvh_build(int64_t m, const double *T, double *tlo, double *thi, double *cen, int64_t *order,
+                  double *lo, double *hi, int64_t *child, int64_t *start, int64_t *count) {
+    for (int64_t t = 0; t < m; t++) {
+        order[t] = t;
+        for (int j = 0; j < 3; j++) {
+            double a = T[9 * t + j], b = T[9 * t + 3 + j], c = T[9 * t + 6 + j];
+            double mn = a < b ? a : b, mx = a > b ? a : b;
+            mn = c < mn ? c : mn;
+            mx = c > mx ? c : mx;
+            tlo[3 * t + j] = mn;
+            thi[3 * t + j] = mx;
+            cen[3 * t + j] = (a + b + c) / 3.0;
+        }
+    }
+    if (m == 0) return 0;
+    build_t B = {cen, order, lo, hi, child, start, count, tlo, thi, 0};
+    build_node(&B, 0, m);
+    return B.used;
+}
+
+static inline double box_d2(const double *p, const double *lo, const double *hi) {
+    double s = 0.0;
+    for (int j = 0; j < 3; j++) {
+        double d = p[j] < lo[j] ? lo[j] - p[j] : (p[j] > hi[j] ? p[j] - hi[j] : 0.0);
+        s += d * d;
+    }
+    return s * (1.0 - 1e-12);
+}
+
+/* nearest triangle of each of n points: face[i], d2[i] (squared distance); returns 0, or -1 when
+ * the traversal stack overflowed (never for a tree built by bvh_build on < 2^100 triangles) */
+int bvh_nearest(int64_t n, const double *P, const double *T, const double *lo, const double *hi,
+                const int64_t *child, const int64_t *start, const int64_t *count, const int64_t *order,
+                int64_t *face, double *d2) {
+    int status = 0;
+    for (int64_t i = 0; i < n; i++) {
+        const double *p = P + 3 * i;
+        double best = INFINITY, q[3];
+        int64_t bf = -1;
+        int64_t stack[STACK];
+        double sd[STACK];
+        int top = 0;
+        stack[top] = 0;
+        sd[top++] = box_d2(p, lo, hi);
+        while (top > 0) {
+            top--;
+            int64_t nd = stack[top];
+            if (sd[top] > best) continue;
+            if (child[nd] < 0) {
+                for (int64_t s = start[nd]; s < start[nd] + count[nd]; s++) {
+                    int64_t t = order[s];
+                    const double *tr = T + 9 * t;
+                    double d = closest_d2(p, tr, tr + 3, tr + 6, q);
+                    if (d < best || (d == best && t < bf)) {
+                        best = d;
+                        bf = t;
+                    }
+                }
+                continue;
+            }
+            int64_t l = nd + 1, r = child[nd];
+            double dl = box_d2(p, lo + 3 * l, hi + 3 * l), dr = box_d2(p, lo + 3 * r, hi + 3 * r);
+            if (top + 2 > STACK) { status = -1; continue; }
+            /* push the farther first, so the nearer is visited next */
+            if (dl <= dr) {
+                if (dr <= best) { stack[top] = r; sd[top++] = dr; }
+                if (dl <= best) { stack[top] = l; sd[top++] = dl; }
+            } else {
+                if (dl <= best) { stack[top] = l; sd[top++] = dl; }
+                if (dr <= best) { stack[top] = r; sd[top++] = dr; }
+            }
+        }
+        face[i] = bf;
+        d2[i] = best;
+    }
+    return status;
+}
