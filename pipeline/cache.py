@@ -413,8 +413,8 @@ class Cache:
                 kept_live += 1
             else:
                 _drop(path, dry_run, dropped, failed, rename=True)
-        if not dry_run:
-            for p in stale:
+        if not dry_run:  # no lease is being written while gc holds its lock: any .part is stale
+            for p in stale + sorted((self.root / "leases").glob(".*.part")):
                 try:
                     p.unlink(missing_ok=True)
                 except OSError:

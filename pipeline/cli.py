@@ -22,7 +22,6 @@ from __future__ import annotations
 import argparse
 import os
 import shutil
-import signal
 import sys
 import time
 from pathlib import Path
@@ -31,7 +30,7 @@ from typing import Any, Sequence
 from .cache import Cache, CacheError, os_reason, swap_into_place
 from .config import load_config, write_defaults
 from .errors import PipelineError
-from .executor import Interrupted, restore_signals, stop_on_signals
+from .executor import Interrupted, ignore_stop_signals, restore_signals, stop_on_signals
 from .keys import ROOT
 from .progress import Progress
 from .runner import Plan, artifact_dirs, make_plan, run_plan, verify_plan
@@ -313,8 +312,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         return _dispatch(args)
     except Interrupted as exc:
-        for sig in old:
-            signal.signal(sig, signal.SIG_IGN)
+        ignore_stop_signals()
         print(f"interrupted by {exc.name}: {exc.detail or 'no task was running'}; run again to continue",
               file=sys.stderr)
         return 128 + exc.signum

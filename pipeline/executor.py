@@ -77,7 +77,22 @@ class Interrupted(BaseException):
 
 
 def _raise_interrupted(signum: int, frame: Any) -> None:
+    """Raise :class:`Interrupted` once: the stop signals are ignored from here on, so one that
+    was already on its way (the terminal's SIGINT, then the parent's SIGTERM) cannot raise a
+    second time inside the clean-up."""
+    ignore_stop_signals()
     raise Interrupted(signum)
+
+
+def _swallow(signum: int, frame: Any) -> None:
+    """A handler that does nothing (unlike SIG_IGN, also for a signal already pending in
+    Python, which would otherwise print "Signal 15 ignored due to race condition")."""
+
+
+def ignore_stop_signals() -> None:
+    """From now on SIGINT and SIGTERM change nothing in this process."""
+    for s in STOP_SIGNALS:
+        signal.signal(s, _swallow)
 
 
 def stop_on_signals() -> dict[int, Any]:
@@ -212,7 +227,7 @@ def _child(stage: Stage, params: Any, task: Any, dirs: Mapping[str, Path], cache
         signal.pthread_sigmask(signal.SIG_UNBLOCK, STOP_SIGNALS)
         msg = _build(stage, params, task, dirs, cache, dataset, log_path)
     except BaseException as exc:  # everything, a signal included, ends as one message
-        signal.pthread_sigmask(signal.SIG_BLOCK, STOP_SIGNALS)
+        ignore_stop_signals()  # the clean-up below runs to its end
         if isinstance(exc, Interrupted):
             _say(f"interrupted by {exc.name}")
         else:
@@ -241,10 +256,20 @@ def _child(stage: Stage, params: Any, task: Any, dirs: Mapping[str, Path], cache
 
 # ----------------------------------------------------------------------------- the parent
 def _stop_workers(running: Mapping[Any, tuple[Any, Any, Any]], cache: Cache) -> list[Any]:
+    """:func:`_terminate` the workers with SIGINT/SIGTERM ignored meanwhile; returns the tasks
+    that did not finish."""
+    previous = {s: signal.signal(s, _swallow) for s in STOP_SIGNALS}  # a second Ctrl-C changes nothing
+    try:
+        return _terminate(running, cache)
+    finally:
+        for s, h in previous.items():
+            if h not in (_raise_interrupted, _swallow):  # a library caller gets its handlers back
+                signal.signal(s, h)
+
+
+def _terminate(running: Mapping[Any, tuple[Any, Any, Any]], cache: Cache) -> list[Any]:
     """SIGTERM every worker, SIGKILL those still alive after GRACE_S, remove their temporary
-    folders; returns the tasks that did not finish."""
-    for s in STOP_SIGNALS:
-        signal.signal(s, signal.SIG_IGN)  # a second Ctrl-C changes nothing
+    folders; a worker that finished meanwhile keeps its state."""
     for p, _, _ in running.values():
         try:
             os.kill(p.pid, signal.SIGTERM)

@@ -485,3 +485,35 @@ def test_verify_finds_a_damaged_artifact_and_run_verify_rebuilds_only_it(tmp_pat
     assert {k for k in before if before[k] != after[k]} == {("b", b_txt.parent.name), ("c", c_txt.parent.name)}
     r = toy.run("status", toy.spec, "--verify")
     assert r.returncode == 0 and "none damaged" in r.stdout
+
+
+def _stubborn(ready) -> None:
+    """A worker stuck where signals do not reach Python (here: it ignores SIGTERM)."""
+    signal.signal(signal.SIGTERM, signal.SIG_IGN)
+    ready.send(True)
+    time.sleep(120)
+
+
+def test_a_worker_deaf_to_sigterm_is_killed_after_the_grace_time_and_its_folder_removed(tmp_path, monkeypatch):
+    import multiprocessing as mp
+    from types import SimpleNamespace
+
+    from pipeline import executor
+
+    monkeypatch.setattr(executor, "GRACE_S", 0.2)
+    ctx = mp.get_context("fork")
+    ready, child_end = ctx.Pipe(duplex=False)
+    p = ctx.Process(target=_stubborn, args=(child_end,))
+    p.start()
+    assert ready.recv()
+    cache = Cache(tmp_path)
+    task = SimpleNamespace(stage="b", key="k" * 32, id="b/s00", state="running", error="")
+    tmp = cache.tmp_dir("b", task.key, pid=p.pid)
+    tmp.mkdir(parents=True)
+    (tmp / "b.txt").write_text("partial")
+    conn, _ = ctx.Pipe(duplex=False)
+    stopped = executor._stop_workers({p.sentinel: (p, conn, task)}, cache)
+    assert stopped == [task] and task.state == "failed" and task.error == "interrupted"
+    assert not p.is_alive() and p.exitcode == -signal.SIGKILL
+    assert not tmp.exists()
+    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler  # the caller's handler is back
