@@ -13,7 +13,7 @@ ARGS    ?=
 
 RUN_ARGS := $(DATASET) -j $(JOBS) $(if $(UNTIL),--until $(UNTIL)) $(foreach s,$(SET),--set $(s)) $(ARGS)
 
-.PHONY: all reconstruct status test test-fast bench train clean distclean venv
+.PHONY: all reconstruct reconstruct-oracle status test test-fast bench train clean distclean venv
 
 all: reconstruct
 
@@ -27,8 +27,16 @@ $(STAMP): pyproject.toml
 	$(PY) -m pip install -q --disable-pip-version-check -e ".[test]"
 	@touch $(STAMP)
 
+# The system: normal maps predicted from the image by the shipped network (normals.source=network).
 reconstruct: $(STAMP)
-	$(PY) -m pipeline run $(RUN_ARGS)
+	@start=$$(date +%s); $(PY) -m pipeline run $(RUN_ARGS); rc=$$?; \
+	  echo "make reconstruct: $$(( $$(date +%s) - start )) s"; exit $$rc
+
+# The ablation: normal maps rendered from the ground-truth scan (the upper bound of the geometry).
+# Its report sits beside the image run's: reports/<dataset>/ then shows both tables.
+reconstruct-oracle: $(STAMP)
+	@start=$$(date +%s); $(PY) -m pipeline run $(RUN_ARGS) --set normals.source=render; rc=$$?; \
+	  echo "make reconstruct-oracle: $$(( $$(date +%s) - start )) s"; exit $$rc
 
 status: $(STAMP)
 	$(PY) -m pipeline status $(DATASET)

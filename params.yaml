@@ -7,9 +7,10 @@ prepare:
   margin: 0.05
   fov_deg: 30.0
 normals:
-  source: render
+  source: network
   resolution: 512
   checkpoint: ''
+  network_size: 0
   smooth_normals: true
 depth:
   k: 2.0

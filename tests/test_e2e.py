@@ -63,6 +63,22 @@ def test_pipeline_end_to_end_on_one_person(tmp_path):
         report = tmp_path / "reports" / "synthetic"
         assert (report / "index.html").is_file() and (report / "summary.md").is_file()
         assert "Chamfer" in r_first.stdout and str(report / "index.html") in r_first.stdout
+        # the default run is the system: network normals from the image, and every output says so
+        assert metrics["normals"]["source"] == "network" and len(metrics["normals"]["checkpoint_sha256"]) == 64
+        assert "network normals from the image" in r_first.stdout
+        assert "network normals from the image" in (report / "summary.md").read_text()
+        assert "network" in (report / "summary.csv").read_text().splitlines()[1]
+        # the oracle ablation beside it: the report then holds both tables
+        r = _cli(tmp_path, "run", "synthetic", "--only", SAMPLE, *SMALL, "--set", "normals.source=render",
+                 "--until", "evaluate", "--set", "complete.variants=ours,linear",
+                 "--set", "evaluate.variants=ours,linear", "--set", "evaluate.pictures=false")
+        assert r.returncode == 0, r.stdout + r.stderr
+        md = (report / "summary.md").read_text()
+        assert "From the image" in md and "Ground-truth normals (upper bound)" in md
+        flat = json.loads((report / "metrics.json").read_text())
+        assert flat["normals_source"] == "render"
+        assert "network_ours_chamfer_cm_mean" in flat and "render_ours_chamfer_cm_mean" in flat
+        assert "From the image" in (report / "index.html").read_text()
     # a second run does nothing; a normals parameter reruns normals onwards, not prepare
     r = _cli(tmp_path, "run", "synthetic", "--only", SAMPLE, *SMALL)
     assert "all fresh: nothing to run" in r.stdout

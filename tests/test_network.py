@@ -318,8 +318,7 @@ def test_shipped_checkpoint_loads_and_predicts(pair):
     from stages.normals.infer import default_checkpoint, predict_normals
 
     path = default_checkpoint()
-    if not path.is_file():
-        pytest.skip("no shipped checkpoint yet")
+    assert path.is_file(), f"the shipped checkpoint {path} is missing"
     assert path.stat().st_size <= 20 * 2 ** 20
     c = ckpt.load_checkpoint(path)
     assert c.optimizer is None and c.meta["size"] > 0
@@ -329,3 +328,93 @@ def test_shipped_checkpoint_loads_and_predicts(pair):
     m = rs.mask
     np.testing.assert_allclose(np.linalg.norm(f[m], axis=1), 1.0, atol=1e-4)
     assert (f[m][:, 2] > 0).mean() > 0.9 and (b[m][:, 2] < 0).mean() > 0.9     # trained: front faces the viewer
+
+
+# --------------------------------------------------------------------------- issue 12: inference without loss
+def test_crop_is_an_integer_multiple_of_the_network_size():
+    from stages.normals.infer import FILL_RANGE, crop_box
+
+    m = np.zeros((512, 512), bool)
+    m[26:486, 200:330] = True                  # 460 rows: the training framing (0.9) at 512
+    top, left, side = crop_box(m, size=256)
+    assert side == 512 and (top, left) == (0, 9)
+    m2 = m[::2, ::2]                           # the same view at 256: a shift, no resampling
+    assert crop_box(m2, size=256)[2] == 256
+    small = np.zeros((100, 100), bool)
+    small[10:90, 40:60] = True                 # smaller than the network: the fractional fallback
+    assert crop_box(small, size=256)[2] == int(np.ceil(80 / 0.9))
+    big = np.zeros((1000, 1000), bool)
+    big[300:710, 450:550] = True               # 410 px: k = 2 (fill 0.80) is inside the range, k = 1 is not
+    side = crop_box(big, size=256)[2]
+    assert side == 512 and FILL_RANGE[0] <= 410 / side <= FILL_RANGE[1]
+
+
+def test_predict_normals_loses_nothing_on_a_view_at_the_network_size(pair, tmp_path):
+    """The stage's path (crop, resample, paste) gives the network's own output on a view framed
+    as in training at its own size: the ~2 degrees the first version lost came from resampling."""
+    from stages.normals.dataset import NormalDataset
+    from stages.normals.infer import predict_normals, run_network
+
+    torch.manual_seed(3)
+    p = ckpt.save_checkpoint(tmp_path / "c.pt", GlobalGenerator(TINY), meta={"size": 32})
+    net = ckpt.load_checkpoint(p).build("cpu")
+    for v in NormalDataset([pair], 32).fixed_views((0.0, 90.0)):
+        m = v["mask"][0] > 0
+        f, b = run_network(net, v["input"][None])
+        bf, bb = (np.ascontiguousarray(v["input"][c:c + 3].transpose(1, 2, 0)) for c in (3, 6))
+        pf, pb = predict_normals(v["image"], m, bf, bb, str(p))
+        gf = v["target_front"].transpose(1, 2, 0)
+        assert abs(angular_error_deg(pf, gf, m) - angular_error_deg(f[0], gf, m)) < 0.3
+
+
+def test_checkpoint_of_another_resolution_or_without_size_is_named(pair, tmp_path):
+    from stages.normals.infer import load_model
+
+    p = ckpt.save_checkpoint(tmp_path / "c64.pt", GlobalGenerator(TINY), meta={"size": 64})
+    with pytest.raises(InputError, match=r"c64.pt.*trained at 64\^2, expected 256\^2"):
+        load_model(p, "cpu", expect_size=256)
+    assert load_model(p, "cpu", expect_size=64)[1].meta["size"] == 64
+    q = ckpt.save_checkpoint(tmp_path / "nosize.pt", GlobalGenerator(TINY), meta={})
+    with pytest.raises(InputError, match=r"nosize.pt.*training size"):
+        load_model(q, "cpu")
+    odd = ckpt.save_checkpoint(tmp_path / "odd.pt", GlobalGenerator(TINY), meta={"size": 30})
+    with pytest.raises(InputError, match="multiple of 4"):
+        load_model(odd, "cpu")
+
+
+def test_normals_params_default_to_the_network_and_check_themselves():
+    from stages.normals.stage import NormalsParams
+
+    assert NormalsParams().source == "network"
+    with pytest.raises(ValueError, match=r"normals.resolution must be an integer >= 32, got 8"):
+        NormalsParams(resolution=8)
+    with pytest.raises(ValueError, match="normals.source must be one of network, files, render"):
+        NormalsParams(source="oracle")
+
+
+def test_config_refuses_a_tiny_resolution_up_front():
+    from pipeline.config import load_config
+    from pipeline.errors import ConfigError
+    from pipeline.stage import load_stages
+
+    with pytest.raises(ConfigError, match="normals.resolution"):
+        load_config(load_stages(), None, ["normals.resolution=8"])
+    with pytest.raises(ConfigError, match="unknown: oops"):
+        load_config(load_stages(), None, ["evaluate.variants=ours,oops"])
+
+
+def test_export_writes_float16_weights_that_load_as_float32(pair, tmp_path):
+    from stages.normals.train import export
+
+    torch.manual_seed(0)
+    p = ckpt.save_checkpoint(tmp_path / "full.pt", GlobalGenerator(TINY), step=5, meta={"size": 32},
+                             optimizer=torch.optim.Adam(GlobalGenerator(TINY).parameters()))
+    q = export(str(p), str(tmp_path / "ship.pt"), half=True)
+    raw = torch.load(q, weights_only=True)
+    assert all(t.dtype == torch.float16 for t in raw["model"].values() if t.is_floating_point())
+    assert raw["optimizer"] is None and q.stat().st_size < p.stat().st_size
+    a, b = ckpt.load_checkpoint(p).build("cpu"), ckpt.load_checkpoint(q).build("cpu")
+    assert all(t.dtype == torch.float32 for t in b.state_dict().values() if t.is_floating_point())
+    for (k, x), (_, y) in zip(a.state_dict().items(), b.state_dict().items()):
+        if x.is_floating_point():
+            assert torch.allclose(x, y, atol=2e-3 * (1 + x.abs().max())), k

@@ -22,7 +22,7 @@ def test_person_from_oracle_normals_closes(sample, tmp_path):
     import trimesh
 
     stages = load_stages()
-    params = load_config(stages, None, ["prepare.resolution=256", "normals.resolution=256"])
+    params = load_config(stages, None, ["prepare.resolution=256", "normals.resolution=256", "normals.source=render"])
     dirs: dict[str, Path] = {}
     for name in CHAIN:
         out = tmp_path / name

@@ -12,7 +12,7 @@ import trimesh
 from data.adapters import open_dataset
 from pipeline.camera import Camera
 from pipeline.errors import InputError
-from pipeline.io import (normals_to_png, read_exr_channel, read_mask, read_ply, read_png, write_exr,
+from pipeline.io import (read_json, normals_to_png, read_exr_channel, read_mask, read_ply, read_png, write_exr,
                          write_mask, write_ply, write_png)
 from pipeline.stage import Inputs, Sample
 from stages.common.render import render
@@ -120,7 +120,7 @@ def test_perspective_from_front_rejects_bad_fov():
 # --------------------------------------------------------------------------- normals, render
 def test_normals_render_rescales_camera(mesh_prep, tmp_path):
     _, prep, V, F = mesh_prep
-    out = _normals(prep, tmp_path / "n", resolution=64)
+    out = _normals(prep, tmp_path / "n", source="render", resolution=64)
     cam0 = Camera.load(prep / "camera.json")
     cam = Camera.load(out / "camera.json")
     assert (cam.width, cam.height) == (64, 64) and np.isclose(cam.pixel_size, cam0.pixel_size * 96 / 64)
@@ -140,7 +140,7 @@ def test_normals_render_rescales_camera(mesh_prep, tmp_path):
 def test_normals_writes_the_body_prior_depth(mesh_prep, tmp_path):
     """prior_*.exr: the body's depth through the normals camera, between the scan's surfaces."""
     s, prep, V, F = mesh_prep
-    out = _normals(prep, tmp_path / "n", resolution=64)
+    out = _normals(prep, tmp_path / "n", source="render", resolution=64)
     zf = read_exr_channel(out / "prior_front.exr", "Z")
     zb = read_exr_channel(out / "prior_back.exr", "Z")
     cam = Camera.load(out / "camera.json")
@@ -154,8 +154,8 @@ def test_normals_writes_the_body_prior_depth(mesh_prep, tmp_path):
 
 def test_normals_face_normals_option(mesh_prep, tmp_path):
     _, prep, _, _ = mesh_prep
-    a = read_exr_channel(_normals(prep, tmp_path / "a", resolution=48) / "normal_front.exr", "RGB")
-    b = read_exr_channel(_normals(prep, tmp_path / "b", resolution=48, smooth_normals=False) / "normal_front.exr",
+    a = read_exr_channel(_normals(prep, tmp_path / "a", source="render", resolution=48) / "normal_front.exr", "RGB")
+    b = read_exr_channel(_normals(prep, tmp_path / "b", source="render", resolution=48, smooth_normals=False) / "normal_front.exr",
                          "RGB")
     m = np.linalg.norm(a, axis=2) > 0
     assert 0 < np.abs(a - b)[m].max() < 0.5  # faceted differs from smooth, but not wildly
@@ -258,14 +258,18 @@ def test_normals_network_gets_body_normals(mesh_prep, tmp_path, monkeypatch):
     _, prep, _, _ = mesh_prep
     seen = {}
 
-    def predict_normals(image, mask, body_front, body_back, checkpoint):
+    def predict_normals(image, mask, body_front, body_back, checkpoint, expect_size=0):
         seen.update(image=image, mask=mask, bf=body_front, bb=body_back, ck=checkpoint)
         return body_front * 2.0, body_back  # not unit: the stage renormalises
 
     fake = types.ModuleType("stages.normals.infer")
     fake.predict_normals = predict_normals
+    fake.checkpoint_info = lambda ck, expect_size=0: {"checkpoint": ck, "checkpoint_sha256": "0" * 64,
+                                                      "network_size": 32, "checkpoint_step": 1}
     monkeypatch.setitem(sys.modules, "stages.normals.infer", fake)
     out = _normals(prep, tmp_path / "n", source="network", resolution=48, checkpoint="w.pt")
+    prov = read_json(out / "normals.json")
+    assert prov["source"] == "network" and prov["checkpoint"] == "w.pt" and "w.pt 000000000000" in prov["label"]
     assert seen["image"].shape == (48, 48, 3) and seen["image"].dtype == np.uint8
     assert seen["mask"].shape == (48, 48) and seen["mask"].dtype == bool and seen["ck"] == "w.pt"
     assert seen["bf"].shape == (48, 48, 3) and seen["bf"].dtype == np.float32
@@ -283,8 +287,10 @@ def test_normals_network_needs_body(tmp_path):
     _person(tmp_path, body=False)
     (s,) = open_dataset(f"meshes:{tmp_path}").samples()
     prep = _prepare(s, tmp_path / "prep", resolution=32)
-    with pytest.raises(InputError, match="body.ply"):
+    with pytest.raises(InputError, match="body.ply") as e:
         _normals(prep, tmp_path / "n", source="network", resolution=32)
+    msg = str(e.value)   # says how to give a body and names the alternatives
+    assert "NAME_body" in msg and "normals.source=files" in msg and "normals.source=render" in msg
 
 
 # --------------------------------------------------------------------------- bad input (issue 2 §8)

@@ -106,3 +106,63 @@ def test_icp_runs_are_labelled(tmp_path):
     assert "ICP-registered" in (out / "summary.md").read_text()
     assert "ICP-registered" in (out / "index.html").read_text()
     assert json.loads((out / "metrics.json").read_text())["registration"] == "icp"
+
+
+# --------------------------------------------------------------------------- which normals (issue 12)
+def _with_normals(tmp_path, source, scale=1.0, warn=False):
+    entries = _entries(tmp_path)
+    label = {"network": "network normals from the image (w.pt 0123456789ab)",
+             "render": "ground-truth normals (rendered from the scan; upper bound)"}[source]
+    for e in entries:
+        if "evaluate" not in e["dirs"]:
+            continue
+        p = e["dirs"]["evaluate"] / "metrics.json"
+        m = json.loads(p.read_text())
+        m["normals"] = {"source": source, "label": label}
+        if source == "network":
+            m["normals"]["checkpoint_sha256"] = "0123456789ab" + "0" * 52
+        for v in m["variants"].values():
+            v["chamfer_cm"] *= scale
+        if warn:
+            m["warnings"] = ["ground truth is not watertight (4 boundary edges, 1 components)"]
+        p.write_text(json.dumps(m))
+    return entries
+
+
+def test_report_says_which_normals_every_number_rests_on(tmp_path):
+    out = tmp_path / "r"
+    text = build_report("synthetic", _with_normals(tmp_path, "network", warn=True), out)
+    assert "network normals from the image (w.pt 0123456789ab)" in text
+    assert "network normals from the image" in (out / "summary.md").read_text()
+    assert "From the image" in (out / "index.html").read_text()
+    rows = list(csv.DictReader(open(out / "summary.csv")))
+    assert {r["normals"] for r in rows} == {"network"} and rows[0]["checkpoint_sha256"].startswith("0123456789ab")
+    flat = json.loads((out / "metrics.json").read_text())
+    assert flat["normals_source"] == "network" and flat["checkpoint_sha256"].startswith("0123456789ab")
+    assert "not watertight" in text and "not watertight" in (out / "index.html").read_text()
+    assert len(json.loads((out / "sources.json").read_text())["sources"]) == 1
+
+
+def test_report_puts_the_image_run_beside_the_oracle_run(tmp_path):
+    first = tmp_path / "r1"
+    build_report("synthetic", _with_normals(tmp_path / "a", "network", scale=3.0), first)
+    carried = json.loads((first / "sources.json").read_text())["sources"]
+    out = tmp_path / "r2"
+    text = build_report("synthetic", _with_normals(tmp_path / "b", "render"), out, carried=carried)
+    md = (out / "summary.md").read_text()
+    assert md.index("From the image") < md.index("Ground-truth normals (upper bound)")
+    assert "From the image" in text and "Ground-truth normals (upper bound)" in text
+    flat = json.loads((out / "metrics.json").read_text())
+    assert flat["normals_source"] == "render"
+    assert flat["network_ours_chamfer_cm_mean"] == pytest.approx(3.0 * flat["render_ours_chamfer_cm_mean"])
+    assert all(not isinstance(v, (dict, list)) for v in flat.values())
+    page = (out / "index.html").read_text()
+    assert page.count('<div><h3>') == 2
+    p = _Links()
+    p.feed(page)
+    assert not p.errors
+    # a rerun of the same source replaces its own summary, never duplicates it
+    again = tmp_path / "r3"
+    build_report("synthetic", _with_normals(tmp_path / "c", "render"), again,
+                 carried=json.loads((out / "sources.json").read_text())["sources"])
+    assert [d["source"] for d in json.loads((again / "sources.json").read_text())["sources"]] == ["network", "render"]

@@ -3,10 +3,17 @@
 ``build_report(dataset, entries, out_dir)`` reads the ``metrics.json`` of every evaluated
 sample (``entry["dirs"]["evaluate"]``) and writes into ``out_dir``::
 
-    summary.csv      one row per (sample, variant): chamfer_cm, p2s_cm, s2p_cm, normal
+    summary.csv      one row per (sample, variant): chamfer_cm, p2s_cm, s2p_cm, normal, and the
+                     normals the row rests on (source, checkpoint sha256)
     summary.md       mean and median per variant, shaped like the paper's Table 1
                      (rows Chamfer / P2S / Normal, columns the variants), and the stage times
-    metrics.json     flat {"<variant>_<metric>_<mean|median>": value, ...} for `dvc metrics show`
+    metrics.json     flat {"<variant>_<metric>_<mean|median>": value, ...} for `dvc metrics show`,
+                     with ``normals_source`` / ``normals_label``, and the same keys prefixed by
+                     each normals source the report holds (``render_ours_chamfer_cm_mean``)
+    sources.json     one summary per normals source (``network``: from the image, ``render``:
+                     ground-truth normals, the upper bound); the CLI carries the summaries of
+                     the other sources over from the previous report of the dataset, so when
+                     both runs exist the report shows their tables side by side
     bars.png         per-sample bars of every metric, one colour per variant
     samples/<name>/  views.png and error.png of each sample (copied)
     index.html       all of the above on one page
@@ -26,6 +33,9 @@ import numpy as np
 from pipeline.io import read_json, write_json
 
 METRICS = (("chamfer_cm", "Chamfer (cm)"), ("p2s_cm", "P2S (cm)"), ("normal", "Normal"))
+SOURCE_TITLES = {"network": "From the image", "files": "From the given normal maps",
+                 "render": "Ground-truth normals (upper bound)", "unknown": "Normals of unknown source"}
+SOURCE_ORDER = ("network", "files", "render", "unknown")
 VARIANT_ORDER = ("ours", "linear", "direct", "poisson")
 PICTURES = ("views.png", "error.png")
 
@@ -148,7 +158,40 @@ def _html_table(table: list[list[str]]) -> str:
     return "\n".join(out)
 
 
-def build_report(dataset: str, entries: list[dict], out_dir: Path) -> str:
+def normals_of(rows: list[dict]) -> dict:
+    """The normals record shared by the rows (``metrics.json["normals"]``); mixed sources give
+    ``{"source": "mixed", "label": "mixed: a, b"}``."""
+    recs = {}
+    for m in rows:
+        n = m.get("normals") or {"source": "unknown", "label": "normals of unknown source"}
+        recs[(n.get("source"), n.get("checkpoint_sha256"))] = n
+    if len(recs) == 1:
+        return dict(next(iter(recs.values())))
+    if not recs:
+        return {"source": "unknown", "label": "normals of unknown source"}
+    return {"source": "mixed", "label": "mixed: " + ", ".join(sorted(str(n.get("label")) for n in recs.values()))}
+
+
+def source_summary(rows: list[dict], variants: list[str], caption: str) -> dict:
+    """What ``sources.json`` keeps of one normals source: label, caption, variants and statistics."""
+    n = normals_of(rows)
+    return {"source": n.get("source"), "label": n.get("label"), "checkpoint_sha256": n.get("checkpoint_sha256"),
+            "samples": len(rows), "variants": variants, "caption": caption, "stats": _stats(rows, variants)}
+
+
+def _title(summary: dict) -> str:
+    return f"{SOURCE_TITLES.get(summary['source'], summary['source'])}: {summary['label']}"
+
+
+def _ordered(summaries: list[dict]) -> list[dict]:
+    return sorted(summaries, key=lambda d: SOURCE_ORDER.index(d["source"]) if d["source"] in SOURCE_ORDER else 9)
+
+
+def _flat(stats: dict, variants: list[str]) -> dict[str, float]:
+    return {f"{v}_{key}_{s}": stats[v][key][s] for v in variants for key, _ in METRICS for s in ("mean", "median")}
+
+
+def build_report(dataset: str, entries: list[dict], out_dir: Path, carried: list[dict] | tuple = ()) -> str:
     """Write the report of one dataset run into ``out_dir`` and return the summary table.
 
     Parameters
@@ -160,12 +203,16 @@ def build_report(dataset: str, entries: list[dict], out_dir: Path) -> str:
         Samples without one (failed, or not evaluated) are listed as such.
     out_dir : Path
         The folder to write into (created if needed).
+    carried : list of dict
+        Summaries of other normals sources (``sources.json`` of the previous report); one of
+        the same source as these entries is replaced by theirs.
 
     Returns
     -------
     str
         The mean / median table in Markdown, with a caption line naming the dataset, the
-        number of samples and the registration.
+        number of samples, the normals and the registration, followed by the tables of the
+        other normals sources when there are any.
     """
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -179,34 +226,54 @@ def build_report(dataset: str, entries: list[dict], out_dir: Path) -> str:
     proto = scored[0].get("protocol", {}) if scored else {}
     stats = _stats(scored, variants)
     table = summary_table(stats, variants)
-    caption = (f"{dataset}: {len(scored)} samples, {reg_label}; {proto.get('n_samples', '?')} samples per mesh, "
-               f"seed {proto.get('seed', '?')}, normal images {proto.get('image_size', '?')}px x 4 views")
+    normals = normals_of(rows)
+    caption = (f"{dataset}: {len(scored)} samples, normals: {normals['label']}; {reg_label}; "
+               f"{proto.get('n_samples', '?')} samples per mesh, seed {proto.get('seed', '?')}, "
+               f"normal images {proto.get('image_size', '?')}px x 4 views")
     md_table = _markdown(table)
     times = _stage_times(rows)
+    current = source_summary(scored, variants, caption)
+    others = [c for c in carried if c.get("source") != current["source"] and c.get("stats")]
+    summaries = _ordered([current] + others) if scored else _ordered(others)
+    write_json(out_dir / "sources.json", {"sources": summaries})
+    side = [(_title(d), _markdown(summary_table(d["stats"], d["variants"])), d["caption"]) for d in summaries]
+    warned = [(m["sample"], w) for m in rows for w in m.get("warnings", [])]
 
     # summary.csv
     with open(out_dir / "summary.csv", "w", newline="") as f:
         w = csv.writer(f)
-        w.writerow(["sample", "variant", "chamfer_cm", "p2s_cm", "s2p_cm", "normal", "registration"])
+        w.writerow(["sample", "variant", "chamfer_cm", "p2s_cm", "s2p_cm", "normal", "registration", "normals",
+                    "checkpoint_sha256"])
         for m in scored:
+            nm = m.get("normals", {})
             for v in variants:
                 if v in m["variants"]:
                     e = m["variants"][v]
                     w.writerow([m["sample"], v] + [e.get(k, "") for k in ("chamfer_cm", "p2s_cm", "s2p_cm", "normal")]
-                               + [e.get("registration", reg)])
+                               + [e.get("registration", reg), nm.get("source", "unknown"),
+                                  nm.get("checkpoint_sha256", "")])
 
     # metrics.json (flat)
-    flat: dict[str, Any] = {"samples": len(scored), "registration": reg}
-    for v in variants:
-        for key, _ in METRICS:
-            for s in ("mean", "median"):
-                flat[f"{v}_{key}_{s}"] = stats[v][key][s]
+    flat: dict[str, Any] = {"samples": len(scored), "registration": reg, "normals_source": normals["source"],
+                            "normals_label": normals["label"]}
+    if normals.get("checkpoint_sha256"):
+        flat["checkpoint_sha256"] = normals["checkpoint_sha256"]
+    flat.update(_flat(stats, variants))
+    for d in summaries:   # every source's numbers too, prefixed: render_ours_chamfer_cm_mean, ...
+        flat[f"{d['source']}_samples"] = d["samples"]
+        flat.update({f"{d['source']}_{k}": v for k, v in _flat(d["stats"], d["variants"]).items()})
     write_json(out_dir / "metrics.json", flat)
 
     # summary.md
     time_table = [["stage", "mean wall (s)", "max peak (MB)", "samples"]] + [
         [s, f"{t['wall_s_mean']:.2f}", f"{t['peak_mb_max']:.0f}", str(t["samples"])] for s, t in times.items()]
     md = [f"# Evaluation: {dataset}", "", caption, "", md_table, ""]
+    if len(side) > 1:
+        md += ["## By normals source", ""]
+        for title, tab, cap in side:
+            md += [f"### {title}", "", cap, "", tab, ""]
+    if warned:
+        md += ["## Warnings", ""] + [f"- {s}: {w}" for s, w in warned] + [""]
     if times:
         md += ["## Stage times", "", _markdown(time_table), ""]
     if missing:
@@ -237,9 +304,21 @@ def build_report(dataset: str, entries: list[dict], out_dir: Path) -> str:
          f"<title>Evaluation: {esc(dataset)}</title>",
          "<style>body{font-family:sans-serif;margin:2em}table{border-collapse:collapse;margin:1em 0}"
          "td,th{border:1px solid #bbb;padding:3px 8px;text-align:right}th{background:#eee}"
-         "img{max-width:100%;border:1px solid #ddd}</style>", "</head>", "<body>",
+         "img{max-width:100%;border:1px solid #ddd}.side{display:flex;gap:2em;flex-wrap:wrap}"
+         ".warn{color:#a00}</style>", "</head>", "<body>",
          f"<h1>Evaluation: {esc(dataset)}</h1>", f"<p>{esc(caption)}</p>",
-         "<h2>Mean and median per variant</h2>", _html_table(table),
+         f"<p><b>Normals:</b> {esc(SOURCE_TITLES.get(normals['source'], normals['source']))} "
+         f"&mdash; {esc(normals['label'])}</p>",
+         "<h2>Mean and median per variant</h2>", _html_table(table)]
+    if len(side) > 1:
+        h += ["<h2>By normals source</h2>", "<div class=\"side\">"]
+        for d in summaries:
+            h += [f"<div><h3>{esc(SOURCE_TITLES.get(d['source'], d['source']))}</h3><p>{esc(d['label'])}<br>"
+                  f"{d['samples']} samples</p>", _html_table(summary_table(d["stats"], d["variants"])), "</div>"]
+        h.append("</div>")
+    for s_, w_ in warned:
+        h.append(f"<p class=\"warn\">warning: {esc(s_)}: {esc(w_)}</p>")
+    h += [
          "<p><a href=\"summary.csv\">summary.csv</a> &middot; <a href=\"summary.md\">summary.md</a> &middot; "
          "<a href=\"metrics.json\">metrics.json</a></p>"]
     if times:
@@ -263,4 +342,9 @@ def build_report(dataset: str, entries: list[dict], out_dir: Path) -> str:
             h.append(f"<p><img src=\"{esc(p)}\" alt=\"{esc(name)} {esc(Path(p).stem)}\"></p>")
     h += ["</body>", "</html>", ""]
     (out_dir / "index.html").write_text("\n".join(h))
-    return f"{caption}\n\n{md_table}\n"
+    text = f"{caption}\n\n{md_table}\n"
+    if len(side) > 1:   # both runs exist: each table under its title, the image run first
+        text = "\n".join(f"== {title}\n{cap}\n\n{tab}\n" for title, tab, cap in side)
+    for s_, w_ in warned:
+        text += f"warning: {s_}: {w_}\n"
+    return text

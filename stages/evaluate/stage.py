@@ -8,8 +8,10 @@
                                               [--ICP--> only if registration: icp, and labelled]
 
     metrics.json    per variant: chamfer_cm, p2s_cm, s2p_cm, normal (+ the protocol: seed,
-                    sample count, image size, views, registration) and the time and peak
-                    memory of every upstream stage (their meta.json)
+                    sample count, image size, views, registration), ``normals``: which normal
+                    maps the numbers rest on (normals/normals.json: source, label, checkpoint
+                    and its sha256), ``warnings`` (e.g. an open ground-truth scan) and the time
+                    and peak memory of every upstream stage (their meta.json)
     p2s_<v>.npy     (n_gt,) float32 cm: each scan vertex -> the variant's surface
     rec2gt_<v>.npy  (n_v,) float32 cm: each variant vertex -> the scan's surface
                     (both through the k nearest vertices' fans, distance.ring_distance: an
@@ -33,7 +35,7 @@ from typing import Literal
 import numpy as np
 
 from pipeline.camera import Camera
-from pipeline.errors import ConfigError, InputError
+from pipeline.errors import InputError
 from pipeline.io import load_mesh, read_json, read_ply, write_json, write_png
 from pipeline.stage import Inputs, stage
 
@@ -55,6 +57,50 @@ class EvaluateParams:
     icp_iterations: int = 30
     pictures: bool = True                                # views.png and error.png
     error_max_cm: float = 5.0                            # top of the colour scale of error.png
+
+    def __post_init__(self) -> None:
+        bad = [v for v in self.variants if v not in VARIANTS]
+        if bad or not self.variants:
+            raise ValueError(f"evaluate.variants must be a non-empty list of {', '.join(VARIANTS)}, got "
+                             f"{list(self.variants)}" + (f" (unknown: {', '.join(map(str, bad))})" if bad else ""))
+        if not isinstance(self.n_samples, int) or self.n_samples < 1:
+            raise ValueError(f"evaluate.n_samples must be an integer >= 1, got {self.n_samples!r}")
+        if not isinstance(self.image_size, int) or self.image_size < 8:
+            raise ValueError(f"evaluate.image_size must be an integer >= 8, got {self.image_size!r}")
+        if not self.error_max_cm > 0:
+            raise ValueError(f"evaluate.error_max_cm must be > 0, got {self.error_max_cm!r}")
+
+
+def normals_provenance(normals_dir: Path | None) -> dict:
+    """The ``normals.json`` of the normals stage (which maps the numbers rest on), or an
+    ``unknown`` record when the folder has none (artifacts of an older version)."""
+    p = Path(normals_dir) / "normals.json" if normals_dir is not None else None
+    if p is not None and p.is_file():
+        d = read_json(p)
+        if isinstance(d, dict) and d.get("source"):
+            return d
+    return {"source": "unknown", "label": "normals of unknown source"}
+
+
+def _view_yaw(prep: Path, default: float) -> float:
+    """prepare's ``sample.json`` ``view_yaw_deg`` (a given camera's yaw), else ``default``."""
+    p = Path(prep) / "sample.json"
+    d = read_json(p) if p.is_file() else {}
+    return float(d.get("view_yaw_deg", default)) if isinstance(d, dict) else float(default)
+
+
+def ground_truth_warnings(prep: Path) -> tuple[dict, list[str]]:
+    """(prepare's ``sample.json`` ``gt`` record or {}, warnings to print beside the numbers)."""
+    p = Path(prep) / "sample.json"
+    if not p.is_file():
+        return {}, []
+    d = read_json(p)
+    gt = d.get("gt", {}) if isinstance(d, dict) else {}
+    warnings = []
+    if gt and gt.get("watertight") is False:
+        warnings.append(f"ground truth is not watertight ({gt.get('boundary_edges', '?')} boundary edges, "
+                        f"{gt.get('components', '?')} components): distances are measured to an open surface")
+    return gt, warnings
 
 
 def _read_mesh(path: Path) -> tuple[np.ndarray, np.ndarray]:
@@ -81,21 +127,9 @@ def stage_times(dirs: dict[str, Path]) -> dict[str, dict[str, float]]:
     return out
 
 
-def _check(params: EvaluateParams) -> None:
-    if params.n_samples < 1:
-        raise ConfigError(f"evaluate.n_samples must be >= 1, got {params.n_samples}")
-    if params.image_size < 8:
-        raise ConfigError(f"evaluate.image_size must be >= 8, got {params.image_size}")
-    if not params.variants:
-        raise ConfigError("evaluate.variants must name at least one variant")
-    if not params.error_max_cm > 0:
-        raise ConfigError(f"evaluate.error_max_cm must be > 0, got {params.error_max_cm}")
-
-
 @stage(name="evaluate", after=UPSTREAM, params=EvaluateParams, outputs=("metrics.json",))
 def run(inputs: Inputs, params: EvaluateParams, out: Path) -> None:
     """Chamfer, P2S and normal error of every variant against the scan, with pictures."""
-    _check(params)
     t0 = time.perf_counter()
     sample = inputs.sample
     prep = Path(inputs["prepare"])
@@ -104,8 +138,14 @@ def run(inputs: Inputs, params: EvaluateParams, out: Path) -> None:
                     "protocol": {"n_samples": params.n_samples, "seed": params.seed, "image_size": params.image_size,
                                  "views": list(M.VIEW_NAMES), "registration": params.registration, "units": "cm",
                                  "normal": "mean over pixels of 4 views of sum_c (I_rec - I_gt)^2, I = (n+1)/2"},
-                    "variants": {}, "missing_variants": [],
+                    "normals": normals_provenance(inputs.dirs.get("normals")),
+                    "variants": {}, "missing_variants": [], "warnings": [],
                     "stage_times": stage_times({k: Path(v) for k, v in inputs.dirs.items()})}
+    gt_check, result["warnings"] = ground_truth_warnings(prep)
+    if gt_check:
+        result["ground_truth_check"] = gt_check
+    for w in result["warnings"]:
+        print(f"warning: {w}", flush=True)
     gt_path = prep / "gt.ply"
     if not gt_path.is_file():
         result["ground_truth"] = False
@@ -116,8 +156,10 @@ def run(inputs: Inputs, params: EvaluateParams, out: Path) -> None:
     cam = Camera.load(prep / "camera.json")
     Vg, Fg = _read_mesh(gt_path)
     extra = dict(sample.extra)
+    # the 4 views turn with the input camera: a given (ICON) camera's own yaw when prepare found one
+    yaw = _view_yaw(prep, float(extra.get("yaw_deg", 0.0)))
     cams = M.view_cameras(Vg.min(0), Vg.max(0), size=params.image_size, up=extra.get("up", "z"),
-                          front=extra.get("front", "-y"), yaw_deg=float(extra.get("yaw_deg", 0.0)))
+                          front=extra.get("front", "-y"), yaw_deg=yaw)
     img_gt = M.normal_images(Vg, Fg, cams)
     rows = [("ground truth", img_gt)]
     err_meshes = []

@@ -67,14 +67,21 @@ class Checkpoint:
 def save_checkpoint(path: str | Path, model: GlobalGenerator, *, step: int = 0,
                     optimizer: torch.optim.Optimizer | None = None, disc: torch.nn.Module | None = None,
                     disc_optimizer: torch.optim.Optimizer | None = None, meta: dict[str, Any] | None = None,
-                    with_rng: bool = True) -> Path:
-    """Write a checkpoint atomically. Tensors are moved to the CPU. Returns the path."""
+                    with_rng: bool = True, half: bool = False) -> Path:
+    """Write a checkpoint atomically. Tensors are moved to the CPU. Returns the path.
+
+    ``half`` stores the generator's floating-point weights as float16 (half the file; they load
+    back into the float32 network, within float16's 3 significant digits).
+    """
     path = Path(path)
     cpu = lambda sd: _to_cpu(sd) if sd is not None else None  # noqa: E731
+    weights = cpu(model.state_dict())
+    if half:
+        weights = {k: (v.half() if v.is_floating_point() else v) for k, v in weights.items()}
     obj = {
         "format": FORMAT, "version": VERSION,
         "config": model.config.to_dict(),
-        "model": cpu(model.state_dict()),
+        "model": weights,
         "step": int(step),
         "optimizer": cpu(optimizer.state_dict()) if optimizer is not None else None,
         "disc": cpu(disc.state_dict()) if disc is not None else None,

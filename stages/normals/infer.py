@@ -1,11 +1,19 @@
 """Inference with the normal network (paper §3.2, eq. 1): image + body prior -> front/back normals.
 
 :func:`predict_normals` takes the image at any resolution, frames the person the way training
-did, runs the network at the checkpoint's training resolution and maps the result back::
+did, runs the network at the checkpoint's training resolution S and maps the result back::
 
-    image (H, W) --crop square around the mask bbox (person ~90 % of the side)--> crop (L, L)
-          --resize--> (S, S) --network--> (S, S) normals --resize--> (L, L) --paste--> (H, W)
+    image (H, W) --square crop of side k*S around the mask bbox--> crop (kS, kS)
+          --k x k box average--> (S, S) --network--> (S, S) normals --x k--> (kS, kS) --paste--> (H, W)
     renormalise, zeros outside ``mask``
+
+The crop side is an integer multiple k of S whenever that frames the person inside the
+training range (its box spanning 0.78-1.0 of the side: the training camera puts it at 0.9 and
+scales the framing by 0.9-1.15), so an image already at S is only shifted, never resampled,
+and a larger one is reduced by an exact box filter. Only when no integer k fits (an image
+smaller than S, or a person far off the range) is the crop resized by a fractional factor.
+That resampling, not the network, is what cost ~2 degrees in the first version (crop ~S·1.02
+resized to S and back: every edge pixel blurred twice).
 
 The output is in the camera frame of DESIGN §2 (x right, y up, z towards the viewer); the back
 map has n_z < 0.
@@ -28,21 +36,51 @@ def default_checkpoint() -> Path:
     return DEFAULT_CHECKPOINT
 
 
-def load_model(checkpoint: str | Path = "", device: str | None = None):
-    """(generator in eval mode, Checkpoint) for a checkpoint path ('' = the shipped one), cached."""
+def resolve_checkpoint(checkpoint: str | Path = "") -> Path:
+    """The checkpoint file a ``normals.checkpoint`` value names ('' = the shipped one)."""
+    return Path(checkpoint) if str(checkpoint) else default_checkpoint()
+
+
+def load_model(checkpoint: str | Path = "", device: str | None = None, expect_size: int = 0):
+    """(generator in eval mode, Checkpoint) for a checkpoint path ('' = the shipped one), cached.
+
+    ``expect_size`` > 0: the checkpoint must have been trained at that resolution (else an
+    InputError naming the file, the expected and the found size).
+    """
     import torch
+
+    from pipeline.errors import InputError
 
     from .checkpoint import load_checkpoint
 
-    path = Path(checkpoint) if str(checkpoint) else default_checkpoint()
+    path = resolve_checkpoint(checkpoint)
     device = device or ("cuda" if torch.cuda.is_available() else "cpu")
     st = path.stat() if path.is_file() else None
     key = (str(path.resolve()), st.st_mtime_ns if st else None, st.st_size if st else None, device)
     if key not in _MODELS:
         ck = load_checkpoint(path)
+        size = ck.meta.get("size")
+        if not isinstance(size, int) or size < ck.config.multiple or size % ck.config.multiple:
+            raise InputError(path, f"normals checkpoint must record its training size (meta['size'], a positive "
+                                   f"multiple of {ck.config.multiple}), got {size!r}")
         _MODELS.clear()
         _MODELS[key] = (ck.build(device), ck)
-    return _MODELS[key]
+    model, ck = _MODELS[key]
+    if expect_size and int(ck.meta["size"]) != int(expect_size):
+        raise InputError(path, f"normals checkpoint trained at {ck.meta['size']}^2, expected {expect_size}^2 "
+                               f"(normals.network_size); set normals.network_size=0 to take the checkpoint's own")
+    return model, ck
+
+
+def checkpoint_info(checkpoint: str | Path = "", expect_size: int = 0) -> dict:
+    """``{"checkpoint": file name, "checkpoint_sha256", "network_size", "checkpoint_step"}`` of the
+    checkpoint a ``normals.checkpoint`` value names (validated as :func:`load_model` does)."""
+    import hashlib
+
+    path = resolve_checkpoint(checkpoint)
+    _, ck = load_model(path, "cpu", expect_size)
+    return {"checkpoint": path.name, "checkpoint_sha256": hashlib.sha256(path.read_bytes()).hexdigest(),
+            "network_size": int(ck.meta["size"]), "checkpoint_step": int(ck.step)}
 
 
 def run_network(model, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -71,11 +109,27 @@ def _unit(n: np.ndarray) -> np.ndarray:
     return np.divide(n, nrm, out=np.zeros_like(n), where=nrm > 1e-8)
 
 
-def crop_box(mask: np.ndarray, fill: float = FILL) -> tuple[int, int, int]:
-    """Square crop (top, left, side) centred on the mask's bounding box, the box spanning ``fill``."""
+# The training camera frames the person's box at 0.9 of the side and scales that framing by
+# 0.9-1.15 (dataset.Augment.scale), so the network has seen boxes spanning 0.78-1.0 of the side.
+FILL_RANGE = (0.9 / 1.15, 1.0)
+
+
+def crop_box(mask: np.ndarray, fill: float = FILL, size: int = 0) -> tuple[int, int, int]:
+    """Square crop (top, left, side) centred on the mask's bounding box.
+
+    With ``size`` > 0 the side is the integer multiple k * size whose framing (box extent / side)
+    is nearest ``fill`` among those inside :data:`FILL_RANGE`; when none is (an image smaller
+    than ``size``, or a person outside the range), or ``size`` is 0, the side spans the box at
+    exactly ``fill``.
+    """
     vs, us = np.nonzero(mask)
     v0, v1, u0, u1 = vs.min(), vs.max() + 1, us.min(), us.max() + 1
-    side = int(np.ceil(max(v1 - v0, u1 - u0) / fill))
+    extent = max(v1 - v0, u1 - u0)
+    side = int(np.ceil(extent / fill))
+    if size > 0:
+        ks = [k for k in range(1, max(2, side // size + 3)) if FILL_RANGE[0] <= extent / (k * size) <= FILL_RANGE[1]]
+        if ks:
+            side = min(ks, key=lambda k: abs(extent / (k * size) - fill)) * size
     top = int(round((v0 + v1) / 2 - side / 2))
     left = int(round((u0 + u1) / 2 - side / 2))
     return top, left, side
@@ -93,11 +147,29 @@ def _crop(a: np.ndarray, top: int, left: int, side: int) -> np.ndarray:
 
 
 def _resize(a: np.ndarray, size: int) -> np.ndarray:
+    """Square (L, L, ...) -> (size, size, ...): an exact k x k box average when L = k * size,
+    cv2 area / bilinear otherwise."""
     import cv2
 
-    interp = cv2.INTER_AREA if a.shape[0] > size else cv2.INTER_LINEAR
+    L = a.shape[0]
+    if L == size:
+        return a.copy()
+    if L > size and L % size == 0:
+        k = L // size
+        r = a.reshape((size, k, size, k) + a.shape[2:]).astype(np.float32).mean(axis=(1, 3))
+        return r.astype(a.dtype) if a.dtype != np.uint8 else np.clip(np.round(r), 0, 255).astype(np.uint8)
+    interp = cv2.INTER_AREA if L > size else cv2.INTER_LINEAR
     r = cv2.resize(np.ascontiguousarray(a), (size, size), interpolation=interp)
     return r.reshape((size, size) + a.shape[2:])
+
+
+def _upsample(n: np.ndarray, side: int) -> np.ndarray:
+    """(S, S, 3) -> (side, side, 3) bilinear (pixel centres aligned), renormalised."""
+    import cv2
+
+    if n.shape[0] == side:
+        return n.copy()
+    return _unit(cv2.resize(np.ascontiguousarray(n, np.float32), (side, side), interpolation=cv2.INTER_LINEAR))
 
 
 def _resize_normals(n: np.ndarray, size: int) -> np.ndarray:
@@ -109,7 +181,8 @@ def _resize_normals(n: np.ndarray, size: int) -> np.ndarray:
 
 
 def predict_normals(image: np.ndarray, mask: np.ndarray, body_front: np.ndarray, body_back: np.ndarray,
-                    checkpoint: str = "", device: str | None = None) -> tuple[np.ndarray, np.ndarray]:
+                    checkpoint: str = "", device: str | None = None,
+                    expect_size: int = 0) -> tuple[np.ndarray, np.ndarray]:
     """Front and back normal maps of the person in ``image`` (paper eq. 1).
 
     Parameters
@@ -124,6 +197,8 @@ def predict_normals(image: np.ndarray, mask: np.ndarray, body_front: np.ndarray,
         Path of a normals checkpoint; '' = the shipped default in ``stages/normals/weights/``.
     device : str or None
         torch device; default CUDA when available, else CPU.
+    expect_size : int
+        > 0: the training size the checkpoint must have (see :func:`load_model`).
 
     Returns
     -------
@@ -147,13 +222,13 @@ def predict_normals(image: np.ndarray, mask: np.ndarray, body_front: np.ndarray,
     _check("mask", mask, (H, W), "bool")
     _check("body_front", body_front, (H, W, 3), "float")
     _check("body_back", body_back, (H, W, 3), "float")
-    model, ck = load_model(checkpoint, device)
+    model, ck = load_model(checkpoint, device, expect_size)
     front = np.zeros((H, W, 3), np.float32)
     back = np.zeros((H, W, 3), np.float32)
     if not mask.any():
         return front, back
-    S = int(ck.meta.get("size", 128))
-    top, left, side = crop_box(mask)
+    S = int(ck.meta["size"])
+    top, left, side = crop_box(mask, size=S)
     img_c = _resize(_crop(image * mask[..., None], top, left, side), S)
     m_c = _resize(_crop(mask.astype(np.float32), top, left, side), S) > 0.5
     bf_c = _resize_normals(_crop(np.nan_to_num(body_front).astype(np.float32), top, left, side), S)
@@ -161,8 +236,7 @@ def predict_normals(image: np.ndarray, mask: np.ndarray, body_front: np.ndarray,
     x = sample_arrays(img_c, m_c, bf_c, bb_c)["input"][None]
     f, b = run_network(model, x)
     for out, pred, sign in ((front, f[0], 1.0), (back, b[0], -1.0)):
-        full = np.zeros((side, side, 3), np.float32)
-        full[:] = _resize(pred, side)
+        full = _upsample(pred, side)
         # paste the crop back into the frame
         v0, u0 = max(top, 0), max(left, 0)
         v1, u1 = min(top + side, H), min(left + side, W)

@@ -2,13 +2,18 @@
 
 Sources (``normals.source``)::
 
-    render   oracle maps ray-cast from the ground-truth scan gt.ply (evaluates the geometric
-             stages on their own; needs a mesh sample)
+    network  (default: the paper's system) stages.normals.infer.predict_normals(image, mask,
+             body_front, body_back, checkpoint), with the body prior's normals rendered from
+             body.ply through the same camera; needs a body prior
     files    the maps that came with the sample (prepare's normal_front_in.exr /
              normal_back_in.exr), resampled to the resolution: normals bilinear (area when
              shrinking) and renormalised, masks nearest
-    network  stages.normals.infer.predict_normals(image, mask, body_front, body_back, checkpoint),
-             with the body prior's normals rendered from body.ply through the same camera
+    render   ground-truth normals ray-cast from the scan gt.ply: an ablation, the upper bound of
+             the geometric stages (needs a mesh sample); every number made from it says so
+
+``normals.json`` records where the maps came from (``source``, a human ``label``, and for the
+network the checkpoint's file name, sha256 and training size), so every later number can say
+which normals it rests on.
 
 Every map is written at ``resolution`` rows; the camera is prepare's camera rescaled to it
 (same field of view, pixel size / focal length scaled), written as camera.json. Outputs::
@@ -18,6 +23,7 @@ Every map is written at ``resolution`` rows; the camera is prepare's camera resc
     mask_front.png, mask_back.png
     camera.json
     preview.png                          front | back side by side
+    normals.json                         provenance: source, label, checkpoint (name, sha256, size)
     prior_front.exr, prior_back.exr      when the sample has a body prior (body.ply): its depth
                                          through the same camera (channel "Z", NaN off the body),
                                          read by the depth stage when depth.prior_weight > 0
@@ -38,14 +44,47 @@ from pipeline.stage import Inputs, stage
 from stages.common.render import Renderer
 
 
+SOURCES = ("network", "files", "render")
+# Below 32 rows a standing person is a few pixels wide: the depth maps then have no interior
+# and stitch fails deep inside with an array-shape message, so the stage refuses it up front.
+MIN_RESOLUTION = 32
+
+
 @dataclass(frozen=True)
 class NormalsParams:
-    """The ``normals:`` section of params.yaml."""
+    """The ``normals:`` section of params.yaml.
 
-    source: Literal["render", "files", "network"] = "render"
+    ``source`` defaults to ``network``: the system reconstructs from the image. ``render``
+    (ground-truth normals) is the upper-bound ablation, ``files`` another tool's maps.
+    """
+
+    source: Literal["network", "files", "render"] = "network"
     resolution: int = 512          # rows of the maps; columns follow the image's aspect ratio
-    checkpoint: str = ""           # network weights (source=network)
+    checkpoint: str = ""           # network weights (source=network); '' = the shipped checkpoint
+    network_size: int = 0          # > 0: the checkpoint must be trained at this size (0 = its own)
     smooth_normals: bool = True    # interpolated vertex normals (else face normals) when rendering
+
+    def __post_init__(self) -> None:
+        if self.source not in SOURCES:
+            raise ValueError(f"normals.source must be one of {', '.join(SOURCES)}, got {self.source!r}")
+        if not isinstance(self.resolution, int) or self.resolution < MIN_RESOLUTION:
+            raise ValueError(f"normals.resolution must be an integer >= {MIN_RESOLUTION}, got {self.resolution!r}")
+        if not isinstance(self.network_size, int) or self.network_size < 0:
+            raise ValueError(f"normals.network_size must be an integer >= 0, got {self.network_size!r}")
+
+
+def provenance(params: NormalsParams) -> dict:
+    """What ``normals.json`` records about the source of the maps (see the module docstring)."""
+    if params.source == "render":
+        return {"source": "render", "label": "ground-truth normals (rendered from the scan; upper bound)"}
+    if params.source == "files":
+        return {"source": "files", "label": "normal maps given with the sample"}
+    from stages.normals.infer import checkpoint_info
+
+    info = checkpoint_info(params.checkpoint, params.network_size)
+    return {"source": "network",
+            "label": f"network normals from the image ({info['checkpoint']} {info['checkpoint_sha256'][:12]})",
+            **info}
 
 
 def rescale_camera(cam: Camera, height: int) -> Camera:
@@ -147,14 +186,18 @@ def _from_network(prep: Path, cam: Camera, params: NormalsParams, rb):
 
     if rb is None:
         body = prep / "body.ply"
-        raise InputError(body, "normals.source=network needs the body prior body.ply (NAME_body.* beside the "
-                               "sample), which this sample has not")
+        raise InputError(body, "normals.source=network (the default) needs a body prior, which this sample has "
+                               "not: put the body-model fit beside the scan or image as NAME_body.ply/.obj (in "
+                               "the sample's frame), or use --set normals.source=files (normal maps given as "
+                               "NAME_normal_front/back.png) or --set normals.source=render (ground-truth "
+                               "normals from the scan: the upper-bound ablation)")
     from stages.normals.infer import predict_normals
 
     H, W = cam.height, cam.width
     image = _resize_image(read_png(prep / "image.png")[..., :3], W, H)
     mask = cv2.resize(read_mask(prep / "mask.png").astype(np.uint8), (W, H), interpolation=cv2.INTER_NEAREST) > 0
-    nf, nb = predict_normals(image, mask, rb.normal_front, rb.normal_back, params.checkpoint)
+    nf, nb = predict_normals(image, mask, rb.normal_front, rb.normal_back, params.checkpoint,
+                             expect_size=params.network_size)
     out = []
     for name, n in (("front", nf), ("back", nb)):
         n = np.asarray(n, np.float32)
@@ -178,11 +221,10 @@ def preview_pair(front: np.ndarray, back: np.ndarray, mask_front: np.ndarray, ma
 
 @stage(name="normals", after=("prepare",), params=NormalsParams,
        outputs=("normal_front.exr", "normal_back.exr", "mask_front.png", "mask_back.png", "normal_front.png",
-                "normal_back.png", "camera.json", "preview.png", "prior_front.exr?", "prior_back.exr?"))
+                "normal_back.png", "camera.json", "preview.png", "normals.json", "prior_front.exr?",
+                "prior_back.exr?"))
 def run(inputs: Inputs, params: NormalsParams, out: Path) -> None:
     """Front and back normal maps from the oracle render, the sample's files, or a network."""
-    if params.resolution < 8:
-        raise ConfigError(f"normals.resolution must be >= 8, got {params.resolution}")
     prep = inputs["prepare"]
     cam = rescale_camera(Camera.load(prep / "camera.json"), params.resolution)
     rb = _render_body(prep, cam, params)  # once: the network's input and the depth prior
@@ -202,6 +244,7 @@ def run(inputs: Inputs, params: NormalsParams, out: Path) -> None:
         write_png(out / f"normal_{side}.png", normals_to_png(n, m))
         write_mask(out / f"mask_{side}.png", m)
     write_json(out / "camera.json", cam.to_json())
+    write_json(out / "normals.json", provenance(params))
     write_png(out / "preview.png", preview_pair(nf, nb, mf, mb))
     if rb is not None:  # the body prior's depth, for depth.prior_weight > 0 (ECON's d-BiNI)
         for side, z in (("front", rb.depth_front), ("back", rb.depth_back)):

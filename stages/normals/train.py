@@ -514,13 +514,15 @@ def evaluate(checkpoint: str, data: str, size: int = 0, yaws: tuple[float, ...] 
              "seconds": r["seconds"] / max(n_views, 1)} for k, r in recs.items()]
 
 
-def export(checkpoint: str, out: str) -> Path:
-    """Copy a checkpoint without optimiser, discriminator and RNG state (the shippable weights)."""
+def export(checkpoint: str, out: str, half: bool = True) -> Path:
+    """Copy a checkpoint without optimiser, discriminator and RNG state (the shippable weights),
+    float16 by default (``half``: the shipped file stays under 20 MB)."""
     from .checkpoint import load_checkpoint, save_checkpoint
 
     ck = load_checkpoint(checkpoint)
     net = ck.build("cpu")
-    return save_checkpoint(out, net, step=ck.step, meta=ck.meta, with_rng=False)
+    return save_checkpoint(out, net, step=ck.step, meta={**ck.meta, "weights_dtype": "float16" if half else "float32"},
+                           with_rng=False, half=half)
 
 
 # --------------------------------------------------------------------------- CLI
@@ -564,6 +566,7 @@ def main(argv: list[str] | None = None) -> int:
     x = sub.add_parser("export", help="strip optimiser state from a checkpoint")
     x.add_argument("--checkpoint", required=True)
     x.add_argument("--out", required=True)
+    x.add_argument("--half", action=argparse.BooleanOptionalAction, default=True, help="float16 weights")
     a = ap.parse_args(argv)
     if a.cmd == "train":
         kw = {k: v for k, v in vars(a).items() if k in TrainConfig.__dataclass_fields__}
@@ -585,7 +588,7 @@ def main(argv: list[str] | None = None) -> int:
         if a.json:
             write_results(a.json, recs, {"checkpoint": ck, "data": a.data})
     else:
-        print(export(a.checkpoint, a.out))
+        print(export(a.checkpoint, a.out, half=a.half))
     return 0
 
 
