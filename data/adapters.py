@@ -355,12 +355,19 @@ def _cape(spec: str, arg: str | None) -> Adapter:
     return CapeAdapter(root, spec=spec)  # keep the user's spelling as Sample.dataset
 
 
+def _thuman2(spec: str, arg: str | None) -> Adapter:
+    from data.cape import Thuman2Adapter
+
+    return Thuman2Adapter(_resolve(arg) if arg else ROOT / "data" / "thuman2", spec=spec)
+
+
 #: dataset kind -> factory(spec, argument after the colon or None)
 ADAPTERS: dict[str, Callable[[str, str | None], Adapter]] = {
     "synthetic": _synthetic,
     "meshes": lambda spec, arg: MeshFolderAdapter(spec, _resolve(_need_path("meshes", arg))),
     "images": lambda spec, arg: ImageFolderAdapter(spec, _resolve(_need_path("images", arg))),
     "cape": _cape,
+    "thuman2": _thuman2,
 }
 
 

@@ -12,6 +12,13 @@ Mesh samples (``Sample.files["scan"]``, datasets ``synthetic`` / ``meshes:`` / `
             on the front axis at the distance that fits the person into fov_deg (perspective)
     render of the scan --> mask.png (ray hits), image.png (Lambertian, vertex colours if any)
 
+    ICON's views (the sample has ``image``, ``mask`` and ``calib`` files: ``data.icon``): the
+    camera comes from the calib (the dataset's scale factor first: the sample's
+    ``calib_scale``, else ICON's 100, else 1, whichever projects the scan onto the mask), the
+    image and mask are theirs; the scan's silhouette through that camera must cover the mask
+    with IoU >= 0.7, else an error naming the calib and the scale. sample.json records
+    ``views`` ("icon" with ``calib_scale`` and ``mask_iou``, or "rendered").
+
 Image samples (``Sample.files["image"]``, dataset ``images:``), kept at their own resolution::
 
     NAME.png                    --> image.png (RGB uint8)
@@ -179,15 +186,20 @@ def _prepare_mesh(sample, params: PrepareParams, out: Path) -> None:
         Vb = Vb * scale
         check_height(body, Vb, sample)
     res = params.resolution
-    if params.projection == "orthographic":
-        cam = Camera.look_from_front(res, res, V.min(0), V.max(0), yaw_deg=yaw, up=up, front=front,
-                                     margin=params.margin)
+    views: dict = {"views": "rendered"}
+    if sample.files.get("calib"):
+        cam, image, mask, views = given_view(sample, V, F)
     else:
-        cam = perspective_from_front(res, res, V.min(0), V.max(0), fov_deg=params.fov_deg, yaw_deg=yaw, up=up,
-                                     front=front, margin=params.margin)
-    r = Renderer(V, F, colors).render(cam)
-    if not r.mask.any():
-        raise InputError(scan, f"the scan renders to an empty mask at {res}x{res} (degenerate or flat mesh?)")
+        if params.projection == "orthographic":
+            cam = Camera.look_from_front(res, res, V.min(0), V.max(0), yaw_deg=yaw, up=up, front=front,
+                                         margin=params.margin)
+        else:
+            cam = perspective_from_front(res, res, V.min(0), V.max(0), fov_deg=params.fov_deg, yaw_deg=yaw, up=up,
+                                         front=front, margin=params.margin)
+        r = Renderer(V, F, colors).render(cam)
+        if not r.mask.any():
+            raise InputError(scan, f"the scan renders to an empty mask at {res}x{res} (degenerate or flat mesh?)")
+        image, mask = shade(r), r.mask
     stats = mesh_stats(V, F)
     if not stats.watertight:
         print(f"warning: the ground truth {scan} is not watertight ({stats.boundary_edges} boundary edges, "
@@ -195,13 +207,69 @@ def _prepare_mesh(sample, params: PrepareParams, out: Path) -> None:
               f"against it measure an open surface", flush=True)
     write_json(out / "sample.json", {"gt": {"watertight": stats.watertight, "height_m": round(height, 6),
                                             "components": stats.components, "boundary_edges": stats.boundary_edges,
-                                            "nonmanifold_edges": stats.nonmanifold_edges}})
+                                            "nonmanifold_edges": stats.nonmanifold_edges}, **views})
     write_ply(out / "gt.ply", V, F, colors=colors)
     if body is not None:
         write_ply(out / "body.ply", Vb, Fb)
     write_json(out / "camera.json", cam.to_json())
-    write_mask(out / "mask.png", r.mask)
-    write_png(out / "image.png", shade(r))
+    write_mask(out / "mask.png", mask)
+    write_png(out / "image.png", image)
+
+
+MIN_VIEW_IOU = 0.7   # scan silhouette vs the given mask: below this the calib or its scale is wrong
+
+
+def given_view(sample, V: np.ndarray, F: np.ndarray) -> tuple[Camera, np.ndarray, np.ndarray, dict]:
+    """(camera, image (H, W, 3) uint8, mask (H, W) bool, sample.json record) of an ICON view.
+
+    The calib's scale factor is the sample's ``calib_scale`` when set, else the better of ICON's
+    100 and 1 by the IoU of the scan's silhouette with the mask (:data:`MIN_VIEW_IOU` at least).
+    """
+    from data.icon import ICON_SCALE, camera_from_calib, read_calib
+
+    files, extra = sample.files, dict(sample.extra)
+    image_p, calib_p = Path(files["image"]), Path(files["calib"])
+    img, alpha = load_image_rgb(image_p)
+    H, W = img.shape[:2]
+    if files.get("mask"):
+        mask = read_mask(files["mask"])
+        if mask.shape != (H, W):
+            raise InputError(files["mask"], f"mask must be {W}x{H} like {image_p.name}, got {mask.shape[1]}x{mask.shape[0]}")
+    elif alpha is not None and not alpha.all():
+        mask = alpha
+    else:
+        raise InputError(image_p, "an ICON view needs its mask (mask/NNN.png) or an alpha channel")
+    if not mask.any():
+        raise InputError(files.get("mask", image_p), "the mask is empty")
+    C = read_calib(calib_p)
+    scales = [float(extra["calib_scale"])] if extra.get("calib_scale") else [ICON_SCALE, 1.0]
+    best = None
+    for sc in scales:
+        cam = camera_from_calib(C, W, H, sc, calib_p)
+        sil = Renderer(V, F).render(cam).mask
+        iou = float((sil & mask).sum() / max((sil | mask).sum(), 1))
+        if best is None or iou > best[0]:
+            best = (iou, sc, cam)
+    iou, sc, cam = best
+    if iou < MIN_VIEW_IOU:
+        raise InputError(calib_p, f"the scan seen through this calib (scale {sc:g} applied first) covers the mask "
+                                  f"with IoU {iou:.2f}, expected >= {MIN_VIEW_IOU}: the calib, the mask or the "
+                                  f"scale factor does not fit the scan; set \"scale\" in the dataset's dataset.json "
+                                  f"to the factor ICON applied (100 in its configurations)")
+    return cam, img, mask, {"views": "icon", "calib_scale": sc, "mask_iou": round(iou, 4),
+                            "calib": calib_p.name, "view_yaw_deg": view_yaw(cam, str(extra.get("up", "y")),
+                                                                            str(extra.get("front", "+z")))}
+
+
+def view_yaw(cam: Camera, up: str, front: str) -> float:
+    """The yaw (degrees, 0.5 degree steps) of :meth:`Camera.look_from_front` whose rotation is
+    nearest ``cam``'s: which way a given camera sees the person, for the evaluation's 4 views."""
+    R = cam.T[:3, :3]
+    z = np.zeros(3)
+    yaws = np.arange(0.0, 360.0, 0.5)
+    err = [np.abs(Camera.look_from_front(2, 2, z - 1, z + 1, yaw_deg=y, up=up, front=front).T[:3, :3] - R).sum()
+           for y in yaws]
+    return float(yaws[int(np.argmin(err))])
 
 
 # --------------------------------------------------------------------------- image samples
