@@ -282,6 +282,8 @@ def test_a_signal_ends_the_process_group_with_one_line_and_no_temporary_folder(t
     assert len(lines) == 1 and err.strip().splitlines()[-1] == lines[0], err
     assert f"interrupted by {signal.Signals(sig).name}" in lines[0]
     assert group_gone(p.pid), "a worker of the interrupted run is still alive"
+    for log in (toy.cache / "logs").rglob("b.log"):  # each worker stopped cleanly, once
+        assert "Traceback" not in log.read_text() and "interrupted by SIG" in log.read_text(), log.read_text()
     assert not leftovers(toy.cache), leftovers(toy.cache)
     assert not list((toy.cache / "leases").iterdir())
     assert_whole(toy.cache)
