@@ -20,6 +20,7 @@ it (a plain ``run`` trusts the cache, as a plain ``status`` does, and stays fast
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import shutil
 import sys
@@ -160,23 +161,39 @@ def cmd_show(args: argparse.Namespace) -> int:
     return 0
 
 
-def _report(plan: Plan, cache: Cache, adapter: Any, reports: Path) -> None:
-    """Build the dataset report when evaluation ran (or the report is missing)."""
+def _report(plan: Plan, cache: Cache, adapter: Any, reports: Path, stages: Any = None, params: Any = None) -> None:
+    """Build the dataset report when evaluation ran (or the report is missing).
+
+    The report covers every sample of the dataset whose evaluation is fresh under these
+    parameters, whatever ``--only`` selected (with ``stages`` and ``params`` the whole dataset is
+    planned; without them, the plan's samples). The summaries of the other normals sources in
+    the previous report (``sources.json``: the oracle run beside the image run) are carried over,
+    so the two tables stand side by side.
+    """
     if "evaluate" not in plan.stages:
         return
     try:
         from stages.evaluate.report import build_report
     except ModuleNotFoundError:
         return
-    samples = sorted({t.sample.name for t in plan.tasks.values()})
+    full = plan
+    if stages is not None and params is not None:
+        full = make_plan(stages, params, adapter.samples(), cache, adapter.name, until="evaluate")
+    samples = sorted({t.sample.name for t in full.tasks.values()})
     entries = []
     for s in samples:
-        dirs = artifact_dirs(plan, cache, s)
+        dirs = artifact_dirs(full, cache, s)
         if "evaluate" in dirs:
             entries.append({"sample": s, "dirs": dirs})
     if not entries:
         return
     out = Path(reports) / adapter.name
+    carried = []
+    if (out / "sources.json").is_file():
+        try:
+            carried = list(json.loads((out / "sources.json").read_text()).get("sources", []))
+        except (OSError, ValueError, AttributeError):
+            carried = []   # an unreadable old summary is dropped, not fatal
     stamp = ",".join(e["dirs"]["evaluate"].name for e in entries)
     if (out / "keys.txt").is_file() and (out / "keys.txt").read_text() == stamp:
         print(f"report fresh: {out / 'index.html'}")
@@ -185,7 +202,7 @@ def _report(plan: Plan, cache: Cache, adapter: Any, reports: Path) -> None:
     tmp = out.with_name(f".tmp-{adapter.name}-{os.getpid()}")
     shutil.rmtree(tmp, ignore_errors=True)
     tmp.mkdir(parents=True)
-    text = build_report(adapter.spec, entries, tmp)
+    text = build_report(adapter.spec, entries, tmp, carried=carried)
     (tmp / "keys.txt").write_text(stamp)
     swap_into_place(tmp, out)
     print(text)
@@ -242,7 +259,7 @@ def cmd_run(args: argparse.Namespace) -> int:
         t = plan.tasks[(s, last)]
         print(f"  {s}\t{cache.artifact(last, t.key) if cache.exists(last, t.key) else '(not built)'}")
     try:
-        _report(plan, cache, adapter, Path(args.reports))
+        _report(plan, cache, adapter, Path(args.reports), stages, params)
     except BaseException as exc:  # a full disk or a signal: no .tmp-* left in reports/
         _remove_own_tmp(Path(args.reports))
         if isinstance(exc, OSError):

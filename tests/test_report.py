@@ -166,3 +166,34 @@ def test_report_puts_the_image_run_beside_the_oracle_run(tmp_path):
     build_report("synthetic", _with_normals(tmp_path / "c", "render"), again,
                  carried=json.loads((out / "sources.json").read_text())["sources"])
     assert [d["source"] for d in json.loads((again / "sources.json").read_text())["sources"]] == ["network", "render"]
+
+
+def test_report_covers_every_fresh_sample_whatever_only_selected(tmp_path):
+    """``--only`` runs a subset; the dataset's report still shows all samples whose evaluation is
+    fresh under the same parameters (issue 13 item 3)."""
+    from data.adapters import open_dataset
+    from pipeline.cache import Cache
+    from pipeline.cli import _report
+    from pipeline.config import load_config
+    from pipeline.runner import make_plan
+    from pipeline.stage import load_stages
+
+    stages = load_stages()
+    params = load_config(stages, None, [])
+    adapter = open_dataset("synthetic")
+    samples = adapter.samples()[:3]
+    cache = Cache(tmp_path / "cache")
+    plan = make_plan(stages, params, samples, cache, adapter.name)
+    for t in plan.tasks.values():           # pretend all three samples were built and evaluated
+        d = cache.artifact(t.stage, t.key)
+        d.mkdir(parents=True)
+        write_json(d / "meta.json", {"stage": t.stage, "wall_s": 1.0, "peak_mb": 10.0})
+        if t.stage == "evaluate":
+            write_json(d / "metrics.json", {"sample": t.sample.name, "protocol": {"registration": "none"},
+                                            "normals": {"source": "network", "label": "network normals"},
+                                            "variants": {"ours": {"chamfer_cm": 1.0, "p2s_cm": 1.0, "normal": 0.01}}})
+    only = make_plan(stages, params, samples[:1], cache, adapter.name)   # as after --only <first>
+    adapter.samples = lambda: samples                                     # the dataset: these three
+    _report(only, cache, adapter, tmp_path / "reports", stages, params)
+    rows = list(csv.DictReader(open(tmp_path / "reports" / adapter.name / "summary.csv")))
+    assert sorted({r["sample"] for r in rows}) == sorted(s.name for s in samples)
