@@ -105,6 +105,44 @@ def score(ck_path: Path, people: list, set_name: str, size_r: int) -> list[dict]
     return rows
 
 
+def domain_picture(path: Path, gen: Path | None, size: int = 256) -> Path:
+    """PNG: for two bundled people, ``prepare``'s image.png beside training views of the same
+    person (the default-light view, then 3 augmented ones), and 4 generated training people:
+    the check that the network trains on the image domain the pipeline feeds it."""
+    import dataclasses
+
+    from pipeline.io import read_png, write_png
+    from stages.normals.dataset import Augment, NormalDataset, Person, people_from_spec
+    from stages.prepare.stage import PrepareParams
+    from stages.prepare.stage import run as run_prepare
+    from data.adapters import open_dataset
+    from pipeline.stage import Inputs
+
+    rows = []
+    samples = {s.name: s for s in open_dataset("synthetic").samples()}
+    people = {p.name: p for p in people_from_spec("synthetic")}
+    with tempfile.TemporaryDirectory() as tmp:
+        for name in ("p00_skirt", "p03_across"):
+            out = Path(tmp) / name
+            out.mkdir()
+            run_prepare(Inputs(samples[name], {}), dataclasses.replace(PrepareParams(), resolution=size), out)
+            prep = read_png(out / "image.png")[..., :3]
+            ds = NormalDataset([people[name]], size, Augment())
+            fixed = ds.fixed_views((0.0,))[0]["image"]
+            aug = [ds.random_sample(0, np.random.default_rng(k))["image"] for k in range(3)]
+            rows.append(np.concatenate([prep, fixed] + aug, axis=1))
+    if gen is not None and gen.is_dir():
+        names = sorted(p.stem for p in gen.glob("gen_*.ply") if not p.stem.endswith("_body"))[:5]
+        ppl = [Person(n, str(gen / f"{n}.ply"), str(gen / f"{n}_body.ply")) for n in names]
+        ds = NormalDataset(ppl, size, Augment())
+        rows.append(np.concatenate([ds.random_sample(i, np.random.default_rng(i))["image"] for i in range(len(ppl))],
+                                   axis=1))
+    width = max(r.shape[1] for r in rows)
+    rows = [np.pad(r, ((0, 4), (0, width - r.shape[1]), (0, 0)), constant_values=255) for r in rows]
+    write_png(path, np.concatenate(rows, axis=0))
+    return path
+
+
 def held_out_generated(ck_path: Path, gen: Path) -> list:
     """The generated people of ``gen`` named in the checkpoint's ``val_people`` (never trained on)."""
     from stages.normals.checkpoint import load_checkpoint
@@ -122,7 +160,11 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--gen", default="cache/train_people2", help="folder of the generated people")
     ap.add_argument("--size", type=int, default=512, help="the stage's resolution R")
     ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--domain-picture", default="", help="only write this PNG (prepare's images beside training views)")
     a = ap.parse_args(argv)
+    if a.domain_picture:
+        print(domain_picture(Path(a.domain_picture), Path(a.gen)))
+        return 0
     import torch
 
     from stages.normals.dataset import people_from_spec
