@@ -6,6 +6,8 @@ stages:
   prepare:
     cmd: python -m pipeline run ${dataset} --until prepare && python -m pipeline manifest ${dataset} prepare dvc/prepare.json
     deps:
+    - data/__init__.py
+    - data/icon.py
     - pipeline/__init__.py
     - pipeline/camera.py
     - pipeline/errors.py
@@ -30,6 +32,7 @@ stages:
     - data/__init__.py
     - data/adapters.py
     - data/cape.py
+    - data/icon.py
     - data/synthetic/__init__.py
     - data/synthetic/garments.py
     - data/synthetic/generate.py
@@ -73,6 +76,7 @@ stages:
     - stages/depth/jacobi_pcg.c
     - stages/depth/native.py
     - stages/depth/reference.py
+    - stages/depth/rim.py
     - stages/depth/solvers.py
     - stages/depth/stage.py
     - stages/depth/system.py
@@ -165,8 +169,10 @@ stages:
     - stages/__init__.py
     - stages/common/__init__.py
     - stages/common/meshcheck.py
+    - stages/common/native.py
     - stages/common/render.py
     - stages/evaluate/__init__.py
+    - stages/evaluate/distance.c
     - stages/evaluate/distance.py
     - stages/evaluate/metrics.py
     - stages/evaluate/pictures.py

@@ -23,6 +23,7 @@ depth:
   clamp_nz: 0.1
   perspective: bini
   coarse_to_fine: 0
+  rim_tol: 0.05
 stitch:
   align: contour
   anchor: body

@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from scipy import ndimage as ndi
 
 from stages.depth import (BilateralIntegrator, bilateral_integration, integrate_back, make_solver)
 from stages.depth.reference import bini_reference
@@ -438,3 +439,62 @@ def test_a_solver_object_is_used_as_given():
     by_object = bilateral_integration(n, mask, pixel_size=s, solver=obj, max_iter=4)
     assert obj.setups == by_object.iterations and by_object.solver == "direct"
     assert np.array_equal(by_name.depth[mask], by_object.depth[mask])
+
+
+# --------------------------------------------------------------------------- anti-aliased rim (ICON maps)
+def icon_sphere(H=48, W=48, cap=0.85, bits=8):
+    """An ICON-style map of the sphere cap: 2x supersampled, (n + 1) / 2 on black averaged over each
+    pixel, quantised to ``bits``, decoded without renormalising; mask = any coverage."""
+    n2, m2, _, s2 = sphere_ortho(2 * H, 2 * W, cap=cap)
+    img = np.where(m2[..., None], (n2 + 1) * 0.5, 0.0).reshape(H, 2, W, 2, 3).mean((1, 3))
+    cov = m2.reshape(H, 2, W, 2).mean((1, 3))
+    q = np.round(img * (2 ** bits - 1)) / (2 ** bits - 1)
+    return q * 2 - 1, cov > 0, cov, 2 * s2
+
+
+def test_rim_is_the_partly_covered_boundary_and_matches_the_reference():
+    from stages.depth.rim import antialiased_rim, antialiased_rim_reference
+
+    n, mask, cov, _ = icon_sphere()
+    rim = antialiased_rim(n, mask)
+    assert np.array_equal(rim, antialiased_rim_reference(n, mask))
+    assert rim.any() and not (rim & (cov == 1)).any()                    # only blended pixels
+    boundary = mask & ~ndi.binary_erosion(mask, border_value=0)
+    # most of them: a blend whose length happens to be ~1 (n . (1, 1, 1) ~ 0 at c = 1/2) is not seen
+    assert (rim & boundary).sum() >= 0.8 * (boundary & (cov < 0.9)).sum()
+    # unit normals, a map scaled as a whole, quantisation alone: no rim
+    nf, mf, _, _ = sphere_ortho(48, 48)
+    assert not antialiased_rim(nf, mf).any() and not antialiased_rim(3.0 * nf, mf).any()
+    nq = np.round((nf + 1) * 0.5 * 255) / 255 * 2 - 1
+    assert not antialiased_rim(np.where(mf[..., None], nq, 0), mf).any()
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_rim_peels_rounds_like_the_reference(seed):
+    from stages.depth.rim import antialiased_rim, antialiased_rim_reference
+
+    rng = np.random.default_rng(seed)
+    mask = rng.random((17, 23)) < 0.85
+    n = rng.normal(size=(17, 23, 3))
+    n /= np.linalg.norm(n, axis=-1, keepdims=True)
+    n *= np.where(rng.random((17, 23, 1)) < 0.5, 1.0, rng.uniform(0.3, 1.5, (17, 23, 1)))
+    for rounds in (0, 1, 2, 5):
+        assert np.array_equal(antialiased_rim(n, mask, 0.05, rounds), antialiased_rim_reference(n, mask, 0.05, rounds))
+
+
+def test_integration_leaves_the_rim_out_and_keeps_unit_maps_as_they_were():
+    n, mask, cov, s = icon_sphere()
+    res = bilateral_integration(n, mask, pixel_size=s, nonpositive="clamp")
+    off = bilateral_integration(n, mask, pixel_size=s, nonpositive="clamp", rim_tol=0)
+    assert res.n_rim > 0 and off.n_rim == 0
+    from stages.depth.rim import antialiased_rim
+
+    assert not (res.valid & antialiased_rim(n, mask)).any() and res.n_rim == antialiased_rim(n, mask).sum()
+    assert res.valid.sum() == mask.sum() - res.n_rim - res.n_isolated
+    assert np.all(np.isnan(res.depth[mask & ~res.valid]))
+    nf, mf, _, sf = sphere_ortho(40, 40)
+    a = bilateral_integration(nf, mf, pixel_size=sf, solver="direct")
+    b = bilateral_integration(nf, mf, pixel_size=sf, solver="direct", rim_tol=0)
+    assert a.n_rim == 0 and np.array_equal(a.depth, b.depth, equal_nan=True)
+    with pytest.raises(ValueError, match="rim_tol"):
+        bilateral_integration(nf, mf, pixel_size=sf, rim_tol=-1)

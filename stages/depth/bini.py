@@ -76,6 +76,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from .grid import PixelGraph, pixel_graph
+from .rim import antialiased_rim
 from .system import IRLSSystem
 from .solvers import DEFAULT_SOLVER, make_solver
 
@@ -95,7 +96,8 @@ class IntegrationResult:
     depth : (H, W) float64      camera-frame z (orthographic) or distance along the axis
                                 (perspective); NaN outside ``valid``
     w_u, w_v : (H, W) float64   final weights of the forward u / v differences, NaN outside ``valid``
-    valid : (H, W) bool         pixels that received a depth (the mask less dropped isolated pixels)
+    valid : (H, W) bool         pixels that received a depth (the mask less the anti-aliased rim and
+                                the isolated pixels, both left out)
     energies : (iterations + 1,) float64   E before the first solve (z = 0 or z0, w = 1/2), then after
                                 each iteration (eq. 3 over the present terms, plus the prior term)
     stop_energies : (iterations + 1,) float64   the energy the stopping rule watches: that of the
@@ -109,6 +111,7 @@ class IntegrationResult:
     n_components : int          4-connected components integrated
     offset_rule : str
     n_renormalised, n_clamped, n_isolated : int   counts of the bad-input treatments
+    n_rim : int                 pixels of an anti-aliased rim left out (:mod:`stages.depth.rim`)
     """
 
     depth: np.ndarray
@@ -127,6 +130,7 @@ class IntegrationResult:
     n_renormalised: int
     n_clamped: int
     n_isolated: int
+    n_rim: int = 0
 
 
 def sigmoid(x: np.ndarray, k: float) -> np.ndarray:
@@ -246,14 +250,14 @@ class BilateralIntegrator:
                   solver: str = DEFAULT_SOLVER, rtol: float = 1e-3, prior: np.ndarray | None = None,
                   prior_weight: float = 0.0, nonpositive: str = "raise", clamp_nz: float = 0.1,
                   z0: np.ndarray | None = None, perspective: str = "bini",
-                  coarse_to_fine: int = 0) -> IntegrationResult:
+                  coarse_to_fine: int = 0, rim_tol: float = 0.05) -> IntegrationResult:
         """Integrate one normal map (see :func:`bilateral_integration` for the parameters)."""
         return self._integrate(normals, k=k, max_iter=max_iter, tol=tol, solver=solver, rtol=rtol, prior=prior,
                                prior_weight=prior_weight, nonpositive=nonpositive, clamp_nz=clamp_nz, z0=z0,
-                               perspective=perspective, coarse_to_fine=coarse_to_fine)[0]
+                               perspective=perspective, coarse_to_fine=coarse_to_fine, rim_tol=rim_tol)[0]
 
     def _integrate(self, normals, *, k, max_iter, tol, solver, rtol, prior, prior_weight, nonpositive, clamp_nz,
-                   z0, perspective, coarse_to_fine, w0=None):
+                   z0, perspective, coarse_to_fine, rim_tol=0.0, w0=None):
         """:meth:`integrate`, also returning the raw unknown (H, W) before the offset rule."""
         H, W = self.mask.shape
         if perspective not in ("bini", "exact"):
@@ -265,6 +269,10 @@ class BilateralIntegrator:
             raise ValueError(f"k must be a number >= 0, got {k!r}")
         if max_iter < 1 or not (tol >= 0):
             raise ValueError(f"max_iter must be >= 1 and tol >= 0, got {max_iter!r}, {tol!r}")
+        if not (np.isfinite(rim_tol) and rim_tol >= 0):
+            raise ValueError(f"rim_tol must be a number >= 0 (0: off), got {rim_tol!r}")
+        # the anti-aliased rim of an image-format map, found before the normals are renormalised
+        rim = antialiased_rim(normals, self.mask, rim_tol) if rim_tol > 0 else np.zeros((H, W), bool)
         n, n_ren, n_clamp = prepare_normals(normals, self.mask, self.K, nonpositive, clamp_nz)
         if coarse_to_fine > 0 and z0 is None and self.mask.sum() >= 4 * MIN_COARSE_PIXELS:
             z0, w0 = self._coarse_start(n, prior, k=k, max_iter=max_iter, tol=tol, solver=solver, rtol=rtol,
@@ -290,15 +298,17 @@ class BilateralIntegrator:
         elif prior_weight < 0:
             raise ValueError(f"prior_weight must be >= 0, got {prior_weight!r}")
 
-        # drop isolated pixels the prior does not hold
-        drop = self.isolated & (gamma_img[self.mask] == 0)
-        valid = self.mask.copy()
+        # leave out the rim, then the isolated pixels the prior does not hold
+        valid = self.mask & ~rim
+        g = self.graph if not rim.any() else pixel_graph(valid)
+        drop = (self.isolated if not rim.any() else g.degree() == 0) & (gamma_img[valid] == 0)
         if drop.any():
-            valid[self.mask] = ~drop
+            valid[valid] = ~drop
         if not valid.any():
             raise ValueError(f"mask must contain pixels with a 4-neighbour in the mask, got only "
                              f"{int(self.mask.sum())} isolated pixels")
-        g = self.graph if not drop.any() else pixel_graph(valid)
+        if drop.any():
+            g = pixel_graph(valid)
 
         c_u, c_v, g_u, g_v = self._coefficients(n, g, perspective)
         gamma = gamma_img[valid]
@@ -336,7 +346,7 @@ class BilateralIntegrator:
             energies=np.asarray(energies), stop_energies=np.asarray(stop_energies), iterations=len(lin_its), converged=converged,
             solver=lin.name, linear_iterations=np.asarray(lin_its, dtype=np.int64), setups=int(lin.setups),
             n_components=g.n_components, offset_rule=OFFSET_RULE, n_renormalised=n_ren,
-            n_clamped=n_clamp, n_isolated=int(drop.sum())), z_raw
+            n_clamped=n_clamp, n_isolated=int(drop.sum()), n_rim=int(rim.sum())), z_raw
 
     # ------------------------------------------------------------------ helpers
     def _coefficients(self, n: np.ndarray, g: PixelGraph, perspective: str = "bini"):
@@ -406,7 +416,7 @@ def bilateral_integration(normal_map: np.ndarray, mask: np.ndarray, *, pixel_siz
                           solver: str = DEFAULT_SOLVER, rtol: float = 1e-3, prior: np.ndarray | None = None,
                           prior_weight: float = 0.0, nonpositive: str = "raise", clamp_nz: float = 0.1,
                           z0: np.ndarray | None = None, perspective: str = "bini",
-                          coarse_to_fine: int = 0) -> IntegrationResult:
+                          coarse_to_fine: int = 0, rim_tol: float = 0.05) -> IntegrationResult:
     """Bilateral normal integration of one normal map (paper eq. 3; Cao et al. 2022).
 
     Parameters
@@ -436,6 +446,9 @@ def bilateral_integration(normal_map: np.ndarray, mask: np.ndarray, *, pixel_siz
     perspective : "bini" or "exact"  perspective coefficients (see the module docstring); ignored
                                      for orthographic cameras
     coarse_to_fine : int >= 0        levels of half-resolution starts (0: none; see module docstring)
+    rim_tol : float >= 0             leave out the pixels of an anti-aliased rim: on the mask's
+                                     boundary with | |n| - 1 | > rim_tol in the map as given
+                                     (:mod:`stages.depth.rim`; 0: off; maps of unit normals have none)
 
     Returns
     -------
@@ -444,4 +457,4 @@ def bilateral_integration(normal_map: np.ndarray, mask: np.ndarray, *, pixel_siz
     return BilateralIntegrator(mask, pixel_size=pixel_size, K=K).integrate(
         normal_map, k=k, max_iter=max_iter, tol=tol, solver=solver, rtol=rtol, prior=prior,
         prior_weight=prior_weight, nonpositive=nonpositive, clamp_nz=clamp_nz, z0=z0, perspective=perspective,
-        coarse_to_fine=coarse_to_fine)
+        coarse_to_fine=coarse_to_fine, rim_tol=rim_tol)

@@ -60,6 +60,11 @@ class DepthParams:
     clamp_nz : the facing component a clamped normal gets
     perspective : perspective coefficients, "bini" (the reference implementation's) or "exact"
     coarse_to_fine : levels of half-resolution starts (0 = none)
+    rim_tol : pixels on the mask's boundary whose normal, as read, is off unit length by more than
+              this are an anti-aliased rim (an image-format map blended with its black background,
+              ICON's normal_F / normal_B) and are left out (:mod:`stages.depth.rim`; 0 = off). Unit
+              normals (EXR, renders, the network) have none; on 8-bit maps of the bundled people it
+              halves the IRLS iterations (``bench/integration.py --icon``)
     """
 
     k: float = 2.0
@@ -72,6 +77,7 @@ class DepthParams:
     clamp_nz: float = 0.1
     perspective: Literal["bini", "exact"] = "bini"
     coarse_to_fine: int = 0
+    rim_tol: float = 0.05
 
 
 def _read_side(d: Path, side: str, cam: Camera) -> tuple[np.ndarray, np.ndarray]:
@@ -123,7 +129,7 @@ def run(inputs: Inputs, params: DepthParams, out: Path) -> None:
            "back_map": "negated normals integrated on the front camera's grid (same rays, far surface; the "
                        "front map's pixel graph is reused when the masks agree)",
            "prior_weight": params.prior_weight, "perspective": params.perspective,
-           "coarse_to_fine": params.coarse_to_fine,
+           "coarse_to_fine": params.coarse_to_fine, "rim_tol": params.rim_tol,
            "stop_rule": "relative change of the stacked-system energy < tol (BiNI reference); 'energies' is eq. 3",
            "sides": {}}
     total = time.perf_counter()
@@ -135,7 +141,8 @@ def run(inputs: Inputs, params: DepthParams, out: Path) -> None:
             prior = io.read_exr_channel(d / f"prior_{side}.exr", "Z")
         kw = dict(k=params.k, max_iter=params.max_iter, tol=params.tol, solver=params.solver, rtol=params.rtol,
                   prior=prior, prior_weight=params.prior_weight, nonpositive=params.nonpositive,
-                  clamp_nz=params.clamp_nz, perspective=params.perspective, coarse_to_fine=params.coarse_to_fine)
+                  clamp_nz=params.clamp_nz, perspective=params.perspective, coarse_to_fine=params.coarse_to_fine,
+                  rim_tol=params.rim_tol)
         t0 = time.perf_counter()
         try:
             if side == "front":
@@ -156,7 +163,8 @@ def run(inputs: Inputs, params: DepthParams, out: Path) -> None:
             "stop_energies": res.stop_energies.tolist(),
             "linear_iterations": res.linear_iterations.tolist(), "setups": res.setups, "seconds": seconds,
             "components": res.n_components, "renormalised_normals": res.n_renormalised,
-            "clamped_normals": res.n_clamped, "isolated_pixels_dropped": res.n_isolated}
+            "clamped_normals": res.n_clamped, "isolated_pixels_dropped": res.n_isolated,
+            "rim_pixels_dropped": res.n_rim}
     log["seconds"] = time.perf_counter() - total
     shutil.copyfile(d / "camera.json", out / "camera.json")
     io.write_json(out / "log.json", log)
