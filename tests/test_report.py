@@ -197,3 +197,16 @@ def test_report_covers_every_fresh_sample_whatever_only_selected(tmp_path):
     _report(only, cache, adapter, tmp_path / "reports", stages, params)
     rows = list(csv.DictReader(open(tmp_path / "reports" / adapter.name / "summary.csv")))
     assert sorted({r["sample"] for r in rows}) == sorted(s.name for s in samples)
+
+
+def test_report_says_whose_views_the_numbers_come_from(tmp_path):
+    entries = _with_normals(tmp_path, "network")
+    for e in entries:
+        if "evaluate" in e["dirs"]:
+            p = e["dirs"]["evaluate"] / "metrics.json"
+            m = json.loads(p.read_text())
+            m["views"] = "icon"
+            p.write_text(json.dumps(m))
+    text = build_report("cape", entries, tmp_path / "r")
+    assert "the benchmark's own renders and cameras" in text
+    assert "rendered by prepare" in build_report("synthetic", _with_normals(tmp_path / "x", "network"), tmp_path / "s")

@@ -227,7 +227,11 @@ def build_report(dataset: str, entries: list[dict], out_dir: Path, carried: list
     stats = _stats(scored, variants)
     table = summary_table(stats, variants)
     normals = normals_of(rows)
-    caption = (f"{dataset}: {len(scored)} samples, normals: {normals['label']}; {reg_label}; "
+    views = sorted({str(m.get("views", "rendered")) for m in scored})
+    view_label = {"icon": "views: the benchmark's own renders and cameras (ICON's <dataset>_<N>views)",
+                  "rendered": "views: rendered by prepare"}
+    views_text = "; ".join(view_label.get(v, f"views: {v}") for v in views) if views else "views: -"
+    caption = (f"{dataset}: {len(scored)} samples, normals: {normals['label']}; {views_text}; {reg_label}; "
                f"{proto.get('n_samples', '?')} samples per mesh, seed {proto.get('seed', '?')}, "
                f"normal images {proto.get('image_size', '?')}px x 4 views")
     md_table = _markdown(table)

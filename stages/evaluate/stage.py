@@ -10,7 +10,8 @@
     metrics.json    per variant: chamfer_cm, p2s_cm, s2p_cm, normal (+ the protocol: seed,
                     sample count, image size, views, registration), ``normals``: which normal
                     maps the numbers rest on (normals/normals.json: source, label, checkpoint
-                    and its sha256), ``warnings`` (e.g. an open ground-truth scan) and the time
+                    and its sha256), ``views`` (``rendered`` by prepare or ``icon``: the
+                    benchmark's own renders and cameras), ``warnings`` (e.g. an open ground-truth scan) and the time
                     and peak memory of every upstream stage (their meta.json)
     p2s_<v>.npy     (n_gt,) float32 cm: each scan vertex -> the variant's surface
     rec2gt_<v>.npy  (n_v,) float32 cm: each variant vertex -> the scan's surface
@@ -82,11 +83,16 @@ def normals_provenance(normals_dir: Path | None) -> dict:
     return {"source": "unknown", "label": "normals of unknown source"}
 
 
-def _view_yaw(prep: Path, default: float) -> float:
-    """prepare's ``sample.json`` ``view_yaw_deg`` (a given camera's yaw), else ``default``."""
+def _sample_info(prep: Path) -> dict:
+    """prepare's ``sample.json`` (or {} for artifacts without one)."""
     p = Path(prep) / "sample.json"
     d = read_json(p) if p.is_file() else {}
-    return float(d.get("view_yaw_deg", default)) if isinstance(d, dict) else float(default)
+    return d if isinstance(d, dict) else {}
+
+
+def _view_yaw(prep: Path, default: float) -> float:
+    """prepare's ``sample.json`` ``view_yaw_deg`` (a given camera's yaw), else ``default``."""
+    return float(_sample_info(prep).get("view_yaw_deg", default))
 
 
 def ground_truth_warnings(prep: Path) -> tuple[dict, list[str]]:
@@ -144,6 +150,7 @@ def run(inputs: Inputs, params: EvaluateParams, out: Path) -> None:
     gt_check, result["warnings"] = ground_truth_warnings(prep)
     if gt_check:
         result["ground_truth_check"] = gt_check
+    result["views"] = _sample_info(prep).get("views", "rendered" if (prep / "gt.ply").is_file() else "given")
     for w in result["warnings"]:
         print(f"warning: {w}", flush=True)
     gt_path = prep / "gt.ply"
