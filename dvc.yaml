@@ -101,6 +101,8 @@ stages:
     - stages/stitch/__init__.py
     - stages/stitch/align.py
     - stages/stitch/grid_mesh.py
+    - stages/stitch/offsets.py
+    - stages/stitch/regions.py
     - stages/stitch/stage.py
     - dvc/normals.json
     - dvc/depth.json
@@ -122,7 +124,9 @@ stages:
     - stages/common/preview.py
     - stages/interpolate/__init__.py
     - stages/interpolate/bridge.py
+    - stages/interpolate/quality.py
     - stages/interpolate/stage.py
+    - stages/interpolate/strip.py
     - stages/stitch/__init__.py
     - stages/stitch/grid_mesh.py
     - dvc/stitch.json

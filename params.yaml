@@ -26,18 +26,28 @@ depth:
   rim_tol: 0.05
 stitch:
   align: contour
-  anchor: body
+  anchor: fit
+  region_slope: 2.0
+  region_min_pixels: 50
+  fit_prior: 0.1
+  fit_contact: 0.01
+  fit_center: box
+  fit_rim_slope: 0.5
   discontinuity: jump
   jump: 10.0
   weight_tau: 0.1
   min_faces: 20
   preview: true
 interpolate:
-  ratio: 0.5
-  max_rows: 32
+  ratio: 1.0
+  max_rows: 256
   tear: 2.0
   min_faces: 20
   min_gap: 0.05
+  rim: 0.45
+  pinch_shift: 0.2
+  tent: 0.2
+  self_intersections: true
   preview: true
 complete:
   variants:

@@ -60,8 +60,9 @@ def test_sphere_closed_within_two_percent_hausdorff():
     c = close(cam, zf + 4.0, zb - 9.0)               # free offsets on both maps
     ok, vman, nc, genus, vol = topology(c.V, c.F)
     assert ok and vman and nc == 1 and genus == [0] and vol > 0
-    # put the sphere's centre back where the front says it is (the front keeps its frame)
-    V = c.V - [0.0, 0.0, 4.0]
+    # stitch's default fit puts the back against the front at the silhouette and, with no body
+    # prior, centres the z range on 0: the sphere comes back where it was
+    V = c.V
     d_mesh = np.abs(np.linalg.norm(V, axis=1) - R).max()
     rng = np.random.default_rng(0)
     S = rng.normal(size=(1500, 3))

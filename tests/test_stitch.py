@@ -174,7 +174,7 @@ def test_back_in_front_is_discarded_and_counted():
 
 def test_stitch_orientation_and_properties():
     cam, zf, zb = sphere_maps(100, 40.0)
-    h = stitch(zf, zb - 3.0, cam)
+    h = stitch(zf, zb - 3.0, cam, StitchParams(anchor="none"))     # the front keeps its frame
     n = np.cross(h.V[h.F[:, 1]] - h.V[h.F[:, 0]], h.V[h.F[:, 2]] - h.V[h.F[:, 0]])
     fs = h.side[h.F[:, 0]]
     c = h.V[h.F].mean(1)
@@ -209,8 +209,10 @@ def test_stage_run_writes_holed(tmp_path):
     m = read_ply(out / "holed.ply")
     assert {"side", "pix_v", "pix_u"} <= set(m.vertex)
     js = read_json(out / "stitch.json")
-    assert js["vertices"] == len(m.V) and js["align"] == "contour"
-    assert abs(js["offset_median"] - 3.0) < 0.5
+    assert js["vertices"] == len(m.V) and js["anchor"]["rule"] == "fit" and not js["anchor"]["prior"]
+    off = {c["side"]: c["offset"] for c in js["components"]}
+    assert abs((off["back"] - off["front"]) - 3.0) < 0.5          # the back moved up by 3 against the front
+    assert abs(np.max(m.V[:, 2]) + np.min(m.V[:, 2])) < 0.5       # no prior: the z range centred on 0
     assert (out / "camera.json").is_file()
 
 

@@ -1,4 +1,4 @@
-"""Close the holed body: regular strips between the front and back boundaries (paper §3.3, Fig. 6a).
+"""Close the holed body: strips between the front and back boundaries (paper §3.3, Fig. 6a).
 
 Pairing, made robust by building it from the pixel grid, not from the two meshes' boundaries
 (which differ wherever stitch dropped a discontinuity or a back point)::
@@ -7,7 +7,8 @@ Pairing, made robust by building it from the pixel grid, not from the two meshes
     T  = grid_faces(P)  (one triangulation of the silhouette, the same for both sides), minus
          components smaller than min_faces
     front = T wound +z, back = T wound -z, over the same vertices (pixel copies)
-    strip = for each boundary edge a->b of T, the quad (a_f, b_f, b_b, a_b) cut into n+1 rows
+    strip = for each boundary vertex a column from its front to its back point, bulging out
+            towards the silhouette rim; neighbouring columns zipped (:mod:`.strip`)
 
 so every boundary pixel is a boundary vertex of *both* surfaces by construction, and the
 result is the boundary of a thickened planar region: closed, orientable, with one handle per
@@ -15,28 +16,31 @@ hole of the silhouette (arm-torso gap, between the legs) and one closed componen
 
       a_f ---- b_f          front boundary edge (a -> b as in its front triangle)
        |  \\     |
-      a_1 ---- b_1          rows k = 1..n:  a_k = a_f + k/(n+1) (a_b - a_f)
-       |  \\     |          triangles (a_k, a_k+1, b_k+1), (a_k, b_k+1, b_k)
+      a_1 ---- b_1          column a: n_a points, column b: n_b (each from its own gap)
+       |     \\  |
       a_b ---- b_b          back boundary edge
 
-* The number of rows is the same for every pair (the paper): ``n = ceil(ratio * dmax / h) - 1``
-  (at least 1, at most ``max_rows``), ``dmax`` the largest front-back distance over the
-  boundary pixels and ``h`` the median edge length of the front surface, so ``ratio = 1``
-  spaces the rows of the widest gap about one edge length apart (default 0.5: two).
+Free of self-intersections by construction (orthographic or perspective): front and back are
+two height fields over the one triangulation T (a point of a pixel lies on that pixel's ray),
+kept apart by a positive gap at *every* pixel (``min_gap``, :func:`soft_thickness`), and the
+strip stands on T's boundary, bulging outwards only into free space.
+
+* The number of points of a column follows its own gap: ``n = ceil(ratio * gap / h) - 1`` (at
+  least 1), ``h`` the median edge length of the front surface (the paper: one count for every
+  column, from the widest gap).
 * A pixel of P missing on one side (a back point stitch discarded, a dropped shard) gets a
-  harmonic fill of its height from the pixels present (Laplace equation on T's edge graph,
-  clamped to stay behind the front / in front of the back); such vertices are flagged.
+  harmonic fill of its height from the pixels present (Laplace equation on T's edge graph);
+  such vertices are flagged. Then every pixel's gap gets the smooth floor.
 * A triangle of T missing on one side of holed.ply (a discontinuity stitch cut) is put back;
   its cut edges longer than ``tear * h`` get ``ceil(ratio * length / h) - 1`` evenly spaced
-  points (flagged) and the triangle is re-triangulated over them (fan, zipper strip, or a
-  centre fan), which keeps every edge shared by exactly two triangles.
+  points (flagged) and the triangle is re-triangulated over them (a fan from its centroid,
+  lifted a little outwards, :func:`_subdivide`), which keeps every edge shared by exactly two
+  triangles.
 * A pinch vertex of T (two triangle fans meeting at one pixel, e.g. a one-pixel diagonal neck)
-  gets one copy per fan, so the surface is vertex-manifold too; one-pixel-wide lines carry no
-  triangle and vanish.
-* Boundary pixels whose gap is below ``min_gap * h`` have their back vertex moved back to
-  that gap, so no strip triangle is degenerate.
+  gets one copy per fan, so the surface is vertex-manifold too, and the copies are moved a
+  little apart (:func:`separate_pinches`); one-pixel-wide lines carry no triangle and vanish.
 
-The set p of the paper (``interpolated``) = strip rows + tear points + filled vertices.
+The set p of the paper (``interpolated``) = strip points + tear points + filled vertices.
 """
 from __future__ import annotations
 
@@ -45,6 +49,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from stages.stitch.grid_mesh import grid_faces, small_component_faces
+
+from .strip import build_strip
 
 FRONT, BACK, STRIP, TEAR = 0, 1, 2, 3
 
@@ -60,7 +66,7 @@ class Closed:
     interpolated : (n,) bool      the set p (new or filled vertices)
     side : (n,) uint8             0 front, 1 back, 2 strip row, 3 tear point
     pix : (n,) int64              flat pixel index (strip rows: their column's pixel), -1 for tear points
-    rows : int                    points inserted between each front/back pair
+    rows : int                    most points inserted into one column (each column has its own)
     stats : dict                  counts for ``interpolate.json``
     """
 
@@ -198,48 +204,94 @@ def closed_manifold_report(F: np.ndarray) -> dict:
     return {"unpaired": int((~np.isin(rk, uk)).sum()), "repeated": int((cnt > 1).sum())}
 
 
-def _subdivide(face, pts, tears_pos, new_vertex):
+def _subdivide(face, pts, tears_pos, new_vertex, lift: float = 0.0):
     """Triangles of one face (a, b, c), counter-clockwise, whose edges carry extra points.
 
-    ``pts[e]`` lists the points of edge e (0: a->b, 1: b->c, 2: c->a) in traversal order.
+    ``pts[e]`` lists the points of edge e (0: a->b, 1: b->c, 2: c->a) in traversal order. The
+    face becomes a fan from a new apex g at its centroid, lifted by ``lift`` along the face's
+    normal (right-handed in the order a, b, c), over the polygon of its corners and edge
+    points, so that every sub-triangle shares g with every other one::
+
+            c                 a torn triangle spans a depth discontinuity: it is steep, and
+           /|\\                its neighbour across the cut edge is nearly coplanar with it.
+          / g \\               Coplanar or nearly coplanar triangles that share no vertex are
+         /  |  \\              where triangle-triangle tests (pymeshlab's) misfire, so the apex
+        a-*-*-*-b             is lifted a little out of the plane (a tent).
     """
-    split = [len(p) > 0 for p in pts]
-    k = sum(split)
     a, b, c = face
-    if k == 3:
-        poly = [a] + pts[0] + [b] + pts[1] + [c] + pts[2]
-        g = new_vertex((tears_pos(a) + tears_pos(b) + tears_pos(c)) / 3.0)
-        return [(g, poly[j], poly[(j + 1) % len(poly)]) for j in range(len(poly))]
-    # rotate: k == 1 -> split edge first; k == 2 -> unsplit edge in the middle (b -> c)
-    for r in range(3):
-        rs = split[r:] + split[:r]
-        if (k == 1 and rs[0]) or (k == 2 and rs == [True, False, True]):
-            break
-    vs = [face[(r + j) % 3] for j in range(3)]
-    ps = [pts[(r + j) % 3] for j in range(3)]
-    a, b, c = vs
-    if k == 1:
-        seq = [a] + ps[0] + [b]
-        return [(c, seq[j], seq[j + 1]) for j in range(len(seq) - 1)]
-    P = [a] + ps[0] + [b]
-    Q = [a] + ps[2][::-1] + [c]
-    tris = [(a, P[1], Q[1])]
-    i = j = 1
-    nP, nQ = len(P) - 1, len(Q) - 1
-    while i < nP or j < nQ:
-        if j == nQ or (i < nP and i / nP <= j / nQ):
-            tris.append((P[i], P[i + 1], Q[j]))
-            i += 1
-        else:
-            tris.append((P[i], Q[j + 1], Q[j]))
-            j += 1
-    return tris
+    poly = [a] + pts[0] + [b] + pts[1] + [c] + pts[2]
+    pa, pb, pc = tears_pos(a), tears_pos(b), tears_pos(c)
+    g = (pa + pb + pc) / 3.0
+    if lift:
+        n = np.cross(pb - pa, pc - pa)
+        nn = float(np.linalg.norm(n))
+        if nn > 0:
+            g = g + lift * n / nn
+    gi = new_vertex(g)
+    return [(gi, poly[j], poly[(j + 1) % len(poly)]) for j in range(len(poly))]
 
 
 # --------------------------------------------------------------------------- the kernel
+def soft_thickness(gap: np.ndarray, g_min: float) -> np.ndarray:
+    """A smooth floor under the front-back gap: ``g_min (1 + softplus((g - g_min) / g_min))``.
+
+    Strictly increasing (so distinct gaps stay distinct), always above ``g_min`` (so the two
+    surfaces never touch or cross), and equal to ``g`` up to ``g_min exp(-(g - g_min) / g_min)``
+    where the gap is large: a gap of 6 g_min moves by 0.7 % of g_min. Used on every pixel of the
+    silhouette, not only on the boundary: front and back are height fields over one
+    triangulation (module docstring), so a positive gap at every pixel is what keeps them apart.
+
+    Parameters
+    ----------
+    gap : (...) float    z_f - z_b, may be negative (a back point in front of the front)
+    g_min : float > 0
+
+    Returns
+    -------
+    (...) float64
+    """
+    x = (np.asarray(gap, np.float64) - g_min) / g_min
+    return g_min * (1.0 + np.logaddexp(0.0, x))
+
+
+def separate_pinches(P: np.ndarray, Tc: np.ndarray, copy_of: np.ndarray, shift: float) -> np.ndarray:
+    """Move the copies of a pinch pixel apart, each towards the centroid of its own fan.
+
+    Copies of one pixel (:func:`split_pinches`) sit at one point: two sheets that touch there,
+    which a closed surface must not do. Each copy moves by ``shift`` times the way to the mean
+    of its fan's other corners, in x and y only (its depth and its ray are kept to first order).
+
+    Parameters
+    ----------
+    P : (c, 3) float     positions of the copies
+    Tc : (m, 3) int      triangles over the copies
+    copy_of : (c,) int   pixel of each copy
+    shift : float        fraction of the way, in [0, 0.5)
+
+    Returns
+    -------
+    (c, 3) float64, a new array
+    """
+    P = np.array(P, np.float64, copy=True)
+    c = len(copy_of)
+    cnt = np.bincount(copy_of, minlength=int(copy_of.max()) + 1)
+    moved = np.nonzero(cnt[copy_of] > 1)[0]
+    if len(moved) == 0 or shift <= 0:
+        return P
+    acc = np.zeros((c, 2))
+    num = np.zeros(c)
+    for i in range(3):
+        for j in (1, 2):
+            np.add.at(acc, Tc[:, i], P[Tc[:, (i + j) % 3], :2])
+            np.add.at(num, Tc[:, i], 1.0)
+    cen = acc[moved] / num[moved, None]
+    P[moved, :2] += shift * (cen - P[moved, :2])
+    return P
+
+
 def close_holed(height_front: np.ndarray, height_back: np.ndarray, faces_front: np.ndarray, faces_back: np.ndarray,
-                camera, ratio: float = 0.5, max_rows: int = 32, tear: float = 2.0, min_faces: int = 20,
-                min_gap: float = 0.05) -> Closed:
+                camera, ratio: float = 1.0, max_rows: int = 256, tear: float = 2.0, min_faces: int = 20,
+                min_gap: float = 0.05, rim: float = 0.45, pinch_shift: float = 0.2, tent: float = 0.2) -> Closed:
     """Close a holed body into a 2-manifold (module docstring; paper §3.3, Figure 6(a)).
 
     Parameters
@@ -250,11 +302,16 @@ def close_holed(height_front: np.ndarray, height_back: np.ndarray, faces_front: 
         The triangles of each surface of holed.ply as flat pixel indices (winding ignored).
     camera : pipeline.camera.Camera
         Of the pixel grid (backprojects the filled heights).
-    ratio : float   rows per mean edge length of the widest gap
-    max_rows : int  cap on the rows
+    ratio : float   strip points per edge length of each column's own gap (and of a torn edge)
+    max_rows : int  safety cap on the interior points of one column (counted when it binds)
     tear : float    cut edges longer than ``tear`` edge lengths get points
     min_faces : int silhouette pieces with fewer grid triangles are dropped
-    min_gap : float minimum front-back gap at the boundary, in edge lengths
+    min_gap : float floor under the front-back gap at every pixel, in edge lengths (:func:`soft_thickness`)
+    rim : float     outward bulge of the strip, pixels per unit of max(|n_x|, |n_y|) of the
+                    contour normal (:mod:`stages.interpolate.strip`); 0 = straight columns
+    pinch_shift : float  how far pinch copies move apart (:func:`separate_pinches`)
+    tent : float    a torn triangle's fan apex leaves the triangle's plane by this many edge
+                    lengths, outwards (:func:`_subdivide`)
 
     Returns
     -------
@@ -274,6 +331,9 @@ def close_holed(height_front: np.ndarray, height_back: np.ndarray, faces_front: 
         raise ValueError(f"height maps must be ({camera.height}, {camera.width}) like the camera, got {hf.shape}")
     if ratio <= 0 or max_rows < 1:
         raise ValueError(f"ratio must be > 0 and max_rows >= 1, got {ratio} and {max_rows}")
+    if min_gap <= 0 or rim < 0 or not 0 <= pinch_shift < 0.5:
+        raise ValueError(f"min_gap must be > 0, rim >= 0 and pinch_shift in [0, 0.5), "
+                         f"got {min_gap}, {rim} and {pinch_shift}")
     H, W = hf.shape
     pf, pb = np.isfinite(hf), np.isfinite(hb)
     T = grid_faces(pf | pb)
@@ -287,66 +347,53 @@ def close_holed(height_front: np.ndarray, height_back: np.ndarray, faces_front: 
     filled_f, filled_b = region & ~pf, region & ~pb
     hf2 = harmonic_fill(hf, pf, T, np.where(pb, hb, 0.0))
     hb2 = harmonic_fill(hb, pb, T, hf2)
-    hb2 = np.where(filled_b, np.minimum(hb2, hf2), hb2)
-    hf2 = np.where(filled_f, np.maximum(hf2, hb2), hf2)
-
-    Tc, copy_pix = split_pinches(T)
-    nc = len(copy_pix)
 
     def points(h):
         d = h if camera.projection == "orthographic" else -h
         return camera.backproject(np.where(region, d, 1.0)).reshape(-1, 3)
 
-    Pf = points(hf2)
     kf = np.isin(_tri_keys(T, W), _tri_keys(np.asarray(faces_front, np.int64), W))
     kb = np.isin(_tri_keys(T, W), _tri_keys(np.asarray(faces_back, np.int64), W))
     Tk = T[kf] if kf.any() else T
     s, d = _face_edges(Tk)
+    Pf = points(hf2)
     h = float(np.median(np.linalg.norm(Pf[s] - Pf[d], axis=1)))
     if not np.isfinite(h) or h <= 0:
         raise ValueError(f"the front surface has a median edge length of {h}; expected a positive size")
 
-    # boundary of T (directed as in the front triangles) and the gap there
+    # a positive gap at every pixel, front and back moved symmetrically about their middle
+    g_min = min_gap * h
+    mid, gap = (hf2 + hb2) / 2, hf2 - hb2
+    gap2 = np.where(region, soft_thickness(np.where(region, gap, 0.0), g_min), gap)
+    thickened = int((region & (gap2 - gap > 1e-3 * g_min)).sum())
+    hf2, hb2 = np.where(region, mid + gap2 / 2, hf2), np.where(region, mid - gap2 / 2, hb2)
+
+    Tc, copy_pix = split_pinches(T)
+    nc = len(copy_pix)
+    Vf = separate_pinches(points(hf2)[copy_pix], Tc, copy_pix, pinch_shift)
+    Vb = separate_pinches(points(hb2)[copy_pix], Tc, copy_pix, pinch_shift)
+
+    # boundary of T (directed as in the front triangles) and the strip over it
     src, dst = _face_edges(Tc)
     key = src * nc + dst
     bnd = ~np.isin(dst * nc + src, key)
     bs, bd = src[bnd], dst[bnd]
+    pixel = (np.full(nc, float(camera.pixel_size)) if camera.projection == "orthographic"
+             else np.abs(Vf[:, 2]) / float(camera.Kmat[0, 0]))
+    base = 2 * nc
+    st = build_strip(Vf, Vb, bs, bd, pixel, h, ratio, max_rows, rim, base, nc)
     bcopies = np.unique(bs)
-    bpix = copy_pix[bcopies]
-    hb_flat = hb2.ravel().copy()
-    gap = hf2.ravel()[bpix] - hb_flat[bpix]
-    narrow = gap < min_gap * h
-    hb_flat[bpix[narrow]] = hf2.ravel()[bpix[narrow]] - min_gap * h
-    hb2 = hb_flat.reshape(H, W)
-    Pb = points(hb2)
-
-    Vf, Vb = Pf[copy_pix], Pb[copy_pix]
+    nb = len(bcopies)
     dist = np.linalg.norm(Vf[bcopies] - Vb[bcopies], axis=1)
     dmax = float(dist.max())
-    rows = int(np.clip(np.ceil(ratio * dmax / h) - 1, 1, max_rows))
+    rows = int(st.rows.max())
 
-    V_parts = [Vf, Vb]
-    side_parts = [np.full(nc, FRONT, np.uint8), np.full(nc, BACK, np.uint8)]
-    pix_parts = [copy_pix, copy_pix]
-    interp_parts = [filled_f.ravel()[copy_pix], filled_b.ravel()[copy_pix]]
-    nb = len(bcopies)
-    base = 2 * nc
-    t = (np.arange(1, rows + 1) / (rows + 1))[None, :, None]
-    col_pos = Vf[bcopies][:, None, :] + t * (Vb[bcopies] - Vf[bcopies])[:, None, :]
-    V_parts.append(col_pos.reshape(-1, 3))
-    side_parts.append(np.full(nb * rows, STRIP, np.uint8))
-    pix_parts.append(np.repeat(bpix, rows))
-    interp_parts.append(np.ones(nb * rows, bool))
-    C = np.empty((nb, rows + 2), np.int64)
-    C[:, 0] = bcopies
-    C[:, 1:-1] = base + np.arange(nb * rows).reshape(nb, rows)
-    C[:, -1] = nc + bcopies
-    loc = np.full(nc, -1, np.int64)
-    loc[bcopies] = np.arange(nb)
-    A, B = C[loc[bs]], C[loc[bd]]
-    strip = np.concatenate([np.stack([A[:, :-1], A[:, 1:], B[:, 1:]], -1),
-                            np.stack([A[:, :-1], B[:, 1:], B[:, :-1]], -1)], axis=1).reshape(-1, 3)
-    nV = base + nb * rows
+    V_parts = [Vf, Vb, st.V]
+    side_parts = [np.full(nc, FRONT, np.uint8), np.full(nc, BACK, np.uint8), np.full(len(st.V), STRIP, np.uint8)]
+    pix_parts = [copy_pix, copy_pix, copy_pix[st.column]]
+    interp_parts = [filled_f.ravel()[copy_pix], filled_b.ravel()[copy_pix], np.ones(len(st.V), bool)]
+    strip = st.F
+    nV = base + len(st.V)
 
     # triangles of each side, with the cut edges of re-added triangles subdivided
     bkeys = set(_edge_keys(copy_pix[bs], copy_pix[bd], W).tolist())
@@ -397,7 +444,9 @@ def close_holed(height_front: np.ndarray, height_back: np.ndarray, faces_front: 
             def pos(v):
                 return Pside[v]
 
-            out.append(np.asarray(_subdivide([int(x) for x in fc], pts, pos, new_vertex), np.int64).reshape(-1, 3))
+            out.append(np.asarray(_subdivide([int(x) for x in fc], pts, pos, new_vertex,
+                                             lift=(tent if sd == 0 else -tent) * h),
+                                  np.int64).reshape(-1, 3))
         if plain:
             out.append(np.asarray(plain, np.int64))
         Fs = np.concatenate(out) + off
@@ -419,10 +468,12 @@ def close_holed(height_front: np.ndarray, height_back: np.ndarray, faces_front: 
         raise ValueError(f"closing the holed body did not give a closed, consistently oriented manifold "
                          f"({rep['unpaired']} edges without a twin, {rep['repeated']} repeated); this is a bug")
     loops = _count_loops(bs, bd, nc)
-    stats = {"rows": rows, "dmax": dmax, "edge_length": h, "boundary_loops": loops, "boundary_vertices": int(nb),
+    stats = {"rows": rows, "rows_mean": float(st.rows.mean()), "rows_capped": int((st.rows >= max_rows).sum()),
+             "dmax": dmax, "edge_length": h, "boundary_loops": loops, "boundary_vertices": int(nb),
              "grid_faces": int(len(T)), "pinch_copies": int(nc - len(np.unique(T))),
              "filled_front": int(filled_f.sum()), "filled_back": int(filled_b.sum()),
-             "widened_gaps": int(narrow.sum()), "strip_vertices": int(nb * rows), "tear_vertices": int(n_tear),
+             "min_gap": g_min, "thickened_pixels": thickened, "rim_bulge_mean": float(st.bulge.mean()),
+             "strip_vertices": int(len(st.V)), "tear_vertices": int(n_tear),
              "tears": tear_stats, "vertices": int(len(V)), "faces": int(len(F))}
     return Closed(V=V, F=F, interpolated=np.concatenate(interp_parts), side=np.concatenate(side_parts),
                   pix=np.concatenate(pix_parts), rows=rows, stats=stats)

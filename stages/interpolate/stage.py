@@ -6,7 +6,9 @@
         --close_holed--> interpolated.ply   vertex properties: interpolated (uchar, the set p of
                                             the paper), side (0 front, 1 back, 2 strip, 3 tear),
                                             pix_v, pix_u (-1 for tear points)
-                         interpolate.json   rows inserted, boundary loops, vertex counts
+                         interpolate.json   rows inserted, boundary loops, vertex counts, and
+                                            "surface": self-intersecting faces (pymeshlab),
+                                            watertight, components, genus
                          interpolated.png   front / side / back, interpolated vertices in red
 
 See :mod:`stages.interpolate.bridge` for how front and back are paired (paper §3.3, Fig. 6a).
@@ -25,6 +27,7 @@ from pipeline.io import read_ply, write_json, write_ply, write_png
 from pipeline.stage import Inputs, stage
 
 from .bridge import close_holed
+from .quality import surface_report
 
 
 @dataclass(frozen=True)
@@ -94,19 +97,34 @@ def holed_to_maps(V: np.ndarray, F: np.ndarray, side: np.ndarray, pix_v: np.ndar
 class InterpolateParams:
     """The ``interpolate:`` section of params.yaml.
 
-    ratio : rows per edge length of the widest front-back gap (n = ceil(ratio dmax / h) - 1).
-    max_rows : cap on the rows inserted.
+    ratio : strip points per edge length of each column's own front-back gap
+        (n_c = ceil(ratio gap_c / h) - 1, at least 1; :mod:`stages.interpolate.strip`); 1 spaces
+        them about one edge length apart. The paper, and this stage before, used one count for
+        every column from the widest gap (ratio 0.5, capped at 32): the cap bound on 7 of the 8
+        bundled people and 30-45 % of the closed mesh was strip.
+    max_rows : safety cap on the points of one column (``rows_capped`` in interpolate.json).
     tear : cut edges longer than this many edge lengths get interpolated points.
     min_faces : silhouette pieces with fewer grid triangles are dropped.
-    min_gap : smallest front-back gap at the boundary, in edge lengths.
+    min_gap : floor under the front-back gap at every pixel, in edge lengths (a smooth floor,
+        :func:`stages.interpolate.bridge.soft_thickness`): front and back never touch.
+    rim : outward bulge of the strip towards the silhouette rim, in pixels per unit of
+        max(|n_x|, |n_y|) of the contour normal (0.5 = the middle of where the rim can be; kept
+        just below so that two contours one background pixel apart cannot meet); 0 = straight.
+    pinch_shift : pinch copies of a pixel move this fraction of the way to their fan's centroid.
+    tent : a torn triangle's fan apex leaves its plane by this many edge lengths, outwards.
+    self_intersections : count self-intersecting faces (pymeshlab) into interpolate.json.
     preview : write ``interpolated.png``.
     """
 
-    ratio: float = 0.5
-    max_rows: int = 32
+    ratio: float = 1.0
+    max_rows: int = 256
     tear: float = 2.0
     min_faces: int = 20
     min_gap: float = 0.05
+    rim: float = 0.45
+    pinch_shift: float = 0.2
+    tent: float = 0.2
+    self_intersections: bool = True
     preview: bool = True
 
 
@@ -127,7 +145,8 @@ def run(inputs: Inputs, params: InterpolateParams, out: Path) -> None:
                              (camera.height, camera.width))
         closed = close_holed(maps.height_front, maps.height_back, maps.faces_front, maps.faces_back, camera,
                              ratio=params.ratio, max_rows=params.max_rows, tear=params.tear,
-                             min_faces=params.min_faces, min_gap=params.min_gap)
+                             min_faces=params.min_faces, min_gap=params.min_gap, rim=params.rim,
+                             pinch_shift=params.pinch_shift, tent=params.tent)
     except ValueError as exc:
         raise InputError(path, f"cannot close the holed body: {exc}") from None
     W = camera.width
@@ -139,6 +158,7 @@ def run(inputs: Inputs, params: InterpolateParams, out: Path) -> None:
     shutil.copyfile(d / "camera.json", out / "camera.json")
     write_json(out / "interpolate.json", {**closed.stats, "holed_vertices": int(len(holed.V)),
                                           "interpolated_vertices": int(closed.interpolated.sum()),
+                                          "surface": surface_report(closed.V, closed.F, params.self_intersections),
                                           "params": vars(params)})
     if params.preview:
         from stages.common.preview import render_views

@@ -83,6 +83,27 @@ def rim_heights(hf: np.ndarray, hb: np.ndarray, mask: np.ndarray) -> tuple[np.nd
     pix : (k,) int64      flat indices of the contour pixels
     rim_f, rim_b : (k,) float64
     """
+    r = rim_samples(hf, hb, mask)
+    return r.pix, r.rim_f, r.rim_b
+
+
+@dataclass(frozen=True)
+class RimSamples:
+    """Per contour pixel (:func:`rim_samples`): ``pix`` (k,) int64 flat index; ``rim_f``,
+    ``rim_b`` (k,) float64 rim heights; ``slope_f``, ``slope_b`` (k,) float64, how fast each
+    surface falls towards the rim (height units per pixel, >= 0; 0 where no inward neighbour)."""
+
+    pix: np.ndarray
+    rim_f: np.ndarray
+    rim_b: np.ndarray
+    slope_f: np.ndarray
+    slope_b: np.ndarray
+
+
+def rim_samples(hf: np.ndarray, hb: np.ndarray, mask: np.ndarray) -> RimSamples:
+    """:func:`rim_heights` with the slopes of both surfaces towards the rim. A true rim has both
+    surfaces turning vertical there (large slopes); a contour pixel where a surface still faces
+    the camera (a sole, a hem seen edge-on) is a wall, where front and back do not meet."""
     from scipy.ndimage import gaussian_filter
 
     H, W = mask.shape
@@ -122,7 +143,10 @@ def rim_heights(hf: np.ndarray, hb: np.ndarray, mask: np.ndarray) -> tuple[np.nd
     zb_q = np.where(inward, zb_q, zb_p)
     rim_f = zf_p - k * np.maximum(zf_q - zf_p, 0.0)
     rim_b = zb_p + k * np.maximum(zb_p - zb_q, 0.0)
-    return vs * W + us, rim_f, rim_b
+    length = np.where(inward, np.maximum(step, 1e-9), 1.0)
+    return RimSamples(pix=vs * W + us, rim_f=rim_f, rim_b=rim_b,
+                      slope_f=np.where(inward, np.maximum(zf_q - zf_p, 0.0) / length, 0.0),
+                      slope_b=np.where(inward, np.maximum(zb_p - zb_q, 0.0) / length, 0.0))
 
 
 def _check_pair(hf: np.ndarray, hb: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

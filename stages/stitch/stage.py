@@ -2,9 +2,13 @@
 
 ::
 
-    depth/depth_front.exr --grid mesh--> front surface (faces +z) --+
-    depth/depth_back.exr  --align back--> discard z_b > z_f --grid--> back surface (faces -z)
-                                                                    +--> holed.ply, stitch.json
+    depth/depth_front.exr --regions--+                                  +--grid--> front surface (faces +z)
+                                     +--offsets--> discard z_b > z_f --+                        +--> holed.ply,
+    depth/depth_back.exr  --regions--+  (per region: silhouette,       +--grid--> back surface  |    stitch.json
+    normals/prior_*.exr (body) ------+   body prior, contacts)                    (faces -z) ---+
+
+(``anchor: body`` / ``none``: the earlier rules, one offset per 4-connected piece: ``align``
+the back map to the front, then the mid-surface to the body's or nothing.)
 
 ``holed.ply`` holds both surfaces in the camera frame, front vertices first. Vertex properties:
 ``side`` (uchar, 0 front / 1 back), ``pix_v`` and ``pix_u`` (int, the pixel each vertex came from),
@@ -24,7 +28,9 @@ from pipeline.errors import InputError
 from pipeline.io import read_exr, read_exr_channel, write_json, write_ply, write_png
 from pipeline.stage import Inputs, stage
 
-from .align import align_back, back_in_front
+from .align import align_back, back_in_front, rim_samples
+from .offsets import fit_offsets
+from .regions import depth_regions
 from .grid_mesh import compact, discontinuous_faces, grid_faces, small_component_faces
 
 
@@ -32,13 +38,30 @@ from .grid_mesh import compact, discontinuous_faces, grid_faces, small_component
 class StitchParams:
     """The ``stitch:`` section of params.yaml.
 
-    align : "contour" (default; front and back meet along the silhouette) or "top" (the paper).
-    anchor : "body" (default): when the sample has a body prior, each connected piece of the
-        aligned pair is moved along z so that its mid-surface (z_f + z_b) / 2 matches the body's
-        (median over the pixels both cover). Normals fix depth only up to a constant per piece;
-        clothing thickens a body about as much in front as behind, so the mid-surfaces agree
-        where the surfaces themselves do not. "none": keep the depth stage's offsets (the
-        paper's rule sets the top point to zero, so its absolute depth is arbitrary).
+    anchor : how the free depth offsets are fixed.
+        "fit" (default): one offset per region of each map, a region being a piece that depth
+        discontinuities cut off, smeared ones included (:mod:`stages.stitch.regions`); all
+        offsets fitted at once, robustly (L1), to the silhouette (front and back meet at the
+        rim), to the body prior's mid-surface where the sample has one, and to the regions'
+        contacts (:mod:`stages.stitch.offsets`); without a prior the common constant comes from
+        the camera (the subject's box centred on z = 0). Triangles across two regions are
+        dropped (interpolate puts them back as torn triangles).
+        "body": the earlier rule: ``align`` first, then each 4-connected piece of the aligned
+        pair moved along z so that its mid-surface (z_f + z_b) / 2 matches the body's (median).
+        "none": ``align`` only, the depth stage's offsets otherwise (the paper's rule sets the
+        top point to zero, so its absolute depth is arbitrary).
+    align : for anchor "body" and "none": "contour" (front and back meet along the silhouette)
+        or "top" (the paper).
+    region_slope : a pixel with an edge steeper than this (pixels of depth per pixel) is steep
+        (anchor "fit"; regions are the calm cores grown over the steep pixels).
+    region_min_pixels : smaller calm cores are grown over like steep pixels.
+    fit_prior, fit_contact : weight of one prior residual and of one contact residual against
+        one silhouette residual (anchor "fit").
+    fit_center : without a body prior, "box" (the z range centred on 0, as prepare frames the
+        subject) or "none" (the largest front region keeps the depth stage's offset).
+    fit_rim_slope : a contour pixel couples front and back only where one of the surfaces falls
+        towards it faster than this (pixels per pixel): a rim; where both still face the camera
+        it is a wall (a sole, a hem seen edge-on), where front and back do not meet.
     discontinuity : "jump", "weights" or "both" (see :mod:`stages.stitch.grid_mesh`).
     jump : depth jump, in pixel sizes, above which a grid edge is cut.
     weight_tau : BiNI weight below which a side counts as not differentiable.
@@ -47,7 +70,13 @@ class StitchParams:
     """
 
     align: Literal["contour", "top"] = "contour"
-    anchor: Literal["body", "none"] = "body"
+    anchor: Literal["fit", "body", "none"] = "fit"
+    region_slope: float = 2.0
+    region_min_pixels: int = 50
+    fit_prior: float = 0.1
+    fit_contact: float = 0.01
+    fit_center: Literal["box", "none"] = "box"
+    fit_rim_slope: float = 0.5
     discontinuity: Literal["jump", "weights", "both"] = "jump"
     jump: float = 10.0
     weight_tau: float = 0.1
@@ -93,11 +122,14 @@ def pixel_footprint(height: np.ndarray, camera: Camera) -> np.ndarray | float:
     return np.abs(height) / float(camera.Kmat[0, 0])
 
 
-def _surface(height: np.ndarray, camera: Camera, params: StitchParams, weights, flip: bool):
+def _surface(height: np.ndarray, camera: Camera, params: StitchParams, weights, flip: bool, labels=None):
     valid = np.isfinite(height)
     F = grid_faces(valid)
     cut = discontinuous_faces(F, np.where(valid, height, 0.0), pixel_footprint(np.where(valid, height, 1.0), camera),
                               jump=params.jump, rule=params.discontinuity, weights=weights, tau=params.weight_tau)
+    if labels is not None:
+        lab = np.asarray(labels).ravel()[F]
+        cut |= (lab[:, 0] != lab[:, 1]) | (lab[:, 0] != lab[:, 2])
     F = F[~cut]
     small = small_component_faces(F, params.min_faces)
     F = F[~small]
@@ -144,6 +176,40 @@ def anchor_to_body(hf: np.ndarray, hb: np.ndarray, prior_front: np.ndarray, prio
     return hf + shift, hb + shift, {"rule": "body", "shift": global_shift, "pieces": pieces}
 
 
+def fit_regions(hf: np.ndarray, hb: np.ndarray, camera: Camera, params: StitchParams, prior_front=None,
+                prior_back=None):
+    """anchor "fit": regions of both maps, their offsets fitted (:mod:`.offsets`) and applied.
+
+    Returns (hf, hb) moved, (labels_front, labels_back) (H, W) int64, the anchor stats and the
+    per-region list for ``stitch.json``.
+    """
+    pix = float(np.median(pixel_footprint(np.where(np.isfinite(hf), hf, 1.0), camera)))
+    rf = depth_regions(hf, pix, jump=params.jump, slope=params.region_slope, min_pixels=params.region_min_pixels)
+    rb = depth_regions(hb, pix, jump=params.jump, slope=params.region_slope, min_pixels=params.region_min_pixels)
+    mask = np.isfinite(hf) & np.isfinite(hb)
+    if not mask.any():
+        raise ValueError("the front and back depth maps share no valid pixel")
+    rim = rim_samples(np.where(mask, hf, np.nan), np.where(mask, hb, np.nan), mask)
+    turns = np.maximum(rim.slope_f, rim.slope_b) >= params.fit_rim_slope * pix    # a rim, not a wall
+    have = prior_front is not None and prior_back is not None
+    fit = fit_offsets(hf, hb, rf.labels, rb.labels, rim.pix[turns], rim.rim_f[turns], rim.rim_b[turns], pix,
+                      np.asarray(prior_front, np.float64) if have else None,
+                      np.asarray(prior_back, np.float64) if have else None,
+                      w_prior=params.fit_prior, w_contact=params.fit_contact, center=params.fit_center)
+    hf2 = hf + np.where(rf.labels >= 0, fit.front[np.maximum(rf.labels, 0)], np.nan)
+    hb2 = hb + np.where(rb.labels >= 0, fit.back[np.maximum(rb.labels, 0)], np.nan)
+    comps = ([{"side": "front", "label": i, "pixels": int(n), "offset": float(o)}
+              for i, (n, o) in enumerate(zip(rf.sizes, fit.front))]
+             + [{"side": "back", "label": i, "pixels": int(n), "offset": float(o)}
+                for i, (n, o) in enumerate(zip(rb.sizes, fit.back))])
+    anchor = {"rule": "fit", "prior": bool(have), "center": params.fit_center if not have else "prior",
+              "regions_front": int(len(rf.sizes)), "regions_back": int(len(rb.sizes)),
+              "steep_front": int(rf.steep.sum()), "steep_back": int(rb.steep.sum()),
+              "rim_pixels": int(turns.sum()), "wall_pixels": int((~turns).sum()),
+              "iterations": fit.iterations, "terms": fit.terms}
+    return hf2, hb2, (rf.labels, rb.labels), anchor, comps
+
+
 def stitch(height_front: np.ndarray, height_back: np.ndarray, camera: Camera, params: StitchParams = StitchParams(),
            weights_front=None, weights_back=None, prior_front=None, prior_back=None) -> Holed:
     """Align, clean and triangulate the front and back maps (paper §3.2).
@@ -157,7 +223,8 @@ def stitch(height_front: np.ndarray, height_back: np.ndarray, camera: Camera, pa
         Of the maps' pixel grid.
     weights_front, weights_back : (wu, wv) pairs of (H, W) float or None
     prior_front, prior_back : (H, W) float or None
-        The body prior's heights, for ``params.anchor == "body"`` (:func:`anchor_to_body`).
+        The body prior's heights, for ``params.anchor`` "fit" (:func:`fit_regions`) and "body"
+        (:func:`anchor_to_body`).
 
     Returns
     -------
@@ -168,22 +235,31 @@ def stitch(height_front: np.ndarray, height_back: np.ndarray, camera: Camera, pa
     if hf.shape != (camera.height, camera.width) or hb.shape != hf.shape:
         raise ValueError(f"depth maps must be ({camera.height}, {camera.width}) like the camera, "
                          f"got {hf.shape} and {hb.shape}")
-    al = align_back(hf, hb, params.align)
-    hb2 = al.height_back
-    bad = back_in_front(hf, hb2)
-    hb2 = np.where(bad, np.nan, hb2)
-    anchor = {"rule": "none"}
-    if params.anchor == "body" and prior_front is not None and prior_back is not None:
-        hf, hb2, anchor = anchor_to_body(hf, hb2, np.asarray(prior_front, np.float64), np.asarray(prior_back, np.float64))
-    Pf, Ff, pf, sf = _surface(hf, camera, params, weights_front, flip=False)
-    Pb, Fb, pb, sb = _surface(hb2, camera, params, weights_back, flip=True)
+    labels = (None, None)
+    if params.anchor == "fit":
+        hf, hb2, labels, anchor, comps = fit_regions(hf, hb, camera, params, prior_front, prior_back)
+        bad = back_in_front(hf, hb2)
+        hb2 = np.where(bad, np.nan, hb2)
+        offs = [0.0]
+    else:
+        al = align_back(hf, hb, params.align)
+        hb2 = al.height_back
+        bad = back_in_front(hf, hb2)
+        hb2 = np.where(bad, np.nan, hb2)
+        anchor = {"rule": "none"}
+        if params.anchor == "body" and prior_front is not None and prior_back is not None:
+            hf, hb2, anchor = anchor_to_body(hf, hb2, np.asarray(prior_front, np.float64),
+                                             np.asarray(prior_back, np.float64))
+        comps = al.components
+        offs = [c["offset"] for c in al.components]
+    Pf, Ff, pf, sf = _surface(hf, camera, params, weights_front, flip=False, labels=labels[0])
+    Pb, Fb, pb, sb = _surface(hb2, camera, params, weights_back, flip=True, labels=labels[1])
     V = np.concatenate([Pf, Pb])
     F = np.concatenate([Ff, Fb + len(Pf)])
     side = np.concatenate([np.zeros(len(Pf), np.uint8), np.ones(len(Pb), np.uint8)])
     pix = np.concatenate([pf, pb])
-    offs = [c["offset"] for c in al.components]
-    stats = {"align": params.align, "discontinuity": params.discontinuity, "jump": params.jump,
-             "offset_median": float(np.median(offs)) if offs else 0.0, "components": al.components,
+    stats = {"align": params.align if params.anchor != "fit" else None, "discontinuity": params.discontinuity,
+             "jump": params.jump, "offset_median": float(np.median(offs)) if offs else 0.0, "components": comps,
              "discarded_back": int(bad.sum()), "anchor": anchor, "front": sf, "back": sb,
              "vertices": int(len(V)), "faces": int(len(F))}
     return Holed(V=V, F=F, side=side, pix=pix, stats=stats)
@@ -216,7 +292,7 @@ def run(inputs: Inputs, params: StitchParams, out: Path) -> None:
         weights = {s: _read_weights(d / f"weights_{s}.exr") for s in ("front", "back")}
     priors = {"front": None, "back": None}
     n = inputs.dirs.get("normals")
-    if params.anchor == "body" and n is not None and (n / "prior_front.exr").is_file() \
+    if params.anchor in ("body", "fit") and n is not None and (n / "prior_front.exr").is_file() \
             and (n / "prior_back.exr").is_file():
         for s in ("front", "back"):
             z = read_exr_channel(n / f"prior_{s}.exr", "Z")

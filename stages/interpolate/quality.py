@@ -1,0 +1,75 @@
+"""What a closed surface must be before it leaves a stage: free of self-intersections,
+watertight, and of a known number of components and genus.
+
+Self-intersections are counted the way the issue tracker and downstream tools count them,
+with pymeshlab (MeshLab's ``compute_selection_by_self_intersections_per_face``: every face
+that crosses or touches a face it shares no edge with). Its triangle-triangle test (Moeller's)
+is unreliable for exactly coplanar faces that share no vertex, which is why the strip and the
+torn triangles are built without such pairs (:mod:`stages.interpolate.strip`,
+:func:`stages.interpolate.bridge._subdivide`).
+
+    genus (closed, orientable) = sum over components of (2 - chi_c) / 2 = (2 c - (V - E + F)) / 2
+"""
+from __future__ import annotations
+
+import numpy as np
+
+
+def self_intersecting_faces(V: np.ndarray, F: np.ndarray) -> np.ndarray:
+    """Faces that intersect another face they share no edge with (pymeshlab's test).
+
+    Parameters
+    ----------
+    V : (n, 3) float
+    F : (m, 3) int
+
+    Returns
+    -------
+    (m,) bool
+    """
+    import pymeshlab
+
+    V = np.asarray(V, np.float64)
+    F = np.asarray(F)
+    if V.ndim != 2 or V.shape[1] != 3 or F.ndim != 2 or F.shape[1] != 3:
+        raise ValueError(f"expected V (n, 3) and F (m, 3), got {V.shape} and {F.shape}")
+    if len(F) == 0:
+        return np.zeros(0, bool)
+    ms = pymeshlab.MeshSet()
+    ms.add_mesh(pymeshlab.Mesh(vertex_matrix=V, face_matrix=F.astype(np.int32)))
+    ms.compute_selection_by_self_intersections_per_face()
+    return np.asarray(ms.current_mesh().face_selection_array(), bool)
+
+
+def component_labels(F: np.ndarray, n: int) -> tuple[int, np.ndarray]:
+    """Edge-connected components of a triangle mesh: (count, (n,) int labels); unreferenced
+    vertices are components of their own."""
+    import scipy.sparse as sp
+    from scipy.sparse.csgraph import connected_components
+
+    F = np.asarray(F, np.int64)
+    g = sp.coo_matrix((np.ones(3 * len(F)), (F.ravel(), F[:, [1, 2, 0]].ravel())), shape=(n, n))
+    return connected_components(g, directed=False)
+
+
+def surface_report(V: np.ndarray, F: np.ndarray, intersections: bool = True) -> dict:
+    """Counts for a stage's JSON: ``self_intersecting_faces`` (None when not asked for),
+    ``watertight`` (every edge in two faces, once in each direction), ``components``,
+    ``euler`` and ``genus`` (total over the components; meaningful when watertight)."""
+    V = np.asarray(V, np.float64)
+    F = np.asarray(F, np.int64)
+    he = np.sort(F[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2), axis=1)
+    directed = F[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2)
+    n = len(V)
+    key = directed[:, 0] * n + directed[:, 1]
+    rev = directed[:, 1] * n + directed[:, 0]
+    ukey = np.unique(key)
+    watertight = bool(len(ukey) == len(key) and np.isin(rev, ukey).all())
+    used = np.unique(F)
+    ne = len(np.unique(he[:, 0] * n + he[:, 1]))
+    euler = int(len(used) - ne + len(F))
+    c, lab = component_labels(F, n)
+    comps = int(len(np.unique(lab[used])))
+    return {"self_intersecting_faces": int(self_intersecting_faces(V, F).sum()) if intersections else None,
+            "watertight": watertight, "components": comps, "euler": euler,
+            "genus": int((2 * comps - euler) // 2)}

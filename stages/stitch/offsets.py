@@ -1,0 +1,184 @@
+"""One depth offset per region of each map, fitted to the evidence (offset only: the shape
+inside a region stays BiNI's).
+
+Normal integration (paper eq. 3) leaves each region of each map (:mod:`.regions`) with a free
+constant. With ``c_f[r]`` for front region r and ``c_b[s]`` for back region s, three kinds of
+evidence are written as residuals, all linear in the offsets, and the sum of their absolute
+values (weighted) is minimised by iteratively reweighted least squares::
+
+    silhouette  (every contour pixel i, front region r, back region s)
+                c_f[r] - c_b[s] + (rim_f(i) - rim_b(i))                  weight w_s
+                front and back meet at the rim (rim heights: :func:`.align.rim_heights`), as
+                ECON's d-BiNI couples the two maps
+    prior       (every pixel with a body prior)
+                (c_f[r] + c_b[s]) / 2 + (z_f + z_b) / 2 - (p_f + p_b) / 2    weight w_p
+                the mid-surface matches the body's: clothing thickens a body about as much in
+                front as behind; an L1 fit is a median, so loose garments on a minority of
+                pixels do not count
+    contact     (every grid edge between two regions of one map)
+                c[r1] - c[r2]                                              weight w_c
+                where nothing else speaks, a region keeps the step BiNI gave it (small weight)
+
+Without a body prior nothing fixes the common constant of all offsets; it comes from the
+camera: ``prepare`` frames the subject's box centred on the camera-frame origin
+(:meth:`pipeline.camera.Camera.look_from_front`), so the front's highest and the back's lowest
+point are put symmetrically about z = 0 (``center="box"``).
+
+Each residual's weight is divided by max(|r|, delta) every iteration (delta: a pixel size), the
+usual IRLS for an L1 fit; a tiny ridge keeps the system regular when a region has no evidence.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class OffsetFit:
+    """The result of :func:`fit_offsets`.
+
+    Attributes
+    ----------
+    front, back : (nf,), (nb,) float64   offset of each front / back region
+    iterations : int
+    terms : dict                          per kind of evidence: count, total weight, median |residual| after
+    """
+
+    front: np.ndarray
+    back: np.ndarray
+    iterations: int
+    terms: dict
+
+
+def _check(name, a, shape, kind):
+    a = np.asarray(a)
+    if a.shape != shape:
+        raise ValueError(f"{name} must be {shape} like the front heights, got {a.shape}")
+    if kind == "float" and not np.issubdtype(a.dtype, np.floating):
+        raise ValueError(f"{name} must be float, got {a.dtype}")
+    if kind == "int" and not np.issubdtype(a.dtype, np.integer):
+        raise ValueError(f"{name} must be int, got {a.dtype}")
+    return a
+
+
+def region_contacts(labels: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Pairs of regions of one label map that touch, one row per touching grid edge
+    (4-neighbours): (r1, r2) with r1 < r2, two (k,) int64 arrays."""
+    lab = np.asarray(labels)
+    pairs = []
+    for a, b in ((lab[:, :-1], lab[:, 1:]), (lab[:-1, :], lab[1:, :])):
+        sel = (a >= 0) & (b >= 0) & (a != b)
+        pairs.append(np.stack([np.minimum(a[sel], b[sel]), np.maximum(a[sel], b[sel])], axis=1))
+    P = np.concatenate(pairs) if pairs else np.zeros((0, 2), np.int64)
+    return P[:, 0].astype(np.int64), P[:, 1].astype(np.int64)
+
+
+def fit_offsets(height_front: np.ndarray, height_back: np.ndarray, labels_front: np.ndarray,
+                labels_back: np.ndarray, rim_pixels: np.ndarray, rim_front: np.ndarray, rim_back: np.ndarray,
+                pixel: float, prior_front: np.ndarray | None = None, prior_back: np.ndarray | None = None,
+                w_silhouette: float = 1.0, w_prior: float = 0.1, w_contact: float = 0.01,
+                center: str = "box", iterations: int = 30) -> OffsetFit:
+    """Robust offsets of every region of both maps (module docstring).
+
+    Parameters
+    ----------
+    height_front, height_back : (H, W) float   camera-frame z of each map, NaN outside
+    labels_front, labels_back : (H, W) int     regions (0..n-1, -1 outside), :func:`.regions.depth_regions`
+    rim_pixels : (k,) int                      flat indices of the contour pixels of the common mask
+    rim_front, rim_back : (k,) float           the maps' rim heights there (:func:`.align.rim_heights`)
+    pixel : float                              pixel footprint (the IRLS delta)
+    prior_front, prior_back : (H, W) float or None   the body prior's heights, NaN off the body
+    w_silhouette, w_prior, w_contact : float   weight of one residual of each kind
+    center : "box" or "none"                   without a prior: centre the z range on 0, or keep
+                                               the largest front region's offset at 0
+    iterations : int                           IRLS iterations at most
+
+    Returns
+    -------
+    OffsetFit
+    """
+    import scipy.sparse as sp
+
+    hf = _check("height_front", height_front, np.shape(height_front), "float").astype(np.float64)
+    shape = hf.shape
+    hb = _check("height_back", height_back, shape, "float").astype(np.float64)
+    lf = _check("labels_front", labels_front, shape, "int").astype(np.int64)
+    lb = _check("labels_back", labels_back, shape, "int").astype(np.int64)
+    if center not in ("box", "none"):
+        raise ValueError(f"center must be 'box' or 'none', got {center!r}")
+    nf, nb = int(lf.max()) + 1, int(lb.max()) + 1
+    if nf < 1 or nb < 1:
+        raise ValueError(f"both maps need at least one region, got {nf} front and {nb} back")
+    n = nf + nb
+    rows_i, rows_j, vals, rhs, wts, kinds = [], [], [], [], [], []
+
+    def add(kind, cols_vals, b, w):
+        m = len(b)
+        if m == 0:
+            return
+        start = sum(len(x) for x in rhs)
+        for col, val in cols_vals:
+            rows_i.append(start + np.arange(m))
+            rows_j.append(col)
+            vals.append(np.broadcast_to(val, (m,)).astype(np.float64))
+        rhs.append(np.asarray(b, np.float64))
+        wts.append(np.full(m, w, np.float64))
+        kinds.append(np.full(m, kind))
+
+    # silhouette: c_f[r] - c_b[s] = rim_b - rim_f
+    pix = np.asarray(rim_pixels, np.int64)
+    rf_, rb_ = lf.ravel()[pix], lb.ravel()[pix]
+    okr = (rf_ >= 0) & (rb_ >= 0) & np.isfinite(rim_front) & np.isfinite(rim_back)
+    add("silhouette", [(rf_[okr], 1.0), (nf + rb_[okr], -1.0)],
+        np.asarray(rim_back)[okr] - np.asarray(rim_front)[okr], w_silhouette)
+    have_prior = prior_front is not None and prior_back is not None
+    if have_prior:
+        pf = _check("prior_front", prior_front, shape, "float").astype(np.float64)
+        pb = _check("prior_back", prior_back, shape, "float").astype(np.float64)
+        ok = np.isfinite(pf) & np.isfinite(pb) & np.isfinite(hf) & np.isfinite(hb) & (lf >= 0) & (lb >= 0)
+        have_prior = bool(ok.any())
+        if have_prior:
+            add("prior", [(lf[ok], 0.5), (nf + lb[ok], 0.5)], ((pf + pb) - (hf + hb))[ok] / 2, w_prior)
+    for lab, off in ((lf, 0), (lb, nf)):
+        a, b = region_contacts(lab)
+        add("contact", [(off + a, 1.0), (off + b, -1.0)], np.zeros(len(a)), w_contact)
+    if not rhs:
+        return OffsetFit(np.zeros(nf), np.zeros(nb), 0, {})
+    m = sum(len(x) for x in rhs)
+    A = sp.csr_matrix((np.concatenate(vals), (np.concatenate(rows_i), np.concatenate(rows_j))), shape=(m, n))
+    b = np.concatenate(rhs)
+    w0 = np.concatenate(wts)
+    kind = np.concatenate(kinds)
+    # gauge: a ridge towards 0 on every offset (tiny; with a prior the prior fixes the constant)
+    ridge = 1e-6 * max(float(w0.sum()), 1.0) / n
+    x = np.zeros(n)
+    delta = float(pixel)
+    it = 0
+    for it in range(1, iterations + 1):
+        r = A @ x - b
+        w = w0 / np.maximum(np.abs(r), delta)
+        AtW = A.T.multiply(w)
+        N = (AtW @ A).toarray() + ridge * np.eye(n)
+        x_new = np.linalg.solve(N, AtW @ b)
+        done = np.max(np.abs(x_new - x)) < 1e-3 * delta
+        x = x_new
+        if done:
+            break
+    cf, cb = x[:nf].copy(), x[nf:].copy()
+    if not have_prior and center == "box":
+        top = np.nanmax(hf + np.where(lf >= 0, cf[np.maximum(lf, 0)], np.nan))
+        bottom = np.nanmin(hb + np.where(lb >= 0, cb[np.maximum(lb, 0)], np.nan))
+        s = -(top + bottom) / 2
+        cf, cb = cf + s, cb + s
+    elif not have_prior:
+        s = -cf[0]
+        cf, cb = cf + s, cb + s
+    r = A @ np.concatenate([cf, cb]) - b
+    terms = {}
+    for k in ("silhouette", "prior", "contact"):
+        sel = kind == k
+        if sel.any():
+            terms[k] = {"count": int(sel.sum()), "weight": float(w0[sel].sum()),
+                        "median_abs_residual": float(np.median(np.abs(r[sel])))}
+    return OffsetFit(front=cf, back=cb, iterations=it, terms=terms)

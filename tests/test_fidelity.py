@@ -1,0 +1,203 @@
+"""Issue 14 on tiny analytic cases: regions cut off by (smeared) discontinuities, offsets fitted
+to known values (two planes at a known offset, a cylinder in front of a plane), the side strip
+of a known width, and closed outputs free of self-intersections."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from pipeline.camera import Camera
+from stages.interpolate.quality import self_intersecting_faces, surface_report
+from stages.stitch.align import rim_samples
+from stages.stitch.offsets import fit_offsets, region_contacts
+from stages.stitch.regions import depth_regions
+from stages.stitch.stage import StitchParams, stitch
+
+
+# --------------------------------------------------------------------------- analytic scenes
+def step_planes(n=60, step=20.0, ramp=3):
+    """A plane whose lower half is ``step`` pixels lower, the step smeared over ``ramp`` steep
+    pixels (how BiNI integrates a hem over the legs); pixel size 1."""
+    v = np.arange(n, dtype=float)[:, None].repeat(n, 1)
+    z = np.where(v < n // 2, 0.0, -step)
+    for k in range(ramp):                       # the smeared part: `ramp` steps of step / (ramp + 1)
+        z[n // 2 + k] = -step * (k + 1) / (ramp + 1)
+    return z
+
+
+def cylinder_scene(n=96, R=10.0, T=20.0, zc=14.0):
+    """Orthographic maps (pixel size 1) of a slab (the torso: |x| < 30, |y| < 40, z in [-T, 0],
+    its sides rounded) with a horizontal cylinder (an arm: axis along x at y = 0, z = zc, radius
+    R, from x = -44 to 44) in front of it; the arm sticks out of both sides of the slab.
+
+    Returns camera, true front and back heights, the region of each front pixel (0 slab, 1 arm).
+    """
+    cam = Camera(width=n, height=n, pixel_size=1.0)
+    x, y = cam.pixel_xy()
+    slab = (np.abs(x) < 30) & (np.abs(y) < 40)
+    # slab with rounded sides: front z = -T/2 + (T/2) sqrt(1 - (x/30)^2)^(1/4)-ish: use an ellipse in x
+    e = np.clip(1 - (x / 30.0) ** 2, 0, None)
+    sf = np.where(slab, -T / 2 + (T / 2) * np.sqrt(e), np.nan)
+    sb = np.where(slab, -T / 2 - (T / 2) * np.sqrt(e), np.nan)
+    arm = (np.abs(y) < R) & (np.abs(x) < 44)
+    a = np.sqrt(np.clip(R ** 2 - y ** 2, 0, None))
+    af, ab = zc + a, zc - a
+    front = np.where(arm, af, sf)
+    back = np.where(slab, sb, np.where(arm, ab, np.nan))
+    return cam, front, back, np.where(arm, 1, np.where(slab, 0, -1))
+
+
+# --------------------------------------------------------------------------- regions
+def test_a_smeared_step_cuts_the_map_in_two():
+    z = step_planes()
+    r = depth_regions(z, 1.0, jump=10.0, slope=2.0, min_pixels=20)
+    assert len(r.sizes) == 2
+    top, bottom = r.labels[10, 30], r.labels[50, 30]
+    assert top != bottom and (r.labels[:30] == top).all() and (r.labels[34:] == bottom).all()
+    # the same total step as a gentle slope (one pixel of depth per pixel) stays one region
+    gentle = -np.arange(60, dtype=float)[:, None].repeat(60, 1)
+    assert len(depth_regions(gentle, 1.0).sizes) == 1
+
+
+def test_a_sphere_with_its_steep_rim_is_one_region():
+    cam = Camera(width=80, height=80, pixel_size=1.0)
+    x, y = cam.pixel_xy()
+    r2 = x ** 2 + y ** 2
+    z = np.where(r2 < 35 ** 2, np.sqrt(np.clip(35 ** 2 - r2, 0, None)), np.nan)
+    r = depth_regions(z, 1.0)
+    assert len(r.sizes) == 1 and r.steep.any()             # the rim is steep, and it stays attached
+    with pytest.raises(ValueError, match=r"height must be \(H, W\) float"):
+        depth_regions(np.zeros((4, 4), int), 1.0)
+
+
+def test_region_contacts_counts_touching_edges():
+    lab = np.array([[0, 0, 1], [0, 2, 1], [-1, 2, 2]])
+    a, b = region_contacts(lab)
+    pairs = sorted(zip(a.tolist(), b.tolist()))
+    assert pairs == [(0, 1), (0, 2), (0, 2), (1, 2), (1, 2)]
+
+
+# --------------------------------------------------------------------------- offsets
+def test_two_planes_at_a_known_offset_come_back_from_the_prior():
+    """The front is two planes 20 px apart, but integration lost the step (both at 0). A body
+    prior with the right step (inside the clothes by 3 px front and back) gives it back;
+    without the prior the contacts keep the step as integration left it."""
+    n = 60
+    true_f = step_planes(n, 20.0, ramp=0)                      # a clean step (the jump rule)
+    true_b = np.full((n, n), -40.0)
+    lost = np.where(np.arange(n)[:, None] < n // 2, 0.0, -20.0 + 13.0) * np.ones((1, n))  # step off by 13
+    hf = true_f - (true_f - lost)                               # = lost
+    hb = true_b + 5.0                                           # back off by 5
+    rf = depth_regions(hf + np.where(np.arange(n)[:, None] < n // 2, 0, -0.0), 1.0, jump=5.0, min_pixels=20)
+    assert len(rf.sizes) == 2
+    rb = depth_regions(hb, 1.0)
+    pf, pb = true_f - 3.0, true_b + 3.0                          # the body, inside by 3 px
+    empty = np.zeros(0, np.int64)
+    fit = fit_offsets(hf, hb, rf.labels, rb.labels, empty, np.zeros(0), np.zeros(0), 1.0, pf, pb)
+    top, bottom = rf.labels[5, 5], rf.labels[55, 5]
+    step = (hf[55, 5] + fit.front[bottom]) - (hf[5, 5] + fit.front[top])
+    assert abs(step - (-20.0)) < 0.25                           # the known offset, recovered
+    mid = (hf + fit.front[rf.labels] + hb + fit.back[rb.labels]) / 2
+    assert np.allclose(mid, (true_f + true_b) / 2, atol=0.25)   # the mid-surface is the body's
+    nop = fit_offsets(hf, hb, rf.labels, rb.labels, empty, np.zeros(0), np.zeros(0), 1.0)
+    assert abs(nop.front[bottom] - nop.front[top]) < 1e-6       # no prior: the step stays as given
+
+
+def test_cylinder_in_front_of_a_plane_with_and_without_a_prior():
+    cam, tf, tb, _ = cylinder_scene()
+    rng = np.random.default_rng(3)
+    rf = depth_regions(tf, 1.0)
+    rb = depth_regions(tb, 1.0)
+    assert len(rf.sizes) >= 2                                   # the arm is cut off the slab
+    # integration's free offsets: every region of both maps shifted at random
+    sf = rng.uniform(-15, 15, len(rf.sizes))
+    sb = rng.uniform(-15, 15, len(rb.sizes))
+    hf = tf + sf[np.maximum(rf.labels, 0)]
+    hb = tb + sb[np.maximum(rb.labels, 0)]
+    mask = np.isfinite(hf) & np.isfinite(hb)
+    rim = rim_samples(np.where(mask, hf, np.nan), np.where(mask, hb, np.nan), mask)
+    turns = np.maximum(rim.slope_f, rim.slope_b) >= 0.5
+    pf = np.where(np.isfinite(tf), tf - 2.0, np.nan)            # the body, 2 px inside front and back
+    pb = np.where(np.isfinite(tb), tb + 2.0, np.nan)
+    fit = fit_offsets(hf, hb, rf.labels, rb.labels, rim.pix[turns], rim.rim_f[turns], rim.rim_b[turns], 1.0, pf, pb)
+    ef = hf + fit.front[rf.labels] - tf
+    eb = hb + fit.back[rb.labels] - tb
+    ok_f, ok_b = np.isfinite(ef), np.isfinite(eb)
+    assert np.median(np.abs(ef[ok_f])) < 0.5 and np.median(np.abs(eb[ok_b])) < 0.5     # within half a pixel
+    # without the prior: front and back still meet (the arm's thickness and the slab's come back)
+    # and the z range is centred on 0 (the camera convention); the arm's place in front of the
+    # slab is what the contacts keep from the input
+    nop = fit_offsets(hf, hb, rf.labels, rb.labels, rim.pix[turns], rim.rim_f[turns], rim.rim_b[turns], 1.0)
+    Hf, Hb = hf + nop.front[rf.labels], hb + nop.back[rb.labels]
+    assert abs(np.nanmax(Hf) + np.nanmin(Hb)) < 1e-9
+    x, y = cam.pixel_xy()
+    out = (np.abs(x) > 32) & (np.abs(y) < 8) & mask           # the arm outside the slab: both maps see it
+    assert np.allclose((Hf - Hb)[out], (tf - tb)[out], atol=1.0)
+    slab = (np.abs(x) < 25) & (np.abs(y) > 15) & (np.abs(y) < 38) & mask
+    assert np.allclose((Hf - Hb)[slab], (tf - tb)[slab], atol=1.0)
+
+
+def test_fit_offsets_validates():
+    z = np.zeros((4, 4))
+    lab = np.zeros((4, 4), np.int64)
+    e = np.zeros(0)
+    with pytest.raises(ValueError, match=r"labels_back must be \(4, 4\)"):
+        fit_offsets(z, z, lab, lab[:3], e.astype(int), e, e, 1.0)
+    with pytest.raises(ValueError, match="center must be"):
+        fit_offsets(z, z, lab, lab, e.astype(int), e, e, 1.0, center="mean")
+
+
+def test_stitch_fit_recovers_the_arm_from_the_body_prior():
+    """The stage kernel end to end: the regions, the fit and the moved maps."""
+    cam, tf, tb, _ = cylinder_scene()
+    rf = depth_regions(tf, 1.0)
+    lost = np.where(rf.labels == rf.labels[48, 48], -9.0, 0.0)  # the arm's region lost 9 px
+    h = stitch(tf + lost, tb + 4.0, cam, StitchParams(), prior_front=tf - 2.0, prior_back=tb + 2.0)
+    assert h.stats["anchor"]["rule"] == "fit" and h.stats["anchor"]["prior"]
+    v, u = np.divmod(h.pix, cam.width)
+    front = h.side == 0
+    err = h.V[front, 2] - tf[v[front], u[front]]
+    assert np.median(np.abs(err)) < 0.5
+
+
+# --------------------------------------------------------------------------- strip and surfaces
+def test_strip_of_a_known_width_has_rows_from_its_own_gap():
+    """A box 40 px wide whose front and back are flat (a wall all round): every column of the
+    strip is as long as the box is thick, and gets ceil(thickness / h) - 1 points (ratio 1)."""
+    from stages.interpolate.bridge import close_holed
+    from stages.stitch.grid_mesh import grid_faces
+
+    n = 50
+    cam = Camera(width=n, height=n)
+    m = np.zeros((n, n), bool)
+    m[5:45, 5:45] = True
+    thick = 7.3 * cam.pixel_size
+    zf, zb = np.where(m, thick / 2, np.nan), np.where(m, -thick / 2, np.nan)
+    T = grid_faces(m)
+    c = close_holed(zf, zb, T, T, cam, ratio=1.0)
+    edge = c.stats["edge_length"]
+    expect = int(np.ceil(thick / edge)) - 1
+    strip = c.side == 2
+    assert c.rows == expect and c.stats["rows_capped"] == 0
+    assert strip.sum() == c.stats["boundary_vertices"] * expect
+    assert surface_report(c.V, c.F)["self_intersecting_faces"] == 0
+
+
+def test_the_strip_bulges_to_the_rim_of_a_sphere():
+    """Columns bulge out towards the rim: the strip of a sphere lies nearer the sphere than
+    straight columns would (rim = 0), and nothing intersects. (Straight columns make every
+    strip quad planar, and pymeshlab reports some coplanar neighbours as intersecting.)"""
+    from stages.interpolate.bridge import close_holed
+    from stages.interpolate.stage import holed_to_maps
+    from tests.test_stitch import sphere_maps
+
+    cam, zf, zb = sphere_maps(120, 50.0)
+    h = stitch(zf, zb, cam, StitchParams(anchor="none"))
+    mp = holed_to_maps(h.V, h.F, h.side, h.pix // 120, h.pix % 120, (120, 120))
+    err = {}
+    for rim in (0.0, 0.45):
+        c = close_holed(mp.height_front, mp.height_back, mp.faces_front, mp.faces_back, cam, rim=rim)
+        s = c.side == 2
+        err[rim] = np.abs(np.linalg.norm(c.V[s], axis=1) - 50.0).mean()
+    assert not self_intersecting_faces(c.V, c.F).any()
+    assert err[0.45] < 0.8 * err[0.0]
