@@ -4,6 +4,8 @@
 
     python -m pipeline run DATASET [--until STAGE] [--only SAMPLE ...] [--force STAGE]
                                    [--dry-run] [--verify] [-j N] [--set STAGE.KEY=VALUE ...]
+                                   [--executor local|local-cluster|dask] [--scheduler tcp://HOST:PORT]
+                                   [--task-threads T] [--status-every S]
     python -m pipeline status DATASET [--verify]  fresh / stale (and why) per stage and sample
     python -m pipeline show DATASET SAMPLE   "stage/artifact<TAB>absolute path", one per line
     python -m pipeline gc [--dry-run]        drop cache entries no ref and no live run names
@@ -25,15 +27,17 @@ import os
 import shutil
 import sys
 import time
+from contextlib import ExitStack
 from pathlib import Path
 from typing import Any, Sequence
 
 from .cache import Cache, CacheError, os_reason, swap_into_place
 from .config import load_config, write_defaults
-from .errors import PipelineError
+from .errors import ConfigError, PipelineError
+from .dask_executor import EXECUTORS, DaskOptions
 from .executor import Interrupted, ignore_stop_signals, restore_signals, stop_on_signals
 from .keys import ROOT
-from .progress import Progress
+from .progress import STATUS_EVERY_S, Progress
 from .runner import Plan, artifact_dirs, make_plan, run_plan, verify_plan
 from .stage import load_stages
 
@@ -62,7 +66,19 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--dry-run", action="store_true", help="list what would run, run nothing")
     r.add_argument("--verify", action="store_true",
                    help="check fresh artifacts against their recorded sha256 first; rebuild damaged ones")
-    r.add_argument("-j", "--jobs", type=int, default=1, help="parallel task processes")
+    r.add_argument("-j", "--jobs", type=int, default=1,
+                   help="parallel task processes (local), or LocalCluster workers (local-cluster)")
+    r.add_argument("--executor", choices=EXECUTORS, default=os.environ.get("SPECTRAL_EXECUTOR", "local"),
+                   help="where tasks run: local processes (default), a Dask LocalCluster here, or the Dask "
+                        "cluster of --scheduler (needs the [dask] extra)")
+    r.add_argument("--scheduler", default=os.environ.get("SPECTRAL_SCHEDULER"), metavar="tcp://HOST:PORT",
+                   help="the `dask scheduler` of --executor dask (default: $SPECTRAL_SCHEDULER)")
+    r.add_argument("--task-threads", type=int, default=None, metavar="T",
+                   help="dask: BLAS threads of each task, the `threads` resource it asks of a worker "
+                        "(default 1; local-cluster: cores // -j)")
+    r.add_argument("--status-every", type=float, default=STATUS_EVERY_S, metavar="S",
+                   help="when stderr is not a terminal: a status line every S seconds while tasks run "
+                        f"(0: none; default {STATUS_EVERY_S:g})")
     _common(r)
     s = sub.add_parser("status", help="fresh / stale per stage and sample")
     s.add_argument("dataset")
@@ -215,7 +231,23 @@ def _remove_own_tmp(folder: Path) -> None:
         shutil.rmtree(p, ignore_errors=True)
 
 
+def dask_options(args: argparse.Namespace) -> DaskOptions | None:
+    """The Dask settings of ``run`` (None for the local executor); ConfigError for options that
+    do not go together (``--scheduler`` given without ``--executor dask``, dask without one)."""
+    if args.executor == "local":
+        if args.scheduler and args.scheduler != os.environ.get("SPECTRAL_SCHEDULER"):
+            raise ConfigError(f"--scheduler {args.scheduler} needs --executor dask")
+        return None
+    if args.executor == "dask" and not args.scheduler:
+        raise ConfigError("--executor dask needs --scheduler tcp://HOST:PORT (or $SPECTRAL_SCHEDULER)")
+    if args.executor == "local-cluster":
+        threads = args.task_threads or max(1, (os.cpu_count() or 1) // max(1, args.jobs))
+        return DaskOptions(scheduler=None, workers=args.jobs, task_threads=threads)
+    return DaskOptions(scheduler=args.scheduler, task_threads=args.task_threads or 1)
+
+
 def cmd_run(args: argparse.Namespace) -> int:
+    options = dask_options(args)
     stages, params, adapter, plan, cache = _plan(args, force=args.force)
     check = verify_plan(plan, cache) if args.verify else None
     stale = plan.stale
@@ -224,19 +256,28 @@ def cmd_run(args: argparse.Namespace) -> int:
             print(f"would run {t.id:<40} {t.reason}")
         print(f"{len(stale)} of {len(plan.tasks)} tasks would run" if stale else "all fresh: nothing to run")
         return 0
-    with cache.lease(adapter.name) as lease:  # CacheError here when the cache is not writable
+    with ExitStack() as stack:
+        lease = stack.enter_context(cache.lease(adapter.name))  # CacheError when the cache is not writable
         if check is not None:
             print(f"verified {check.checked} artifact(s); {len(check.damaged)} damaged, rebuilt below"
                   if check.damaged else f"verified {check.checked} artifact(s); none damaged")
         if not stale:
             print(f"all fresh: nothing to run ({len(plan.tasks)} tasks of {args.dataset} up to date)")
+        execute = None
+        if stale and options is not None:
+            from .dask_executor import dask_client, dask_execute
+
+            client = stack.enter_context(dask_client(options))  # closed before the lease is given back
+            execute = dask_execute(client, options.task_threads)
+            print(f"executor {args.executor}: {options.scheduler or f'a LocalCluster of {options.workers} worker(s)'}"
+                  f", {options.task_threads} thread(s) per task", flush=True)
         for t in stale:
             print(f"run {t.id:<40} {t.reason}")
-        bar = Progress(len(stale)) if stale else None
+        bar = Progress(len(stale), status_every=args.status_every) if stale else None
         t0 = time.perf_counter()
         try:
             result = run_plan(plan, stages, params, cache, jobs=args.jobs, progress=bar.update if bar else None,
-                              lease=lease)
+                              lease=lease, execute=execute)
         finally:
             if bar:
                 bar.close()

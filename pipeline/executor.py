@@ -26,6 +26,10 @@ folder and exits. A worker whose parent dies (SIGKILL) gets SIGTERM (Linux PR_SE
 Environment faults. A task failing on a full disk, an exceeded quota or a read-only file system
 sets ``plan.fault``: no further task starts (they would all fail the same way), the running
 ones finish, finished work stays.
+
+The scheduling rules (:func:`dep_state`, :func:`skip`, :func:`record_outcome`) and the child
+body (:func:`_child`, :func:`_build`) are shared with :mod:`pipeline.dask_executor`, which runs
+the same child in a process on a Dask worker.
 """
 from __future__ import annotations
 
@@ -52,6 +56,8 @@ _LIBS = ("numpy", "scipy", "trimesh", "embreex", "OpenEXR", "cv2", "pymeshlab", 
          "robust_laplacian", "pyamg", "manifold3d", "torch")
 STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM)
 GRACE_S = 3.0  # how long stopped workers get to clean up before SIGKILL
+TICK_S = 1.0   # the executor calls progress(plan, None) at least this often while tasks run
+WORKER_ENV = "SPECTRAL_WORKER"  # set by a remote executor: meta.json["worker"] names who built it
 
 
 class Interrupted(BaseException):
@@ -202,7 +208,8 @@ def _build(stage: Stage, params: Any, task: Any, dirs: Mapping[str, Path], cache
                 "key_parts": task.parts, "params": params_dict(params),
                 "inputs": {k: str(v) for k, v in dirs.items()}, "libraries": library_versions(),
                 "wall_s": round(wall, 4), "peak_mb": round(peak_mb, 1),
-                "finished": time.strftime("%Y-%m-%dT%H:%M:%S"), "host": platform.node()}
+                "finished": time.strftime("%Y-%m-%dT%H:%M:%S"), "host": platform.node(),
+                "worker": os.environ.get(WORKER_ENV, "local")}
         _say(f"done in {wall:.2f} s, peak {peak_mb:.0f} MB")
         shutil.copyfile(log_path, tmp / "log.txt")
         meta["outputs"] = output_records(tmp)
@@ -254,6 +261,50 @@ def _child(stage: Stage, params: Any, task: Any, dirs: Mapping[str, Path], cache
     sys.stdout = sys.stderr = open(os.devnull, "w")  # nothing left to flush at exit
 
 
+# ----------------------------------------------------------------------------- scheduling rules
+def dep_state(task: Any, by_id: Mapping[tuple[str, str], Any]) -> str:
+    """Whether ``task`` can start, from the states of its upstream tasks of the same sample.
+
+    Returns
+    -------
+    str
+        ``"blocked"`` when an upstream task failed or was skipped, ``"ready"`` when every
+        upstream task is fresh, done or cached, else ``"wait"``.
+    """
+    states = [by_id[(task.sample.name, d)] for d in task.deps if (task.sample.name, d) in by_id]
+    if any(d.state in ("failed", "skipped") for d in states):
+        return "blocked"
+    if all(d.fresh or d.state in ("done", "cached") for d in states):
+        return "ready"
+    return "wait"
+
+
+def skip(task: Any, by_id: Mapping[tuple[str, str], Any], fault: str) -> bool:
+    """Mark a pending ``task`` skipped when an upstream task failed, or when the run has an
+    environment ``fault`` and the task would start now; returns whether it was skipped."""
+    ds = dep_state(task, by_id)
+    if ds == "blocked":
+        bad = [d for d in task.deps if by_id[(task.sample.name, d)].state in ("failed", "skipped")]
+        task.state, task.error = "skipped", f"skipped: upstream {', '.join(bad)} failed"
+        return True
+    if fault and ds == "ready":
+        task.state, task.error = "skipped", f"not started after {fault}"
+        return True
+    return False
+
+
+def record_outcome(plan: Any, task: Any, msg: tuple[str, dict] | None, died: str) -> None:
+    """Set ``task.state`` / ``task.error`` from the child's message (``None``: the child sent
+    none, and ``died`` says how it ended); an environment fault becomes ``plan.fault``."""
+    if msg is None:
+        task.state, task.error = "failed", died
+        return
+    task.state = "failed" if msg[0] == "interrupted" else msg[0]
+    task.error = msg[1].get("error", "")
+    if msg[1].get("fault") and not plan.fault:
+        plan.fault = f"{task.id}: {msg[1]['fault']}"
+
+
 # ----------------------------------------------------------------------------- the parent
 def _stop_workers(running: Mapping[Any, tuple[Any, Any, Any]], cache: Cache) -> list[Any]:
     """:func:`_terminate` the workers with SIGINT/SIGTERM ignored meanwhile; returns the tasks
@@ -299,10 +350,11 @@ def _terminate(running: Mapping[Any, tuple[Any, Any, Any]], cache: Cache) -> lis
 
 
 def execute_tasks(plan: Any, stages: Mapping[str, Stage], params: Mapping[str, Any], cache: Cache, jobs: int = 1,
-                  progress: Callable[[Any, Any], None] | None = None) -> list[Any]:
+                  progress: Callable[[Any, Any], None] | None = None, tick_s: float = TICK_S) -> list[Any]:
     """Run every stale task of ``plan`` respecting per-sample dependencies; returns the tasks
     run. Sets ``plan.fault`` on an environment fault; re-raises :class:`Interrupted` (and
-    KeyboardInterrupt) after stopping the workers."""
+    KeyboardInterrupt) after stopping the workers. ``progress(plan, task)`` is called on every
+    event, and ``progress(plan, None)`` every ``tick_s`` seconds while tasks run."""
     ctx = mp.get_context("fork")
     todo = [t for t in plan.tasks.values() if not t.fresh]
     for t in todo:
@@ -312,14 +364,6 @@ def execute_tasks(plan: Any, stages: Mapping[str, Stage], params: Mapping[str, A
     ran: list[Any] = []
     jobs = max(1, int(jobs))
     parent_pid = os.getpid()
-
-    def dep_state(t: Any) -> str:
-        states = [by_id[(t.sample.name, d)] for d in t.deps if (t.sample.name, d) in by_id]
-        if any(d.state in ("failed", "skipped") for d in states):
-            return "blocked"
-        if all(d.fresh or d.state in ("done", "cached") for d in states):
-            return "ready"
-        return "wait"
 
     def start(t: Any) -> None:
         dirs = {d: cache.artifact(d, by_id[(t.sample.name, d)].key) for d in t.deps}
@@ -332,7 +376,7 @@ def execute_tasks(plan: Any, stages: Mapping[str, Stage], params: Mapping[str, A
             p.start()
             child.close()
             t.state = "running"
-            t._t0 = time.perf_counter()
+            t.started = time.perf_counter()
             running[p.sentinel] = (p, parent, t)
             ran.append(t)
 
@@ -345,15 +389,8 @@ def execute_tasks(plan: Any, stages: Mapping[str, Stage], params: Mapping[str, A
             msg = None
         p.join()
         conn.close()
-        t.wall_s = time.perf_counter() - t._t0
-        if msg is None:
-            t.state = "failed"
-            t.error = f"worker process died (exit code {p.exitcode})"
-        else:
-            t.state = "failed" if msg[0] == "interrupted" else msg[0]
-            t.error = msg[1].get("error", "")
-            if msg[1].get("fault") and not plan.fault:
-                plan.fault = f"{t.id}: {msg[1]['fault']}"
+        t.wall_s = time.perf_counter() - t.started
+        record_outcome(plan, t, msg, f"worker process died (exit code {p.exitcode})")
 
     try:
         while True:
@@ -361,18 +398,11 @@ def execute_tasks(plan: Any, stages: Mapping[str, Stage], params: Mapping[str, A
             for t in todo:
                 if t.state != "pending":
                     continue
-                ds = dep_state(t)
-                if ds == "blocked" or (plan.fault and ds == "ready"):
-                    t.state = "skipped"
-                    if ds == "blocked":
-                        bad = [d for d in t.deps if by_id[(t.sample.name, d)].state in ("failed", "skipped")]
-                        t.error = f"skipped: upstream {', '.join(bad)} failed"
-                    else:
-                        t.error = f"not started after {plan.fault}"
+                if skip(t, by_id, plan.fault):
                     progressed = True
                     if progress:
                         progress(plan, t)
-                elif ds == "ready" and len(running) < jobs:
+                elif dep_state(t, by_id) == "ready" and len(running) < jobs:
                     start(t)
                     progressed = True
                     if progress:
@@ -381,7 +411,10 @@ def execute_tasks(plan: Any, stages: Mapping[str, Stage], params: Mapping[str, A
                 if progressed:
                     continue
                 break
-            for s in wait(list(running)):
+            ended = wait(list(running), timeout=tick_s)
+            if not ended and progress:
+                progress(plan, None)
+            for s in ended:
                 with _signals_blocked():
                     p, conn, t = running.pop(s)
                     finish(p, conn, t)
@@ -390,9 +423,14 @@ def execute_tasks(plan: Any, stages: Mapping[str, Stage], params: Mapping[str, A
     except (Interrupted, KeyboardInterrupt) as exc:
         stopped = _stop_workers(running, cache)
         if isinstance(exc, Interrupted):
-            done = sum(t.state in ("done", "cached") for t in ran)
-            ids = ", ".join(t.id for t in stopped[:4]) + (", ..." if len(stopped) > 4 else "")
-            exc.detail = (f"stopped {len(stopped)} running task(s)" + (f" ({ids})" if stopped else "")
-                          + f"; {done} task(s) finished in this run are kept in the cache")
+            exc.detail = stopped_detail(stopped, ran)
         raise
     return ran
+
+
+def stopped_detail(stopped: list[Any], ran: list[Any]) -> str:
+    """The CLI's line after a signal: which running tasks were stopped, how many were kept."""
+    done = sum(t.state in ("done", "cached") for t in ran)
+    ids = ", ".join(t.id for t in stopped[:4]) + (", ..." if len(stopped) > 4 else "")
+    return (f"stopped {len(stopped)} running task(s)" + (f" ({ids})" if stopped else "")
+            + f"; {done} task(s) finished in this run are kept in the cache")

@@ -2,7 +2,8 @@
 
 A task is one (stage, sample). Its key depends only on its code, params and input keys (see
 :mod:`pipeline.keys`), so the whole plan is known before anything runs. Stale tasks go to the
-local process executor (:mod:`pipeline.executor`); a failed task skips what depends on it, the
+local process executor (:mod:`pipeline.executor`), or to a Dask cluster
+(:mod:`pipeline.dask_executor`, ``execute=``); a failed task skips what depends on it, the
 other samples go on, and the run ends with a summary.
 
 Before anything executes, the run holds a lease on every key of its plan (``gc`` keeps them),
@@ -42,6 +43,7 @@ class Task:
     log: str = ""
     wall_s: float = 0.0
     replace: bool = False  # rebuild even though the artifact exists (forced, or damaged)
+    started: float = 0.0   # time.perf_counter() when the executor started (submitted) it
 
     @property
     def id(self) -> str:
@@ -203,13 +205,20 @@ def _hold(plan: Plan, cache: Cache, lease: Lease) -> None:
                              f"({os_reason(exc)})") from None
 
 
+Execute = Callable[..., list]  # (plan, stages, params, cache, progress=...) -> the tasks run
+
+
 def run_plan(plan: Plan, stages: Mapping[str, Stage], params: Mapping[str, Any], cache: Cache, jobs: int = 1,
-             progress: Callable[[Plan, Task | None], None] | None = None, lease: Lease | None = None) -> RunResult:
+             progress: Callable[[Plan, Task | None], None] | None = None, lease: Lease | None = None,
+             execute: Execute | None = None) -> RunResult:
     """Execute the stale tasks of ``plan`` (upstream first) with ``jobs`` processes.
 
     ``lease`` is the run's lease from :meth:`Cache.lease` (one is taken for the call when
-    None). Raises CacheError when the cache is not writable; a fault during the run (full disk)
-    stops it and is in ``RunResult.fault``.
+    None); it is held until ``execute`` returns, i.e. until every task it started has ended,
+    wherever it ran. ``execute(plan, stages, params, cache, progress=...)`` runs the tasks
+    (default: the local executor with ``jobs`` processes; see
+    :func:`pipeline.dask_executor.dask_execute`). Raises CacheError when the cache is not
+    writable; a fault during the run (full disk) stops it and is in ``RunResult.fault``.
     """
     from .executor import execute_tasks
 
@@ -217,7 +226,10 @@ def run_plan(plan: Plan, stages: Mapping[str, Stage], params: Mapping[str, Any],
         if lease is None:
             lease = stack.enter_context(cache.lease(plan.dataset))
         _hold(plan, cache, lease)
-        ran = execute_tasks(plan, stages, params, cache, jobs=jobs, progress=progress)
+        if execute is None:
+            ran = execute_tasks(plan, stages, params, cache, jobs=jobs, progress=progress)
+        else:
+            ran = execute(plan, stages, params, cache, progress=progress)
     failed = [t for t in plan.tasks.values() if t.state in ("failed", "skipped")]
     return RunResult(plan, failed, ran)
 

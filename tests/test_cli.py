@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import os
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -82,3 +83,84 @@ def test_failed_sample_exits_nonzero_with_log_path(cli, tmp_path):
     assert "log: " in r.stderr and "c/bad_one: skipped: upstream b failed" in r.stderr
     log = [ln.split("log: ", 1)[1] for ln in r.stderr.splitlines() if "log: " in ln][0]
     assert Path(log).is_file() and "InputError" in Path(log).read_text()
+
+
+# --------------------------------------------------------------------------- progress (issue 17 item 6)
+class _T:
+    """The fields of a runner Task that the progress bar reads."""
+
+    def __init__(self, stage, state, wall_s=0.0, started=0.0, name="s"):
+        self.stage, self.state, self.wall_s, self.started = stage, state, wall_s, started
+        self.fresh, self.error, self.id = False, "", f"{stage}/{name}"
+
+
+class _Plan:
+    def __init__(self, tasks):
+        self.tasks = {(t.id, i): t for i, t in enumerate(tasks)}
+
+
+def test_eta_from_the_mean_time_of_each_stage():
+    from pipeline.progress import eta_seconds
+
+    tasks = [_T("a", "done", 2.0), _T("a", "done", 4.0), _T("b", "done", 10.0),
+             _T("a", "pending"), _T("b", "pending"), _T("c", "pending"),     # c: none finished -> overall mean
+             _T("b", "running", started=96.0)]                              # 4 s of its 10 spent
+    overall = (2.0 + 4.0 + 10.0) / 3
+    assert eta_seconds(tasks, now=100.0, parallel=1) == pytest.approx(3.0 + 10.0 + overall + 6.0)
+    assert eta_seconds(tasks, now=100.0, parallel=2) == pytest.approx((3.0 + 10.0 + overall + 6.0) / 2)
+    assert eta_seconds([_T("a", "pending"), _T("a", "running")], now=1.0, parallel=1) is None
+    assert eta_seconds([_T("a", "done", 1.0), _T("a", "running", started=0.0)], now=5.0, parallel=1) == 0.0
+
+
+def test_a_piped_run_writes_a_status_line_every_few_seconds():
+    import io
+
+    from pipeline.progress import Progress
+
+    now = [0.0]
+    out = io.StringIO()
+    done, running = _T("a", "done", 2.0, name="x"), _T("a", "running", started=2.0, name="y")
+    plan = _Plan([done, running, _T("a", "pending", name="z")])
+    bar = Progress(3, stream=out, status_every=5.0, clock=lambda: now[0])
+    now[0] = 4.0
+    bar.update(plan, None)
+    assert out.getvalue() == ""                                    # 4 s < 5 s since the start
+    now[0] = 6.0
+    bar.update(plan, None)
+    line = out.getvalue()
+    assert line.count("\n") == 1 and "running a/y 4s" in line and "1/3" in line and "ETA 2s" in line
+    bar.update(plan, done)                                         # a finished task: its line
+    assert out.getvalue().count("\n") == 2 and "done a/x 2.0s" in out.getvalue()
+    now[0] = 8.0
+    bar.update(plan, None)
+    assert out.getvalue().count("\n") == 2                         # 2 s since the last line
+    quiet = io.StringIO()
+    bar = Progress(3, stream=quiet, status_every=0, clock=lambda: now[0])
+    now[0] = 100.0
+    bar.update(plan, None)
+    assert quiet.getvalue() == ""
+
+
+def test_the_terminal_bar_shows_the_eta():
+    import io
+
+    from pipeline.progress import Progress
+
+    class Tty(io.StringIO):
+        def isatty(self):
+            return True
+
+    out = Tty()
+    plan = _Plan([_T("a", "done", 30.0, name="x"), _T("a", "pending", name="y")])
+    Progress(2, stream=out, clock=lambda: 0.0).update(plan, None)
+    assert "ETA 30s" in out.getvalue() and out.getvalue().startswith("\r")
+
+
+def test_a_long_task_is_not_silent_when_piped(cli, tmp_path):
+    env_sleep = dict(os.environ, TOY_SLEEP="3")
+    r = subprocess.run([sys.executable, "-m", "pipeline", "run", cli.spec, "--only", "alice", "--status-every", "0.5",
+                        "--params", str(tmp_path / "empty.yaml")], cwd=ROOT, capture_output=True, text=True,
+                       timeout=120, env=dict(env_sleep, SPECTRAL_STAGES=TOY, SPECTRAL_CACHE=str(tmp_path / "cache"),
+                                             SPECTRAL_REPORTS=str(tmp_path / "reports")))
+    assert r.returncode == 0, r.stderr
+    assert re.search(r"\] 1/3 .* running b/alice \d+s", r.stderr), r.stderr
