@@ -16,6 +16,7 @@ stages:
     - stages/__init__.py
     - stages/common/__init__.py
     - stages/common/meshcheck.py
+    - stages/common/native.py
     - stages/common/render.py
     - stages/prepare/__init__.py
     - stages/prepare/checks.py
@@ -44,6 +45,7 @@ stages:
     - stages/__init__.py
     - stages/common/__init__.py
     - stages/common/meshcheck.py
+    - stages/common/native.py
     - stages/common/render.py
     - stages/normals/__init__.py
     - stages/normals/checkpoint.py
@@ -146,6 +148,7 @@ stages:
     - stages/__init__.py
     - stages/common/__init__.py
     - stages/common/meshcheck.py
+    - stages/common/native.py
     - stages/common/preview.py
     - stages/common/render.py
     - stages/complete/__init__.py

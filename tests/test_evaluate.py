@@ -388,3 +388,30 @@ def test_error_maps_colour_each_variant_by_its_error():
         assert (c[2] > c[1]) if low else (c[0] > c[2] and c[1] > c[2]), (i, j, c)
     with pytest.raises(ValueError, match="at least one mesh"):
         pictures.error_maps(V, F, [], (cams[0], cams[2]))
+
+
+def test_prebuilt_structures_give_the_same_numbers():
+    from stages.common.render import Renderer
+    from stages.evaluate import pictures
+    from scipy.spatial import cKDTree
+
+    V, F = person_box()
+    rng = np.random.default_rng(0)
+    Vr = V + rng.normal(scale=0.01, size=V.shape)
+    cams = M.view_cameras(V.min(0), V.max(0), size=32)
+    a = M.surface_distances(V, F, Vr, F, n_samples=200)
+    from stages.evaluate import distance as D
+
+    b = M.surface_distances(V, F, Vr, F, n_samples=200, bvh_gt=D.TriangleBVH(V, F)) if D.load() is not None else a
+    assert a == b
+    r = Renderer(Vr, F)
+    assert np.array_equal(M.normal_images(Vr, F, cams), M.normal_images(Vr, F, cams, renderer=r))
+    assert np.array_equal(M.ring_distance(V, Vr, F), M.ring_distance(V, Vr, F, tree=cKDTree(Vr)))
+    with pytest.raises(ValueError, match="k-d tree of V"):
+        M.ring_distance(V, Vr, F, tree=cKDTree(Vr[:5]))
+    err = [("x", Vr, F, np.zeros(len(Vr)), np.zeros(len(V)))]
+    img = pictures.error_maps(V, F, err, (cams[0], cams[2]), tile=(20, 30))
+    assert np.array_equal(img, pictures.error_maps(V, F, err, (cams[0], cams[2]), tile=(20, 30), renderers=[r],
+                                                   gt_renderer=Renderer(V, F)))
+    with pytest.raises(ValueError, match="one renderer per mesh"):
+        pictures.error_maps(V, F, err, (cams[0], cams[2]), renderers=[r, r])

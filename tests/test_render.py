@@ -261,3 +261,45 @@ def test_culled_casting_finds_every_hit(sphere, projection, shift):
     h = r.front_hits(cam)
     assert np.array_equal(h.pixels, np.flatnonzero(mask)) and np.array_equal(h.face, ff[mask])
     assert np.array_equal(h.normal.astype(np.float32), out.normal_front.reshape(-1, 3)[mask])
+
+
+@pytest.mark.parametrize("projection", ["orthographic", "perspective"])
+def test_direct_embree_casts_as_embreex_does(sphere, projection):
+    from stages.common import render as R_
+
+    if R_._embree_direct() is None:
+        pytest.skip("no C compiler or no Embree library beside embreex: embreex is what runs")
+    m = trimesh.creation.torus(major_radius=0.6, minor_radius=0.25, major_sections=24, minor_sections=12)
+    cam = Camera(64, 56, pixel_size=1.7 / 56) if projection == "orthographic" else _perspective(64, 56, 3.0, 50.0)
+    for V, F in ((np.asarray(m.vertices), np.asarray(m.faces)), sphere):
+        a, b = Renderer(V, F, engine="direct"), Renderer(V, F, engine="embreex")
+        assert a.engine == "direct" and b.engine == "embreex"
+        ra, rb = a.render(cam), b.render(cam)
+        for f in ("mask", "face_front", "face_back", "normal_front", "normal_back", "depth_front", "depth_back"):
+            assert np.array_equal(getattr(ra, f), getattr(rb, f), equal_nan=True), f
+    with pytest.raises(ValueError, match="engine must be"):
+        Renderer(*sphere, engine="optix")
+
+
+def test_without_the_compiled_caller_embreex_renders(sphere, monkeypatch):
+    from stages.common import render as R_
+
+    monkeypatch.setattr(R_, "_state", {"lib": None})
+    V, F = sphere
+    r = Renderer(V, F)
+    assert r.engine == "embreex"
+    with pytest.raises(RuntimeError, match="could not be built"):
+        Renderer(V, F, engine="direct")
+    cam = Camera(32, 32, pixel_size=2.2 * R / 32)
+    assert r.render(cam).mask.sum() > 0
+
+
+def test_the_c_caller_digest_is_recorded_in_render_py():
+    import hashlib
+    from pathlib import Path
+
+    from stages.common import render as R_
+
+    src = Path(R_.__file__).with_name("embree_cast.c").read_bytes()
+    assert hashlib.sha256(src).hexdigest()[:16] == R_.EMBREE_CAST_SHA256, \
+        "embree_cast.c changed: put its sha256[:16] in render.EMBREE_CAST_SHA256 (cache keys hash render.py)"

@@ -38,8 +38,12 @@ def _compiler_version(cc: str) -> str:
     return out.stdout.splitlines()[0] if out.stdout else ""
 
 
-def build_library(source: Path, flags: tuple[str, ...] = FLAGS, directory: Path | None = None) -> Path:
-    """Compile ``source`` into a shared library (if not cached) and return its path; raises RuntimeError."""
+def build_library(source: Path, flags: tuple[str, ...] = FLAGS, directory: Path | None = None,
+                  libs: tuple[str, ...] = ()) -> Path:
+    """Compile ``source`` into a shared library (if not cached) and return its path; raises RuntimeError.
+
+    ``libs``: linker arguments placed after the source (``-L...``, ``-l:...``, ``-Wl,-rpath,...``).
+    """
     source = Path(source)
     cc = os.environ.get("CC", "cc")
     try:
@@ -49,14 +53,14 @@ def build_library(source: Path, flags: tuple[str, ...] = FLAGS, directory: Path 
     src = source.read_bytes()
     directory = Path(directory) if directory is not None else cache_dir()
     directory.mkdir(parents=True, exist_ok=True)
-    key = hashlib.sha256(src + repr((tuple(flags), version)).encode()).hexdigest()[:16]
+    key = hashlib.sha256(src + repr((tuple(flags), tuple(libs), version)).encode()).hexdigest()[:16]
     lib = directory / f"{source.stem}-{key}.so"
     if lib.is_file():
         return lib
     fd, tmp = tempfile.mkstemp(dir=directory, prefix=".build-", suffix=".so")
     os.close(fd)
     try:
-        res = subprocess.run([cc, *flags, "-o", tmp, str(source), "-lm"], capture_output=True, text=True,
+        res = subprocess.run([cc, *flags, "-o", tmp, str(source), *libs, "-lm"], capture_output=True, text=True,
                              timeout=120)
         if res.returncode != 0:
             raise RuntimeError(f"compiling {source} with {cc} {' '.join(flags)} failed: {res.stderr.strip()[-600:]}")
@@ -67,10 +71,10 @@ def build_library(source: Path, flags: tuple[str, ...] = FLAGS, directory: Path 
             os.unlink(tmp)
 
 
-def load_library(source: Path, what: str, flags: tuple[str, ...] = FLAGS):
+def load_library(source: Path, what: str, flags: tuple[str, ...] = FLAGS, libs: tuple[str, ...] = ()):
     """The ctypes library built from ``source``, or None with one ``RuntimeWarning`` naming ``what``."""
     try:
-        return ctypes.CDLL(str(build_library(source, flags)))
+        return ctypes.CDLL(str(build_library(source, flags, libs=libs)))
     except (RuntimeError, OSError) as e:
         warnings.warn(f"compiled {what} unavailable, using the Python loop: {e}", RuntimeWarning, stacklevel=3)
         return None

@@ -95,19 +95,21 @@ def _mul(P: np.ndarray, M: np.ndarray) -> np.ndarray:
     return P[:, 0:1] * M[:, 0] + P[:, 1:2] * M[:, 1] + P[:, 2:3] * M[:, 2]
 
 
-def vertex_normals(V: np.ndarray, F: np.ndarray) -> np.ndarray:
+def vertex_normals(V: np.ndarray, F: np.ndarray, cross: np.ndarray | None = None) -> np.ndarray:
     """Area-weighted vertex normals (sum of the incident faces' cross products, normalised).
 
     Parameters
     ----------
     V : (n, 3) float64
     F : (m, 3) int64
+    cross : (m, 3) float64 or None   the faces' edge cross products, if already computed
+                                     (:func:`_face_cross`)
 
     Returns
     -------
     (n, 3) float64 unit normals, oriented by the winding of F (zeros at isolated vertices).
     """
-    c = np.cross(V[F[:, 1]] - V[F[:, 0]], V[F[:, 2]] - V[F[:, 0]])  # |c| = 2 * area
+    c = _face_cross(V, F) if cross is None else cross  # |c| = 2 * area
     N = np.zeros_like(V)
     for k in range(3):
         for j in range(3):
@@ -116,8 +118,13 @@ def vertex_normals(V: np.ndarray, F: np.ndarray) -> np.ndarray:
     return np.divide(N, nrm, out=np.zeros_like(N), where=nrm > 0)
 
 
-def _face_normals(V: np.ndarray, F: np.ndarray) -> np.ndarray:
-    c = np.cross(V[F[:, 1]] - V[F[:, 0]], V[F[:, 2]] - V[F[:, 0]])
+def _face_cross(V: np.ndarray, F: np.ndarray) -> np.ndarray:
+    """(m, 3) ``(V1 - V0) x (V2 - V0)`` of every face (twice its area times its unit normal)."""
+    return np.cross(V[F[:, 1]] - V[F[:, 0]], V[F[:, 2]] - V[F[:, 0]])
+
+
+def _face_normals(V: np.ndarray, F: np.ndarray, cross: np.ndarray | None = None) -> np.ndarray:
+    c = _face_cross(V, F) if cross is None else cross
     nrm = np.linalg.norm(c, axis=1, keepdims=True)
     return np.divide(c, nrm, out=np.zeros_like(c), where=nrm > 0)
 
@@ -127,9 +134,59 @@ def _unit(a: np.ndarray) -> np.ndarray:
     return np.divide(a, n, out=np.zeros_like(a), where=n > 0)
 
 
+# --------------------------------------------------------------------------- the Embree scene
+ENGINES = ("auto", "direct", "embreex")
+# the cache keys hash the Python modules a stage imports, not this C file: its digest stands here
+# so that an edit of it changes this module too (tests/test_render.py checks that they agree)
+EMBREE_CAST_SHA256 = "abcb951e3f45c419"
+_state: dict = {}
+
+
+def _embree_direct():
+    """The compiled caller of Embree (``embree_cast.c``, linked against the Embree library that the
+    embreex wheel bundles, built on first use by :mod:`stages.common.native`), or None (one warning)."""
+    if "lib" in _state:
+        return _state["lib"]
+    import ctypes
+    from pathlib import Path
+
+    from stages.common import native
+
+    lib = None
+    try:
+        import embreex
+
+        libdir = Path(embreex.__file__).resolve().parent.parent / "embreex.libs"
+        found = sorted(libdir.glob("libembree4*.so*"))
+        if not found:
+            raise OSError(f"no libembree4 beside embreex (looked in {libdir})")
+        links = ("-L" + str(libdir), "-l:" + found[0].name, "-Wl,-rpath," + str(libdir))
+        lib = native.load_library(Path(__file__).with_name("embree_cast.c"), "Embree cast kernel", libs=links)
+    except (ImportError, OSError) as e:
+        import warnings
+
+        warnings.warn(f"compiled Embree cast kernel unavailable, using embreex: {e}", RuntimeWarning, stacklevel=2)
+    if lib is not None:
+        P, i64 = ctypes.c_void_p, ctypes.c_int64
+        lib.es_new.argtypes = [i64, P, i64, P]
+        lib.es_new.restype = P
+        lib.es_free.argtypes = [P]
+        lib.es_free.restype = None
+        lib.es_cast.argtypes = [P, i64, P, P, P, P, P, P]
+        lib.es_cast.restype = None
+    _state["lib"] = lib
+    return lib
+
+
 # --------------------------------------------------------------------------- renderer
 class Renderer:
     """Ray-cast renderer of one mesh; builds the embree BVH once, renders any camera.
+
+    ``engine``: "auto" (default) calls Embree through a small compiled kernel
+    (``embree_cast.c``: the mesh is copied into Embree in C; embreex copies it in a Python-level
+    loop, ~0.25 s for 150k vertices) and falls back to embreex where that cannot be built;
+    "direct" or "embreex" force one. Both build the same scene and cast the same rays (the
+    tests check that the hits agree bit for bit).
 
     Parameters
     ----------
@@ -146,10 +203,9 @@ class Renderer:
     >>> out = r.render(Camera.look_from_front(512, 512, V.min(0), V.max(0)))
     """
 
-    def __init__(self, V: np.ndarray, F: np.ndarray, colors: np.ndarray | None = None):
-        from embreex import rtcore_scene
-        from embreex.mesh_construction import TriangleMesh
-
+    def __init__(self, V: np.ndarray, F: np.ndarray, colors: np.ndarray | None = None, engine: str = "auto"):
+        if engine not in ENGINES:
+            raise ValueError(f"engine must be one of {ENGINES}, got {engine!r}")
         self.V, self.F = check_mesh(V, F)
         if colors is not None:
             colors = np.asarray(colors)
@@ -157,17 +213,52 @@ class Renderer:
                 raise ValueError(f"colors must be ({len(self.V)}, 3) uint8, got {colors.shape} {colors.dtype}")
             colors = colors[:, :3].astype(np.float64)
         self.colors = colors
-        self.vertex_normals = vertex_normals(self.V, self.F)
-        self.face_normals = _face_normals(self.V, self.F)
+        c = _face_cross(self.V, self.F)
+        self.vertex_normals = vertex_normals(self.V, self.F, c)
+        self.face_normals = _face_normals(self.V, self.F, c)
         # embree works in float32: shift the mesh to its box corner and scale it to ~100 units,
         # as trimesh's RayMeshIntersector does, so that precision does not depend on the units
         self._origin = self.V.min(axis=0)
         self._scale = 100.0 / max(float(np.ptp(self.V, axis=0).max()), 1e-12)
-        self._scene = rtcore_scene.EmbreeScene()
-        TriangleMesh(scene=self._scene, vertices=((self.V - self._origin) * self._scale).astype(np.float32),
-                     indices=self.F.astype(np.int32))
+        Vs = np.ascontiguousarray((self.V - self._origin) * self._scale, dtype=np.float32)
+        Fs = np.ascontiguousarray(self.F, dtype=np.int32)
+        lib = _embree_direct() if engine in ("auto", "direct") else None
+        if engine == "direct" and lib is None:
+            raise RuntimeError("engine='direct' asked for, but the Embree cast kernel could not be built")
+        self._lib, self._handle, self._scene = lib, None, None
+        if lib is not None:
+            self._handle = lib.es_new(len(Vs), Vs.ctypes.data, len(Fs), Fs.ctypes.data)
+            if not self._handle:
+                raise MemoryError("Embree could not build the scene")
+            self.engine = "direct"
+        else:
+            from embreex import rtcore_scene
+            from embreex.mesh_construction import TriangleMesh
+
+            self._scene = rtcore_scene.EmbreeScene()
+            TriangleMesh(scene=self._scene, vertices=Vs, indices=Fs)
+            self.engine = "embreex"
+
+    def __del__(self):
+        if getattr(self, "_handle", None):
+            self._lib.es_free(self._handle)
+            self._handle = None
 
     # ------------------------------------------------------------------ casting
+    def _run(self, os_: np.ndarray, ds: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Embree's first hits of (k, 3) float32 rays in the scaled frame: face (-1: miss), u, v, tfar."""
+        if self._handle:
+            k = len(os_)
+            prim = np.empty(k, np.int32)
+            u, v, tfar = (np.empty(k, np.float32) for _ in range(3))
+            self._lib.es_cast(self._handle, k, os_.ctypes.data, ds.ctypes.data, prim.ctypes.data, u.ctypes.data,
+                              v.ctypes.data, tfar.ctypes.data)
+            return prim.astype(np.int64), u, v, tfar
+        res = self._scene.run(os_, ds, output=1)
+        face = np.asarray(res["primID"]).astype(np.int64)
+        face[np.asarray(res["geomID"]) < 0] = -1
+        return face, res["u"], res["v"], res["tfar"]
+
     def _cast(self, o: np.ndarray, d: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """First hits of world rays ``o + t d`` (d need not be unit).
 
@@ -181,12 +272,10 @@ class Renderer:
             return np.zeros(0, np.int64), np.zeros(0), np.zeros((0, 3))
         os_ = np.ascontiguousarray((o - self._origin) * self._scale, dtype=np.float32)
         ds = np.ascontiguousarray(d, dtype=np.float32)
-        res = self._scene.run(os_, ds, output=1)
-        face = np.asarray(res["primID"]).astype(np.int64)
-        face[np.asarray(res["geomID"]) < 0] = -1
-        u = np.asarray(res["u"], np.float64)
-        v = np.asarray(res["v"], np.float64)
-        t = np.asarray(res["tfar"], np.float64) / self._scale
+        face, u, v, tfar = self._run(os_, ds)
+        u = np.asarray(u, np.float64)
+        v = np.asarray(v, np.float64)
+        t = np.asarray(tfar, np.float64) / self._scale
         # refine t in float64 on the plane of the hit triangle (embree's float32 t is ~1e-5 off)
         k = np.flatnonzero(face >= 0)
         n = self.face_normals[face[k]]

@@ -11,8 +11,9 @@
  *
  * A bounding-volume hierarchy for the exact search of distance.point_mesh_distance:
  *
- *   bvh_build()    nodes over the triangles: median split of the centroids along the longest
- *                  axis of their box, leaves of at most LEAF triangles; node i has a box
+ *   bvh_build()    nodes over the triangles: the triangles sorted along the Morton curve of
+ *                  their centroids and halved recursively (a linear BVH: a sort, no split
+ *                  search), leaves of at most LEAF triangles; node i has a box
  *                  (lo, hi) and either two children (left = i + 1, right = child[i]) or a
  *                  range [start, start + count) of the permutation `order`;
  *   bvh_nearest()  per point: depth-first, nearer child first, a subtree skipped when the
@@ -122,16 +123,22 @@ void closest_pairs(int64_t k, const double *P, const double *A, const double *B,
 }
 
 /* ring search: for point i, the triangles fan_idx[fan_ptr[v] .. fan_ptr[v + 1]) of each of its k
- * nearest vertices v = nn[i * k + j]; out[i] = the smallest squared distance (inf when none) */
+ * nearest vertices v = nn[i * k + j], each triangle once (stamp: (m,) work space, any content on
+ * entry, point indices on exit); out[i] = the smallest squared distance (inf when none) */
 void ring_min_d2(int64_t n, const double *P, const double *V, const int64_t *F, int64_t k,
-                 const int64_t *nn, const int64_t *fan_ptr, const int64_t *fan_idx, double *out) {
+                 const int64_t *nn, const int64_t *fan_ptr, const int64_t *fan_idx, int64_t *stamp, int64_t m,
+                 double *out) {
+    for (int64_t f = 0; f < m; f++) stamp[f] = -1;
     for (int64_t i = 0; i < n; i++) {
         const double *p = P + 3 * i;
         double best = INFINITY, q[3];
         for (int64_t j = 0; j < k; j++) {
             int64_t v = nn[i * k + j];
             for (int64_t s = fan_ptr[v]; s < fan_ptr[v + 1]; s++) {
-                const int64_t *f = F + 3 * fan_idx[s];
+                int64_t fi = fan_idx[s];
+                if (stamp[fi] == i) continue;
+                stamp[fi] = i;
+                const int64_t *f = F + 3 * fi;
                 double d = closest_d2(p, V + 3 * f[0], V + 3 * f[1], V + 3 * f[2], q);
                 if (d < best) best = d;
             }
@@ -142,74 +149,35 @@ void ring_min_d2(int64_t n, const double *P, const double *V, const int64_t *F, 
 
 /* ------------------------------------------------------------------ BVH */
 typedef struct {
-    double *pc;          /* centroids, permuted along with order (sequential access while splitting) */
+    const double *T;
     int64_t *order;
     double *lo, *hi;
     int64_t *child, *start, *count;
-    const double *tlo, *thi;
     int64_t used;
 } build_t;
 
-static inline void swap_tri(build_t *B, int64_t i, int64_t j) {
-    int64_t t = B->order[i]; B->order[i] = B->order[j]; B->order[j] = t;
-    for (int a = 0; a < 3; a++) {
-        double c = B->pc[3 * i + a]; B->pc[3 * i + a] = B->pc[3 * j + a]; B->pc[3 * j + a] = c;
-    }
-}
-
-/* quickselect: reorder [s, e) so that every centroid before mid is <= the one at mid <= every one
- * after it, along axis ax (Hoare partition around a median of three) */
-static void select_mid(build_t *B, int64_t s, int64_t e, int64_t mid, int ax) {
-    const double *pc = B->pc;
-    while (e - s > 1) {
-        int64_t m = s + (e - s) / 2;
-        double pa = pc[3 * s + ax], pb = pc[3 * (e - 1) + ax], pm = pc[3 * m + ax];
-        double piv = pa < pb ? (pb < pm ? pb : (pa < pm ? pm : pa)) : (pa < pm ? pa : (pb < pm ? pm : pb));
-        int64_t i = s, j = e - 1;
-        while (i <= j) {
-            while (pc[3 * i + ax] < piv) i++;
-            while (pc[3 * j + ax] > piv) j--;
-            if (i <= j) {
-                swap_tri(B, i, j);
-                i++; j--;
-            }
-        }
-        if (mid <= j) e = j + 1;
-        else if (mid >= i) s = i;
-        else return;
-    }
-}
-
-/* node over [s, e) of the permutation; boxes bottom-up (a parent's box is its children's union) */
+/* node over [s, e) of the permutation: halves of the Morton order (no split search), boxes
+ * bottom-up (a leaf's from its triangles' corners, a parent's the union of its children's) */
 static int64_t build_node(build_t *B, int64_t s, int64_t e) {
     int64_t id = B->used++;
     double *lo = B->lo + 3 * id, *hi = B->hi + 3 * id;
     if (e - s <= LEAF) {
         for (int j = 0; j < 3; j++) { lo[j] = INFINITY; hi[j] = -INFINITY; }
         for (int64_t i = s; i < e; i++) {
-            int64_t t = B->order[i];
-            for (int j = 0; j < 3; j++) {
-                if (B->tlo[3 * t + j] < lo[j]) lo[j] = B->tlo[3 * t + j];
-                if (B->thi[3 * t + j] > hi[j]) hi[j] = B->thi[3 * t + j];
-            }
+            const double *t = B->T + 9 * B->order[i];
+            for (int c = 0; c < 3; c++)
+                for (int j = 0; j < 3; j++) {
+                    double x = t[3 * c + j];
+                    if (x < lo[j]) lo[j] = x;
+                    if (x > hi[j]) hi[j] = x;
+                }
         }
         B->child[id] = -1;
         B->start[id] = s;
         B->count[id] = e - s;
         return id;
     }
-    double clo[3] = {INFINITY, INFINITY, INFINITY}, chi[3] = {-INFINITY, -INFINITY, -INFINITY};
-    for (int64_t i = s; i < e; i++)
-        for (int j = 0; j < 3; j++) {
-            double c = B->pc[3 * i + j];
-            if (c < clo[j]) clo[j] = c;
-            if (c > chi[j]) chi[j] = c;
-        }
-    int ax = 0;
-    for (int j = 1; j < 3; j++)
-        if (chi[j] - clo[j] > chi[ax] - clo[ax]) ax = j;
     int64_t mid = s + (e - s) / 2;
-    select_mid(B, s, e, mid, ax);
     B->start[id] = s;
     B->count[id] = 0;
     int64_t l = build_node(B, s, mid);     /* = id + 1 */
@@ -222,24 +190,76 @@ static int64_t build_node(build_t *B, int64_t s, int64_t e) {
     return id;
 }
 
-/* m triangles T (m, 3, 3) -> nodes (at most 2 m): lo, hi (N, 3), child, start, count (N,), order (m,);
- * tlo, thi, cen (m, 3) are work space. Returns the number of nodes. Recursion depth ~ log2(m / LEAF). */
-int64_t bvh_build(int64_t m, const double *T, double *tlo, double *thi, double *cen, int64_t *order,
-                  double *lo, double *hi, int64_t *child, int64_t *start, int64_t *count) {
-    for (int64_t t = 0; t < m; t++) {
-        order[t] = t;
+/* the low 21 bits of x spread to every third bit */
+static inline uint64_t spread3(uint64_t x) {
+    x &= 0x1FFFFF;
+    x = (x | x << 32) & 0x1F00000000FFFFULL;
+    x = (x | x << 16) & 0x1F0000FF0000FFULL;
+    x = (x | x << 8) & 0x100F00F00F00F00FULL;
+    x = (x | x << 4) & 0x10C30C30C30C30C3ULL;
+    x = (x | x << 2) & 0x1249249249249249ULL;
+    return x;
+}
+
+/* m triangles T (m, 3, 3) -> nodes (at most max(1, m)): lo, hi (N, 3), child, start, count (N,),
+ * order (m,). The triangles are put in the Morton (Z-order) order of their centroids (63-bit
+ * codes over the centroids' box; stable LSD radix sort, so ties stay in index order:
+ * deterministic), then halved recursively (leaves of 2..LEAF triangles, hence at most m nodes).
+ * Returns the number of nodes, -1 when out of memory. Recursion depth ~ log2(m / LEAF). */
+int64_t bvh_build(int64_t m, const double *T, int64_t *order, double *lo, double *hi, int64_t *child,
+                  int64_t *start, int64_t *count) {
+    if (m == 0) return 0;
+    double blo[3] = {INFINITY, INFINITY, INFINITY}, bhi[3] = {-INFINITY, -INFINITY, -INFINITY};
+    for (int64_t t = 0; t < m; t++)
         for (int j = 0; j < 3; j++) {
-            double a = T[9 * t + j], b = T[9 * t + 3 + j], c = T[9 * t + 6 + j];
-            double mn = a < b ? a : b, mx = a > b ? a : b;
-            mn = c < mn ? c : mn;
-            mx = c > mx ? c : mx;
-            tlo[3 * t + j] = mn;
-            thi[3 * t + j] = mx;
-            cen[3 * t + j] = (a + b + c) / 3.0;
+            double ce = (T[9 * t + j] + T[9 * t + 3 + j] + T[9 * t + 6 + j]) / 3.0;
+            if (ce < blo[j]) blo[j] = ce;
+            if (ce > bhi[j]) bhi[j] = ce;
+        }
+    uint64_t *key = (uint64_t *)malloc(2 * (size_t)m * sizeof(uint64_t));
+    int64_t *tmp = (int64_t *)malloc((size_t)m * sizeof(int64_t));
+    if (!key || !tmp) {
+        free(key);
+        free(tmp);
+        return -1;
+    }
+    uint64_t *key2 = key + m;
+    for (int64_t t = 0; t < m; t++) {
+        uint64_t code = 0;
+        for (int j = 0; j < 3; j++) {
+            double ext = bhi[j] - blo[j];
+            double ce = (T[9 * t + j] + T[9 * t + 3 + j] + T[9 * t + 6 + j]) / 3.0;
+            double f = ext > 0 ? (ce - blo[j]) / ext : 0.0;
+            code |= spread3((uint64_t)(f * 2097151.0)) << j;
+        }
+        key[t] = code;
+        order[t] = t;
+    }
+    size_t cnt[256];
+    for (int pass = 0; pass < 8; pass++) {
+        int sh = 8 * pass;
+        for (int b = 0; b < 256; b++) cnt[b] = 0;
+        for (int64_t t = 0; t < m; t++) cnt[(key[t] >> sh) & 255]++;
+        if (cnt[key[0] >> sh & 255] == (size_t)m) continue;      /* every key has this byte: nothing moves */
+        size_t sum = 0;
+        for (int b = 0; b < 256; b++) {
+            size_t c = cnt[b];
+            cnt[b] = sum;
+            sum += c;
+        }
+        for (int64_t t = 0; t < m; t++) {
+            size_t d = cnt[(key[t] >> sh) & 255]++;
+            key2[d] = key[t];
+            tmp[d] = order[t];
+        }
+        for (int64_t t = 0; t < m; t++) {
+            key[t] = key2[t];
+            order[t] = tmp[t];
         }
     }
-    if (m == 0) return 0;
-    build_t B = {cen, order, lo, hi, child, start, count, tlo, thi, 0};
+    free(key);
+    free(tmp);
+    build_t B = {T, order, lo, hi, child, start, count, 0};
     build_node(&B, 0, m);
     return B.used;
 }

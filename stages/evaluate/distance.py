@@ -51,9 +51,9 @@ def load():
         P, i64 = ctypes.c_void_p, ctypes.c_int64
         lib.closest_pairs.argtypes = [i64] + [P] * 6
         lib.closest_pairs.restype = None
-        lib.ring_min_d2.argtypes = [i64, P, P, P, i64, P, P, P, P]
+        lib.ring_min_d2.argtypes = [i64, P, P, P, i64, P, P, P, P, i64, P]
         lib.ring_min_d2.restype = None
-        lib.bvh_build.argtypes = [i64] + [P] * 10
+        lib.bvh_build.argtypes = [i64] + [P] * 7
         lib.bvh_build.restype = i64
         lib.bvh_nearest.argtypes = [i64] + [P] * 10
         lib.bvh_nearest.restype = ctypes.c_int
@@ -242,9 +242,11 @@ def split_long_triangles(T: np.ndarray, r_max: float, max_rounds: int = 64) -> t
 class TriangleBVH:
     """A bounding-volume hierarchy over the triangles of a mesh, for exact nearest-triangle queries.
 
-    Built by the compiled kernel (``distance.c``: median splits of the centroids along the
-    longest axis, leaves of at most 4 triangles, at most ``2 m`` nodes); :meth:`nearest` is a
-    depth-first branch and bound on the squared distance to each node's box. Build it once to
+    Built by the compiled kernel (``distance.c``: the triangles sorted along the Morton curve of
+    their centroids and halved recursively, leaves of 2 to 4 triangles, at most ``m`` nodes;
+    a sort and one pass, ~5x faster to build than median splits along the longest axis, for
+    queries about as fast); :meth:`nearest` is a depth-first branch and bound on the squared
+    distance to each node's box. Build it once to
     query a mesh many times (ICP); :func:`point_mesh_distance` builds one per call otherwise.
 
     Parameters
@@ -263,13 +265,14 @@ class TriangleBVH:
         lib = _kernel("c")
         m = len(F)
         self.T = np.ascontiguousarray(V[F])                       # (m, 3, 3)
-        tlo, thi, cen = np.empty((m, 3)), np.empty((m, 3)), np.empty((m, 3))
         self.order = np.empty(m, np.int64)
-        N = max(1, 2 * m)
+        N = max(1, m)
         self.lo, self.hi = np.empty((N, 3)), np.empty((N, 3))
         self.child, self.start, self.count = (np.empty(N, np.int64) for _ in range(3))
-        used = lib.bvh_build(m, _ptr(self.T), _ptr(tlo), _ptr(thi), _ptr(cen), _ptr(self.order), _ptr(self.lo),
-                             _ptr(self.hi), _ptr(self.child), _ptr(self.start), _ptr(self.count))
+        used = lib.bvh_build(m, _ptr(self.T), _ptr(self.order), _ptr(self.lo), _ptr(self.hi), _ptr(self.child),
+                             _ptr(self.start), _ptr(self.count))
+        if used < 0:
+            raise MemoryError(f"no memory for the hierarchy of {m} triangles")
         self.nodes = int(used)
         self._lib = lib
 
@@ -418,7 +421,8 @@ def point_mesh_distance_reference(P: np.ndarray, V: np.ndarray, F: np.ndarray) -
     return out
 
 
-def ring_distance(P: np.ndarray, V: np.ndarray, F: np.ndarray, k: int = 4, kernel: str = "auto") -> np.ndarray:
+def ring_distance(P: np.ndarray, V: np.ndarray, F: np.ndarray, k: int = 4, kernel: str = "auto",
+                  tree=None) -> np.ndarray:
     """Fast distance from each point to a mesh through the fans of its ``k`` nearest vertices.
 
     Only the triangles incident to the ``k`` nearest vertices are tried, so the result is an
@@ -436,6 +440,7 @@ def ring_distance(P: np.ndarray, V: np.ndarray, F: np.ndarray, k: int = 4, kerne
     F : (m, 3) int64
     k : int   nearest vertices whose fans are searched
     kernel : "auto", "c" or "numpy"   as in :func:`point_mesh_distance`
+    tree : scipy.spatial.cKDTree of V or None   built once for several queries of one mesh
 
     Returns
     -------
@@ -451,7 +456,10 @@ def ring_distance(P: np.ndarray, V: np.ndarray, F: np.ndarray, k: int = 4, kerne
     order = np.argsort(F.ravel(), kind="stable")
     fan_idx = order // 3
     counts = np.bincount(F.ravel(), minlength=len(V))
-    tree = cKDTree(V)
+    if tree is None:
+        tree = cKDTree(V)
+    elif tree.n != len(V):
+        raise ValueError(f"tree must be the k-d tree of V ({len(V)} points), got one of {tree.n}")
     if lib is None:
         return _ring_distance_numpy(P, V, F, k, tree, fan_idx, counts)
     fan_ptr = np.zeros(len(V) + 1, np.int64)
@@ -459,12 +467,14 @@ def ring_distance(P: np.ndarray, V: np.ndarray, F: np.ndarray, k: int = 4, kerne
     out = np.empty(len(P))
     block = 1 << 16
     Fc = np.ascontiguousarray(F)
+    stamp = np.empty(len(F), np.int64)
     for s in range(0, len(P), block):
         Pb = np.ascontiguousarray(P[s:s + block])
         _, nn = tree.query(Pb, k=k)
         nn = np.ascontiguousarray(np.asarray(nn, np.int64).reshape(len(Pb), k))
         d2 = np.empty(len(Pb))
-        lib.ring_min_d2(len(Pb), _ptr(Pb), _ptr(V), _ptr(Fc), k, _ptr(nn), _ptr(fan_ptr), _ptr(fan_idx), _ptr(d2))
+        lib.ring_min_d2(len(Pb), _ptr(Pb), _ptr(V), _ptr(Fc), k, _ptr(nn), _ptr(fan_ptr), _ptr(fan_idx), _ptr(stamp),
+                        len(F), _ptr(d2))
         out[s:s + block] = np.sqrt(d2)
     return out
 

@@ -27,7 +27,7 @@ from pipeline.camera import Camera
 
 from stages.common.meshcheck import check_mesh, check_points
 
-from .distance import (ClosestPoints, _dot, _radius,  # noqa: F401
+from .distance import (ClosestPoints, TriangleBVH, _dot, _radius,  # noqa: F401
                        closest_point_on_triangle_reference, closest_points_on_triangles, point_mesh_distance, ring_distance,
                        point_mesh_distance_reference, split_long_triangles)
 
@@ -95,7 +95,7 @@ class SurfaceDistances:
 
 
 def surface_distances(V_gt: np.ndarray, F_gt: np.ndarray, V_rec: np.ndarray, F_rec: np.ndarray,
-                      n_samples: int = 1000, seed: int = 0) -> SurfaceDistances:
+                      n_samples: int = 1000, seed: int = 0, bvh_gt=None) -> SurfaceDistances:
     """Chamfer and P2S of DESIGN §4 (as ICON / ECON compute them for CAPE).
 
     One generator seeded with ``seed`` draws the ground-truth samples first, then the
@@ -107,6 +107,8 @@ def surface_distances(V_gt: np.ndarray, F_gt: np.ndarray, V_rec: np.ndarray, F_r
     V_rec, F_rec : (n', 3) float64, (m', 3) int64   the reconstruction, in the scan's frame
     n_samples : int
     seed : int
+    bvh_gt : TriangleBVH or None   the scan's search structure, built once for several
+                                   reconstructions (:class:`~stages.evaluate.distance.TriangleBVH`)
 
     Returns
     -------
@@ -118,7 +120,7 @@ def surface_distances(V_gt: np.ndarray, F_gt: np.ndarray, V_rec: np.ndarray, F_r
     S_gt, _ = sample_surface(V_gt, F_gt, n_samples, rng)
     S_rec, _ = sample_surface(V_rec, F_rec, n_samples, rng)
     p2s = float(point_mesh_distance(S_gt, V_rec, F_rec).distance.mean())
-    s2p = float(point_mesh_distance(S_rec, V_gt, F_gt).distance.mean())
+    s2p = float(point_mesh_distance(S_rec, V_gt, F_gt, bvh=bvh_gt).distance.mean())
     return SurfaceDistances(p2s=p2s, s2p=s2p, chamfer=0.5 * (p2s + s2p), n_samples=int(n_samples), seed=int(seed))
 
 
@@ -137,18 +139,20 @@ def view_cameras(bounds_min: np.ndarray, bounds_max: np.ndarray, size: int = 512
 
 
 def normal_images(V: np.ndarray, F: np.ndarray, cameras: Sequence[Camera],
-                  render: Callable[[np.ndarray, np.ndarray, Camera], np.ndarray] | None = None) -> np.ndarray:
+                  render: Callable[[np.ndarray, np.ndarray, Camera], np.ndarray] | None = None,
+                  renderer=None) -> np.ndarray:
     """Normal images of a mesh through each camera: (len(cameras), H, W, 3) float32 in [0, 1].
 
     ``render(V, F, camera)`` defaults to the evaluation normal image of
     :mod:`stages.common.render` (:func:`~stages.common.render.normal_image`), with the ray-casting
-    structure built once for all the cameras.
+    structure built once for all the cameras, or taken from ``renderer`` (a
+    :class:`~stages.common.render.Renderer` of (V, F) built by the caller, to reuse for pictures).
     """
     V, F = check_mesh(V, F)
     if render is None:
         from stages.common.render import Renderer
 
-        r = Renderer(V, F)
+        r = renderer if renderer is not None else Renderer(V, F)
         return np.stack([r.normal_image(cam) for cam in cameras])
     return np.stack([np.asarray(render(V, F, cam), np.float32) for cam in cameras])
 

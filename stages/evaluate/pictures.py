@@ -88,23 +88,27 @@ def tile_camera(cam: Camera, width: int, height: int) -> Camera:
 def colour_error(values_cm: np.ndarray, normal_z: np.ndarray, clim_cm: float) -> np.ndarray:
     """(k,) errors and (k,) camera-frame n_z -> (k, 3) uint8: viridis over [0, clim_cm], shaded
     by ``0.35 + 0.65 |n_z|`` (a light at the camera)."""
-    from matplotlib import colormaps
-
-    lut = colormaps["viridis"](np.linspace(0.0, 1.0, 256))[:, :3]
+    lut = _viridis() / 255.0
     t = np.clip(np.nan_to_num(np.asarray(values_cm, np.float64) / float(clim_cm), nan=0.0), 0.0, 1.0)
     rgb = lut[np.rint(t * 255).astype(np.int64)]
     shade = 0.35 + 0.65 * np.abs(np.asarray(normal_z, np.float64))
     return np.clip(rgb * shade[:, None] * 255.0 + 0.5, 0, 255).astype(np.uint8)
 
 
+def _viridis() -> np.ndarray:
+    """(256, 3) uint8 RGB viridis (OpenCV's table: matplotlib's viridis rounded to 8 bits, the same
+    numbers; cv2 is loaded anyway and matplotlib would add ~0.25 s of imports)."""
+    import cv2
+
+    return cv2.applyColorMap(np.arange(256, dtype=np.uint8)[:, None], cv2.COLORMAP_VIRIDIS)[:, 0, ::-1].copy()
+
+
 def _colour_bar(img: np.ndarray, clim_cm: float) -> None:
     """A horizontal colour bar with 3 labels along the bottom of ``img`` (in place)."""
-    from matplotlib import colormaps
-
     h, w = img.shape[:2]
     x0, x1 = int(0.1 * w), int(0.9 * w)
     y0, y1 = h - 34, h - 24
-    lut = (colormaps["viridis"](np.linspace(0.0, 1.0, max(2, x1 - x0)))[:, :3] * 255 + 0.5).astype(np.uint8)
+    lut = _viridis()[np.linspace(0, 255, max(2, x1 - x0)).round().astype(np.int64)]
     img[y0:y1, x0:x1] = lut[None]
     for k, frac in enumerate((0.0, 0.5, 1.0)):
         x = int(x0 + frac * (x1 - x0)) - 12
@@ -115,7 +119,8 @@ def _colour_bar(img: np.ndarray, clim_cm: float) -> None:
 def error_maps(V_gt: np.ndarray, F_gt: np.ndarray,
                meshes: Sequence[tuple[str, np.ndarray, np.ndarray, np.ndarray, np.ndarray]],
                cameras: tuple[Camera, Camera], clim_cm: float = 5.0, title_suffix: str = "",
-               tile: tuple[int, int] = (260, 380)) -> np.ndarray:
+               tile: tuple[int, int] = (260, 380), renderers: Sequence | None = None,
+               gt_renderer=None) -> np.ndarray:
     """Error colour maps of every variant (see the module docstring for the layout).
 
     Parameters
@@ -126,6 +131,8 @@ def error_maps(V_gt: np.ndarray, F_gt: np.ndarray,
     clim_cm : top of the colour scale (errors above it saturate)
     title_suffix : appended to every subplot title (e.g. " (ICP-registered)")
     tile : (width, height) of each subplot in pixels
+    renderers : one :class:`~stages.common.render.Renderer` per mesh, already built (e.g. for the
+                normal images), or None to build them here; ``gt_renderer`` the same for the scan
 
     Returns
     -------
@@ -137,13 +144,15 @@ def error_maps(V_gt: np.ndarray, F_gt: np.ndarray,
         raise ValueError("error_maps needs at least one mesh")
     tw, th = int(tile[0]), int(tile[1])
     cams = [tile_camera(c, tw, th) for c in cameras]
+    if renderers is not None and len(renderers) != len(meshes):
+        raise ValueError(f"renderers must hold one renderer per mesh ({len(meshes)}), got {len(renderers)}")
     gt_hits = None
     out = np.full((4 * th, len(meshes) * tw, 3), 255, np.uint8)
     for j, (label, V, F, rec2gt, p2s) in enumerate(meshes):
-        r = Renderer(V, F)
+        r = renderers[j] if renderers is not None else Renderer(V, F)
         rec_hits = [r.front_hits(c) for c in cams]
         if gt_hits is None:
-            r = Renderer(V_gt, F_gt)
+            r = gt_renderer if gt_renderer is not None else Renderer(V_gt, F_gt)
             gt_hits = [r.front_hits(c) for c in cams]
         panels = [(rec_hits[0], F, rec2gt, "to scan, front"), (rec_hits[1], F, rec2gt, "to scan, back"),
                   (gt_hits[0], F_gt, p2s, "scan P2S, front"), (gt_hits[1], F_gt, p2s, "scan P2S, back")]
