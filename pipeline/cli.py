@@ -1,4 +1,4 @@
-"""Command line: ``python -m pipeline {run,status,show,gc,dvc,params} ...``.
+"""Command line: ``python -m pipeline {run,status,show,gc,manifest,export,dvc,params} ...``.
 
 ::
 
@@ -10,6 +10,7 @@
     python -m pipeline show DATASET SAMPLE   "stage/artifact<TAB>absolute path", one per line
     python -m pipeline gc [--dry-run]        drop cache entries no ref and no live run names
     python -m pipeline dvc                   print the dvc.yaml generated from the registry
+    python -m pipeline export DATASET DIR    the report's metrics.json and per-metric CSVs -> DIR (dvc.yaml)
     python -m pipeline params                print every stage's default parameters
 
 Exit codes: 0 ok; 1 a task failed (run) or an artifact is damaged (status --verify); 2 a usage,
@@ -99,7 +100,15 @@ def build_parser() -> argparse.ArgumentParser:
     m.add_argument("stage")
     m.add_argument("out")
     _common(m)
-    sub.add_parser("dvc", help="print dvc.yaml generated from the stage registry")
+    x = sub.add_parser("export", help="copy the dataset report's metrics.json and per-metric CSVs to DIR "
+                                      "(dvc.yaml's metrics)")
+    x.add_argument("dataset")
+    x.add_argument("out", metavar="DIR")
+    x.add_argument("--variants", default="", help="variant columns first, comma-separated")
+    _common(x)
+    d = sub.add_parser("dvc", help="print dvc.yaml generated from the stage registry")
+    d.add_argument("--dataset", default="synthetic", help="the dataset var (any spec; default synthetic)")
+    d.add_argument("--python", default=".venv/bin/python", help="the interpreter var (default .venv/bin/python)")
     sub.add_parser("params", help="print the default parameters of every stage")
     return ap
 
@@ -323,6 +332,18 @@ def cmd_manifest(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_export(args: argparse.Namespace) -> int:
+    from data.adapters import open_dataset
+
+    from .dvc import export_metrics
+
+    adapter = open_dataset(args.dataset)
+    variants = tuple(v for v in args.variants.split(",") if v)
+    for p in export_metrics(Path(args.reports) / adapter.name, Path(args.out), adapter.name, variants):
+        print(f"wrote {p}")
+    return 0
+
+
 def cmd_gc(args: argparse.Namespace) -> int:
     cache = _open_cache(args.cache)
     res = cache.gc(dry_run=args.dry_run)
@@ -352,9 +373,11 @@ def _dispatch(args: argparse.Namespace) -> int:
         return cmd_gc(args)
     if args.cmd == "manifest":
         return cmd_manifest(args)
+    if args.cmd == "export":
+        return cmd_export(args)
     if args.cmd == "dvc":
         from .dvc import dvc_yaml
-        sys.stdout.write(dvc_yaml(load_stages()))
+        sys.stdout.write(dvc_yaml(load_stages(), python=args.python, dataset=args.dataset))
         return 0
     if args.cmd == "params":
         sys.stdout.write(write_defaults(load_stages()))
