@@ -227,7 +227,7 @@ def _report(plan: Plan, cache: Cache, adapter: Any, reports: Path, stages: Any =
     tmp = out.with_name(f".tmp-{adapter.name}-{os.getpid()}")
     shutil.rmtree(tmp, ignore_errors=True)
     tmp.mkdir(parents=True)
-    text = build_report(adapter.spec, entries, tmp, carried=carried)
+    text = build_report(adapter.spec, entries, tmp, carried=carried, previous=out if out.is_dir() else None)
     (tmp / "keys.txt").write_text(stamp)
     swap_into_place(tmp, out)
     print(text)

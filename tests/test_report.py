@@ -210,3 +210,95 @@ def test_report_says_whose_views_the_numbers_come_from(tmp_path):
     text = build_report("cape", entries, tmp_path / "r")
     assert "the benchmark's own renders and cameras" in text
     assert "rendered by prepare" in build_report("synthetic", _with_normals(tmp_path / "x", "network"), tmp_path / "s")
+
+
+# --------------------------------------------------------------------------- the reconstruction (issue 17 item 6)
+def _box_ply(folder, extents=(0.4, 1.6, 0.2)):
+    import trimesh
+
+    from pipeline.io import write_ply
+
+    box = trimesh.creation.box(extents=extents)
+    (folder / "ours").mkdir(parents=True)
+    write_ply(folder / "ours" / "complete.ply", box.vertices, box.faces)
+
+
+def _with_meshes(tmp_path, truth=True):
+    """Entries whose samples also have complete/ours/complete.ply (a box, camera frame), and
+    without ground truth: metrics without variants plus prepare's image and normals' preview."""
+    entries = [e for e in _entries(tmp_path) if "evaluate" in e["dirs"]]
+    for k, e in enumerate(entries):
+        d = tmp_path / "cache" / e["sample"] / f"complete{k:02d}"
+        _box_ply(d)
+        e["dirs"]["complete"] = d
+        if not truth:
+            p = e["dirs"]["evaluate"] / "metrics.json"
+            m = json.loads(p.read_text())
+            m.update(variants={}, ground_truth=False, protocol={})
+            p.write_text(json.dumps(m))
+            for f in ("views.png", "error.png"):
+                (e["dirs"]["evaluate"] / f).unlink()
+            for stage, name in (("prepare", "image.png"), ("normals", "preview.png")):
+                sd = tmp_path / "cache" / e["sample"] / stage
+                sd.mkdir()
+                write_png(sd / name, np.full((8, 8, 3), 200, np.uint8))
+                e["dirs"][stage] = sd
+    return entries
+
+
+def test_report_shows_every_samples_reconstruction_front_and_side(tmp_path):
+    out = tmp_path / "report"
+    build_report("synthetic", _with_meshes(tmp_path), out)
+    from pipeline.io import read_png
+
+    page = (out / "index.html").read_text()
+    p = _Links()
+    p.feed(page)
+    assert p.errors == [] and p.stack == []
+    meshes = sorted(x for x in p.links if "/mesh-" in x)
+    assert [m.split("/")[1] for m in meshes] == ["a", "b", "c"] and all(m.endswith("-ours.png") for m in meshes)
+    assert "reconstruction (ours): front | side" in page
+    img = read_png(out / meshes[0])
+    assert img.shape == (256, 2 * 256 + 4, 3)
+    front, side = img[:, :256], img[:, 260:]
+    width = lambda t: int((t < 250).any(axis=(0, 2)).sum())      # columns the box covers
+    assert width(front) > 1.5 * width(side) > 0                      # 0.4 wide, 0.2 deep
+    for link in p.links:
+        assert (out / link).is_file(), link
+
+
+def test_renders_are_reused_while_the_complete_key_is_the_same(tmp_path, monkeypatch):
+    import stages.evaluate.report as R
+
+    entries = _with_meshes(tmp_path)
+    first = tmp_path / "r1"
+    build_report("synthetic", entries, first)
+
+    def no_drawing(*a, **k):
+        raise AssertionError("drawn again although the reconstruction did not change")
+
+    monkeypatch.setattr(R, "mesh_views", no_drawing)
+    second = tmp_path / "r2"
+    build_report("synthetic", entries, second, previous=first)
+    got = sorted(p.relative_to(second) for p in second.rglob("mesh-*.png"))
+    assert got == sorted(p.relative_to(first) for p in first.rglob("mesh-*.png")) and len(got) == 3
+    assert all((second / g).read_bytes() == (first / g).read_bytes() for g in got)
+
+
+def test_a_dataset_without_ground_truth_gets_a_page_of_reconstructions(tmp_path):
+    out = tmp_path / "report"
+    text = build_report("images:/photos", _with_meshes(tmp_path, truth=False), out)
+    assert "3 samples reconstructed, no ground truth" in text
+    assert "0 samples" not in text and "seed ?" not in text and "|" not in text
+    page = (out / "index.html").read_text()
+    assert "Mean and median" not in page and "0 samples" not in page and "seed ?" not in page
+    p = _Links()
+    p.feed(page)
+    assert p.errors == [] and p.stack == []
+    for name in ("a", "b", "c"):
+        got = {x.split("/")[-1].split("-")[0] for x in p.links if x.startswith(f"samples/{name}/")}
+        assert got == {"image.png", "normals.png", "mesh"}, (name, got)
+    for link in p.links:
+        assert (out / link).is_file(), link
+    md = (out / "summary.md").read_text()
+    assert "no ground truth" in md and "| Chamfer" not in md

@@ -15,8 +15,16 @@ sample (``entry["dirs"]["evaluate"]``) and writes into ``out_dir``::
                      the other sources over from the previous report of the dataset, so when
                      both runs exist the report shows their tables side by side
     bars.png         per-sample bars of every metric, one colour per variant
-    samples/<name>/  views.png and error.png of each sample (copied)
+    samples/<name>/  views.png and error.png of each sample (copied), and
+                     mesh-<key>-<variant>.png: the reconstruction itself (``ours``, else the first
+                     variant there is), front | side, ray-cast and shaded at report-build time
+                     (:func:`mesh_views`) and reused by the next build while the complete
+                     artifact's key is the same; without ground truth also image.png (the input)
+                     and normals.png (the front | back normal maps)
     index.html       all of the above on one page
+
+A dataset without ground truth (``images:``) gets a page of its reconstructions: the caption
+says so, and there is no table of numbers that could not be measured.
 
 A run with ``registration: icp`` says "ICP-registered" in every title and table caption.
 """
@@ -38,6 +46,9 @@ SOURCE_TITLES = {"network": "From the image", "files": "From the given normal ma
 SOURCE_ORDER = ("network", "files", "render", "unknown")
 VARIANT_ORDER = ("ours", "linear", "direct", "poisson")
 PICTURES = ("views.png", "error.png")
+MESH_TILE = 256   # pixels of each of the two renders of the reconstruction
+INPUTS = (("prepare", "image.png", "image.png", "input image"),
+          ("normals", "preview.png", "normals.png", "normal maps, front | back"))
 
 
 def _load(entries: list[dict]) -> tuple[list[dict], list[str]]:
@@ -191,7 +202,92 @@ def _flat(stats: dict, variants: list[str]) -> dict[str, float]:
     return {f"{v}_{key}_{s}": stats[v][key][s] for v in variants for key, _ in METRICS for s in ("mean", "median")}
 
 
-def build_report(dataset: str, entries: list[dict], out_dir: Path, carried: list[dict] | tuple = ()) -> str:
+def mesh_views(V: np.ndarray, F: np.ndarray, tile: int = MESH_TILE) -> np.ndarray:
+    """The reconstruction from the front and from the side, shaded, on white, side by side.
+
+    Parameters
+    ----------
+    V : (n, 3) float
+        Vertices in the camera frame (x right, y up, z towards the viewer), as
+        ``complete/<variant>/complete.ply`` has them.
+    F : (m, 3) int
+    tile : int
+        Side of each square render in pixels.
+
+    Returns
+    -------
+    (tile, 2 * tile + 4, 3) uint8
+        Front (the input camera's view) | side (turned 90 degrees about y).
+    """
+    from pipeline.camera import Camera
+    from stages.common.render import Renderer, shade
+
+    r = Renderer(V, F)
+    lo, hi = r.V.min(axis=0), r.V.max(axis=0)
+    tiles = []
+    for yaw in (0.0, 90.0):
+        res = r.render(Camera.look_from_front(tile, tile, lo, hi, yaw_deg=yaw, up="y", front="+z"))
+        img = shade(res)
+        img[~res.mask] = 255
+        tiles.append(img)
+    gap = np.full((tile, 4, 3), 220, np.uint8)
+    return np.concatenate([tiles[0], gap, tiles[1]], axis=1)
+
+
+def _mesh_source(dirs: dict) -> tuple[str, Path] | None:
+    """(variant, complete.ply) of the reconstruction to show: ``ours``, else the first there is."""
+    d = dirs.get("complete")
+    if d is None:
+        return None
+    for v in VARIANT_ORDER + tuple(sorted(p.name for p in Path(d).iterdir() if p.is_dir())):
+        if (Path(d) / v / "complete.ply").is_file():
+            return v, Path(d) / v / "complete.ply"
+    return None
+
+
+def _mesh_picture(sample: str, dirs: dict, out_dir: Path, previous: Path | None) -> tuple[str, str, str]:
+    """Write ``samples/<sample>/mesh-<key>-<variant>.png`` (from ``previous`` when it has it).
+
+    Returns
+    -------
+    (relative path or "", variant or "", problem or "")
+    """
+    src = _mesh_source(dirs)
+    if src is None:
+        return "", "", "no reconstruction (complete/<variant>/complete.ply) to show"
+    variant, ply = src
+    rel = f"samples/{sample}/mesh-{ply.parent.parent.name[:16]}-{variant}.png"
+    dst = out_dir / rel
+    dst.parent.mkdir(parents=True, exist_ok=True)
+    if previous is not None and (Path(previous) / rel).is_file():
+        shutil.copyfile(Path(previous) / rel, dst)
+        return rel, variant, ""
+    from pipeline.errors import PipelineError
+    from pipeline.io import read_ply, write_png
+
+    try:
+        m = read_ply(ply)
+        write_png(dst, mesh_views(m.V, m.F))
+    except (OSError, ValueError, PipelineError) as exc:
+        return "", variant, f"{ply}: not drawn ({exc})"
+    return rel, variant, ""
+
+
+def _input_pictures(sample: str, dirs: dict, out_dir: Path) -> list[tuple[str, str]]:
+    """Copy the input image and the normal maps' preview; [(relative path, caption)]."""
+    out = []
+    for stage, name, as_name, what in INPUTS:
+        src = Path(dirs[stage]) / name if stage in dirs else None
+        if src is not None and src.is_file():
+            rel = f"samples/{sample}/{as_name}"
+            (out_dir / rel).parent.mkdir(parents=True, exist_ok=True)
+            shutil.copyfile(src, out_dir / rel)
+            out.append((rel, what))
+    return out
+
+
+def build_report(dataset: str, entries: list[dict], out_dir: Path, carried: list[dict] | tuple = (),
+                 previous: Path | None = None) -> str:
     """Write the report of one dataset run into ``out_dir`` and return the summary table.
 
     Parameters
@@ -206,13 +302,17 @@ def build_report(dataset: str, entries: list[dict], out_dir: Path, carried: list
     carried : list of dict
         Summaries of other normals sources (``sources.json`` of the previous report); one of
         the same source as these entries is replaced by theirs.
+    previous : Path or None
+        The previous report of the dataset: renders of reconstructions whose key has not
+        changed are copied from it instead of drawn again.
 
     Returns
     -------
     str
         The mean / median table in Markdown, with a caption line naming the dataset, the
         number of samples, the normals and the registration, followed by the tables of the
-        other normals sources when there are any.
+        other normals sources when there are any; without ground truth, the caption alone
+        (how many samples were reconstructed, the normals).
     """
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -234,6 +334,10 @@ def build_report(dataset: str, entries: list[dict], out_dir: Path, carried: list
     caption = (f"{dataset}: {len(scored)} samples, normals: {normals['label']}; {views_text}; {reg_label}; "
                f"{proto.get('n_samples', '?')} samples per mesh, seed {proto.get('seed', '?')}, "
                f"normal images {proto.get('image_size', '?')}px x 4 views")
+    truthless = bool(rows) and not scored   # an images: dataset: reconstructions, nothing to measure
+    if truthless:
+        caption = (f"{dataset}: {len(rows)} samples reconstructed, no ground truth (nothing to measure: "
+                   f"the page shows each input, its normal maps and the reconstruction); normals: {normals['label']}")
     md_table = _markdown(table)
     times = _stage_times(rows)
     current = source_summary(scored, variants, caption)
@@ -271,7 +375,8 @@ def build_report(dataset: str, entries: list[dict], out_dir: Path, carried: list
     # summary.md
     time_table = [["stage", "mean wall (s)", "max peak (MB)", "samples"]] + [
         [s, f"{t['wall_s_mean']:.2f}", f"{t['peak_mb_max']:.0f}", str(t["samples"])] for s, t in times.items()]
-    md = [f"# Evaluation: {dataset}", "", caption, "", md_table, ""]
+    heading = f"{'Reconstructions' if truthless else 'Evaluation'}: {dataset}"
+    md = [f"# {heading}", "", caption, ""] + ([] if truthless else [md_table, ""])
     if len(side) > 1:
         md += ["## By normals source", ""]
         for title, tab, cap in side:
@@ -282,7 +387,7 @@ def build_report(dataset: str, entries: list[dict], out_dir: Path, carried: list
         md += ["## Stage times", "", _markdown(time_table), ""]
     if missing:
         md += [f"Not evaluated (failed or missing): {', '.join(missing)}", ""]
-    if no_gt:
+    if no_gt and not truthless:
         md += [f"No ground truth: {', '.join(no_gt)}", ""]
     (out_dir / "summary.md").write_text("\n".join(md))
 
@@ -290,30 +395,39 @@ def build_report(dataset: str, entries: list[dict], out_dir: Path, carried: list
     if scored:
         _bar_plot(out_dir / "bars.png", scored, variants, f"{dataset} per sample" +
                   (" (ICP-registered)" if reg == "icp" else ""))
-    sample_pics: dict[str, list[str]] = {}
+    sample_pics: dict[str, list[tuple[str, str]]] = {}   # sample -> [(relative path, caption)]
+    drawing: list[str] = []                              # reconstructions that could not be drawn
     for m in rows:
-        pics = []
+        dirs = dict(m["_entry"].get("dirs", {}))
+        pics = [] if m.get("variants") else _input_pictures(m["sample"], dirs, out_dir)
+        rel, variant, problem = _mesh_picture(m["sample"], dirs, out_dir, previous)
+        if rel:
+            pics.append((rel, f"reconstruction ({variant}): front | side"))
+        elif problem and "complete" in dirs:
+            drawing.append(f"{m['sample']}: {problem}")
         for name in PICTURES:
             src = m["_dir"] / name
             if src.is_file():
                 dst = out_dir / "samples" / m["sample"] / name
                 dst.parent.mkdir(parents=True, exist_ok=True)
                 shutil.copyfile(src, dst)
-                pics.append(f"samples/{m['sample']}/{name}")
+                pics.append((f"samples/{m['sample']}/{name}", Path(name).stem))
         sample_pics[m["sample"]] = pics
 
     # index.html
     esc = html.escape
     h = ["<!DOCTYPE html>", "<html lang=\"en\">", "<head>", "<meta charset=\"utf-8\">",
-         f"<title>Evaluation: {esc(dataset)}</title>",
+         f"<title>{esc(heading)}</title>",
          "<style>body{font-family:sans-serif;margin:2em}table{border-collapse:collapse;margin:1em 0}"
          "td,th{border:1px solid #bbb;padding:3px 8px;text-align:right}th{background:#eee}"
          "img{max-width:100%;border:1px solid #ddd}.side{display:flex;gap:2em;flex-wrap:wrap}"
+         "figure{margin:0}figcaption{font-size:90%;color:#444}"
          ".warn{color:#a00}</style>", "</head>", "<body>",
-         f"<h1>Evaluation: {esc(dataset)}</h1>", f"<p>{esc(caption)}</p>",
+         f"<h1>{esc(heading)}</h1>", f"<p>{esc(caption)}</p>",
          f"<p><b>Normals:</b> {esc(SOURCE_TITLES.get(normals['source'], normals['source']))} "
-         f"&mdash; {esc(normals['label'])}</p>",
-         "<h2>Mean and median per variant</h2>", _html_table(table)]
+         f"&mdash; {esc(normals['label'])}</p>"]
+    if not truthless:
+        h += ["<h2>Mean and median per variant</h2>", _html_table(table)]
     if len(side) > 1:
         h += ["<h2>By normals source</h2>", "<div class=\"side\">"]
         for d in summaries:
@@ -340,15 +454,21 @@ def build_report(dataset: str, entries: list[dict], out_dir: Path, carried: list
                  _fmt(m["variants"][v]["normal"], "normal"), str(m["variants"][v].get("vertices", ""))]
                 for v in variants if v in m["variants"]]
             h.append(_html_table(rows_t))
-        else:
+        elif not truthless:
             h.append("<p>No ground truth for this sample.</p>")
-        for p in sample_pics.get(name, []):
-            h.append(f"<p><img src=\"{esc(p)}\" alt=\"{esc(name)} {esc(Path(p).stem)}\"></p>")
+        figures = [f"<figure><img src=\"{esc(p)}\" alt=\"{esc(name)}: {esc(what)}\"><figcaption>{esc(what)}"
+                   "</figcaption></figure>" for p, what in sample_pics.get(name, [])]
+        if figures:
+            h += ["<div class=\"side\">"] + figures + ["</div>"]
+    for d_ in drawing:
+        h.append(f"<p class=\"warn\">{esc(d_)}</p>")
     h += ["</body>", "</html>", ""]
     (out_dir / "index.html").write_text("\n".join(h))
-    text = f"{caption}\n\n{md_table}\n"
+    text = f"{caption}\n" if truthless else f"{caption}\n\n{md_table}\n"
     if len(side) > 1:   # both runs exist: each table under its title, the image run first
         text = "\n".join(f"== {title}\n{cap}\n\n{tab}\n" for title, tab, cap in side)
     for s_, w_ in warned:
         text += f"warning: {s_}: {w_}\n"
+    for d_ in drawing:
+        text += f"warning: {d_}\n"
     return text
