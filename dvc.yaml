@@ -161,6 +161,9 @@ stages:
     - stages/complete/poisson.py
     - stages/complete/stage.py
     - stages/complete/synthetic.py
+    - stages/complete/untangle.py
+    - stages/interpolate/__init__.py
+    - stages/interpolate/quality.py
     - dvc/stitch.json
     - dvc/interpolate.json
     params:

@@ -62,9 +62,14 @@ complete:
   fast_damping: jackson
   rows: p
   bulge_threshold: 0.5
+  bulge_fix: plane
+  bulge_cap: 1.0
   poisson_depth: 10
   poisson_trim: 0.0
   poisson_scale: 1.5
+  edit_tears: false
+  untangle: true
+  self_intersections: true
   preview: true
 evaluate:
   n_samples: 1000

@@ -219,7 +219,7 @@ def test_bulge_test_resets_spikes_only():
     spike, small = p[10], p[40]
     V[spike] += 3 * e * N[spike]
     V[small] += 0.05 * e * N[small]
-    out, reset, d = bulge_reset(V, c.F, c.interpolated, 0.5 * e)
+    out, reset, d = bulge_reset(V, c.F, c.interpolated, 0.5 * e, fix="average")       # the paper
     assert spike in reset and small not in reset
     nb = np.unique(c.F[(c.F == spike).any(axis=1)])
     nb = nb[nb != spike]
@@ -227,11 +227,23 @@ def test_bulge_test_resets_spikes_only():
     untouched = np.setdiff1d(np.arange(len(V)), reset)
     assert np.array_equal(out[untouched], V[untouched])
     assert np.isclose(d[list(p).index(spike)], plane_distance(V, c.F, np.array([spike]))[0])
+    # the default: along the normal onto the 1-ring plane, by at most cap
+    from stages.complete.editing import signed_plane_distance
+
+    s0, N0 = signed_plane_distance(V, c.F, np.array([spike]))
+    out2, reset2, _ = bulge_reset(V, c.F, c.interpolated, 0.5 * e)
+    assert list(reset2) == list(reset)
+    assert np.allclose(out2[spike], V[spike] - s0[0] * N0[0])                    # onto the plane
+    assert np.allclose(out2[untouched], V[untouched])
+    out3, _, _ = bulge_reset(V, c.F, c.interpolated, 0.5 * e, cap=e)
+    assert np.isclose(np.linalg.norm(out3[spike] - V[spike]), e)                 # bounded move
+    with pytest.raises(ValueError, match="fix must be"):
+        bulge_reset(V, c.F, c.interpolated, 0.5 * e, fix="median")
     # a vertex outside the region is never reset, however far it sticks out
     a = np.flatnonzero(~c.interpolated)[50]
     V[a] += 5 * e * N[a]
-    _, reset2, _ = bulge_reset(V, c.F, c.interpolated, 0.5 * e)
-    assert a not in reset2
+    _, reset4, _ = bulge_reset(V, c.F, c.interpolated, 0.5 * e)
+    assert a not in reset4
 
 
 # ----------------------------------------------------------------------------- Poisson
@@ -248,3 +260,30 @@ def test_screened_poisson_closes_the_band_sphere():
         screened_poisson(P, N[:-1])
     with pytest.raises(ValueError, match="trim_quantile"):
         screened_poisson(P, N, trim_quantile=1.0)
+
+
+# ----------------------------------------------------------------------------- untangle
+def test_untangle_blends_back_only_what_folds():
+    """A sphere whose cap (the set p) is pushed through the far side: the repair leaves no
+    intersecting face, never moves a vertex outside p, and keeps the edit of cap points far
+    from the fold; an edit that folds nothing is returned untouched."""
+    from stages.complete.untangle import untangle
+    from stages.interpolate.quality import self_intersecting_faces
+
+    V, F = _ico(3)
+    cap = V[:, 2] > 0.6
+    edit = V.copy()
+    edit[cap, 2] -= 2.4 * (V[cap, 2] - 0.6) / 0.4          # the top of the cap dives through the bottom
+    assert self_intersecting_faces(edit, F).sum() > 0
+    u = untangle(edit, V, F, cap)
+    assert u.after == 0 and u.before > 0 and u.rounds > 1
+    assert np.array_equal(u.V[~cap], V[~cap])
+    assert not self_intersecting_faces(u.V, F).any()
+    rim = cap & (V[:, 2] < 0.65)                            # barely moved by the edit: kept whole
+    assert (u.share[rim] == 1).mean() > 0.5
+    ok = V.copy()
+    ok[cap] *= 1.05                                         # a bulge that folds nothing
+    u2 = untangle(ok, V, F, cap)
+    assert u2.rounds == 1 and u2.before == 0 and np.array_equal(u2.V, ok)
+    with pytest.raises(ValueError, match="V_edit, V_base and region"):
+        untangle(ok, V[:-1], F, cap)

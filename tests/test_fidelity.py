@@ -201,3 +201,31 @@ def test_the_strip_bulges_to_the_rim_of_a_sphere():
         err[rim] = np.abs(np.linalg.norm(c.V[s], axis=1) - 50.0).mean()
     assert not self_intersecting_faces(c.V, c.F).any()
     assert err[0.45] < 0.8 * err[0.0]
+
+
+def test_closed_outputs_have_no_self_intersections(tmp_path):
+    """interpolate and every complete variant, on a small person-like case, leave watertight,
+    in one piece and free of self-intersecting faces; the counts are in the stages' JSON."""
+    from pipeline.io import read_json
+    from pipeline.stage import Inputs, Sample
+    from stages.complete.stage import CompleteParams, run as run_complete
+    from stages.interpolate.stage import InterpolateParams, run as run_interpolate
+    from stages.stitch.stage import run as run_stitch
+    from tests.test_stitch import write_depth_folder
+
+    cam, tf, tb, _ = cylinder_scene(80, R=8.0, T=16.0, zc=11.0)
+    d = write_depth_folder(tmp_path / "depth", cam, tf.astype(np.float32), tb.astype(np.float32))
+    outs = {k: tmp_path / k for k in ("stitch", "interpolate", "complete")}
+    for o in outs.values():
+        o.mkdir()
+    sample = Sample("t", "s")
+    run_stitch(Inputs(sample, {"depth": d}), StitchParams(preview=False), outs["stitch"])
+    run_interpolate(Inputs(sample, {"stitch": outs["stitch"]}), InterpolateParams(preview=False), outs["interpolate"])
+    run_complete(Inputs(sample, {"stitch": outs["stitch"], "interpolate": outs["interpolate"]}),
+                 CompleteParams(k=60, poisson_depth=6, preview=False), outs["complete"])
+    ij = read_json(outs["interpolate"] / "interpolate.json")
+    assert ij["surface"] == {**ij["surface"], "self_intersecting_faces": 0, "watertight": True, "components": 1}
+    cj = read_json(outs["complete"] / "complete.json")
+    for name in ("ours", "linear", "direct", "poisson"):
+        s = cj["variants"][name]["surface"]
+        assert s["self_intersecting_faces"] == 0 and s["watertight"] and s["components"] == 1, (name, s)

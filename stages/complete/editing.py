@@ -15,9 +15,17 @@ outside p is a hard anchor; the positions of p are the least-squares solution::
 Either way the matrix is sparse, symmetric positive definite and factorised once (SuperLU)
 for the three coordinates. Anchors are copied, never solved for, so they do not move at all.
 
-Bulge test: for each point i of p, the distance of x_i to the plane through the centroid of
-its 1-ring with the vertex normal n_i, ``|n_i . (x_i - mean_j x_j)|``; past ``threshold`` (a
-length) the point is reset to its 1-ring average.
+Bulge test: for each point i of p, the signed distance of x_i to the plane through the
+centroid c_i of its 1-ring with the vertex normal n_i, ``s_i = n_i . (x_i - c_i)``; past
+``threshold`` (a length) the point is a bulge. The paper resets it to its 1-ring average c_i
+(``fix="average"``), which also slides it along the surface and, for a point just past the
+threshold, moves it by more than the threshold: results jump with the threshold (up to 2 cm on
+the bundled people). ``fix="plane"`` (the default) moves it along its normal only, onto its
+1-ring plane, and by at most ``cap``::
+
+        x_i  *                      x_i' = x_i - sign(s_i) min(|s_i|, cap) n_i
+             |  s_i   n_i ^
+     --------+----------------- the 1-ring plane through c_i
 """
 from __future__ import annotations
 
@@ -119,33 +127,58 @@ def plane_distance(V: np.ndarray, F: np.ndarray, idx: np.ndarray, adjacency=None
     The plane passes through the 1-ring centroid with the (area-weighted) vertex normal.
     Returns (len(idx),) float64.
     """
+    return np.abs(signed_plane_distance(V, F, idx, adjacency)[0])
+
+
+def signed_plane_distance(V: np.ndarray, F: np.ndarray, idx: np.ndarray, adjacency=None) -> tuple[np.ndarray, np.ndarray]:
+    """Signed distance ``n_i . (x_i - c_i)`` of the vertices ``idx`` to their 1-ring plane, and
+    the (area-weighted, unit) vertex normals n_i: ((k,) float64, (k, 3) float64)."""
     A = vertex_adjacency(F, len(V)) if adjacency is None else adjacency
     Ai = A[idx].astype(np.float64)
     cen = (Ai @ V) / np.asarray(Ai.sum(axis=1))
     N = vertex_normals(V, F)[idx]
-    return np.abs(np.einsum("ij,ij->i", N, V[idx] - cen))
+    return np.einsum("ij,ij->i", N, V[idx] - cen), N
 
 
 def bulge_reset(V: np.ndarray, F: np.ndarray, region: np.ndarray, threshold: float,
-                adjacency=None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Reset the points of ``region`` farther than ``threshold`` from their 1-ring plane.
+                adjacency=None, fix: str = "plane", cap: float | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Fix the points of ``region`` farther than ``threshold`` from their 1-ring plane.
 
-    Returns (V (n, 3) new array, reset (r,) int64 indices, distances (|p|,) float64). The reset
-    uses the positions before any reset (one simultaneous pass), as in the paper.
+    Parameters
+    ----------
+    V : (n, 3) float64, F : (m, 3) int64, region : (n,) bool
+    threshold : float        a length
+    fix : "plane" or "average"   onto the 1-ring plane along the normal (by at most ``cap``), or
+                                 the paper's reset to the 1-ring average (module docstring)
+    cap : float or None      largest move of ``fix="plane"`` (None: no bound)
+
+    Returns
+    -------
+    (V (n, 3) new array, reset (r,) int64 indices, distances (|p|,) float64). One simultaneous
+    pass on the positions before any fix, as in the paper.
     """
+    if fix not in ("plane", "average"):
+        raise ValueError(f"fix must be 'plane' or 'average', got {fix!r}")
     A = vertex_adjacency(F, len(V)) if adjacency is None else adjacency
     p = np.flatnonzero(region)
-    d = plane_distance(V, F, p, A)
-    hit = p[d > threshold]
+    s, N = signed_plane_distance(V, F, p, A)
+    d = np.abs(s)
+    sel = d > threshold
+    hit = p[sel]
     out = np.array(V, dtype=np.float64, copy=True)
     if len(hit):
-        Ah = A[hit].astype(np.float64)
-        out[hit] = (Ah @ V) / np.asarray(Ah.sum(axis=1))
+        if fix == "average":
+            Ah = A[hit].astype(np.float64)
+            out[hit] = (Ah @ V) / np.asarray(Ah.sum(axis=1))
+        else:
+            move = s[sel] if cap is None else np.clip(s[sel], -cap, cap)
+            out[hit] = V[hit] - move[:, None] * N[sel]
     return out, hit.astype(np.int64), d
 
 
 def complete_region(V: np.ndarray, F: np.ndarray, L, region: np.ndarray, Xk: np.ndarray,
-                    threshold: float | None, rows: str = "p") -> EditResult:
+                    threshold: float | None, rows: str = "p", fix: str = "plane",
+                    cap: float | None = None) -> EditResult:
     """The paper's completion of the interpolated set p (eq. 7 + bulge test).
 
     Parameters
@@ -157,6 +190,7 @@ def complete_region(V: np.ndarray, F: np.ndarray, L, region: np.ndarray, Xk: np.
     Xk : (n, 3) float64, k-band reconstruction M_f of V (eq. 6); only rows of p are used
     threshold : float or None, bulge threshold (a length); None skips the test
     rows : see :class:`LaplacianEditor`
+    fix, cap : how a bulge is fixed (:func:`bulge_reset`)
 
     Returns
     -------
@@ -172,5 +206,5 @@ def complete_region(V: np.ndarray, F: np.ndarray, L, region: np.ndarray, Xk: np.
     Y = LaplacianEditor(L, region, rows).solve(delta, V)
     if threshold is None:
         return EditResult(Y, np.zeros(0, np.int64), plane_distance(Y, F, np.flatnonzero(region)))
-    Y2, hit, d = bulge_reset(Y, F, region, threshold)
+    Y2, hit, d = bulge_reset(Y, F, region, threshold, fix=fix, cap=cap)
     return EditResult(Y2, hit, d)

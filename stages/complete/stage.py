@@ -4,12 +4,16 @@
 
     interpolate/interpolated.ply (closed, vertex flag `interpolated` = the set p)
         |-- L, M (cotangent, eqs. 4-5)  --  k-band reconstruction X_k (eq. 6, exact | fast)
-        |       |-- ours    : delta_p <- (L X_k)_p, anchors = not p, least squares (eq. 7), bulge test
+        |       |-- ours    : delta_p <- (L X_k)_p, anchors = not p, least squares (eq. 7), bulge fix
         |       '-- direct  : x_p <- X_k[p]                       (paper Fig. 8a-b)
+        |           (both then untangled: points of p on a self-intersecting face blended back
+        |            towards M_L until none is left, :mod:`.untangle`; p = the strip and the filled
+        |            points, the torn walls stay as interpolated unless ``edit_tears``)
         |-- linear  : the interpolated mesh as it is
     stitch/holed.ply -- poisson : screened Poisson of the front + back points with normals
 
-    writes <variant>/complete.ply, <variant>/preview.png, spectral.npz, complete.json
+    writes <variant>/complete.ply, <variant>/preview.png, spectral.npz, complete.json (per variant:
+    self-intersecting faces, watertight, components, genus; what the repair did)
 
 Defaults. ``k`` = 1000, from ``bench/k_sweep.py``: the whole pipeline on the 8 bundled people
 at 512^2, fast mode, scored by the evaluation protocol (DESIGN §4). Chamfer mean / median of
@@ -40,11 +44,13 @@ import numpy as np
 from pipeline.errors import InputError
 from pipeline.io import read_ply, write_json, write_ply, write_png
 from pipeline.stage import Inputs, stage
+from stages.interpolate.quality import surface_report
 
 from . import harmonics as H
 from .editing import complete_region
 from .laplacian import check_mesh, cotan_laplacian, is_watertight_manifold, mean_edge_length, surface_area, vertex_normals
 from .poisson import oriented_points, screened_poisson
+from .untangle import untangle
 
 VARIANTS = ("ours", "linear", "direct", "poisson")
 
@@ -62,8 +68,21 @@ class CompleteParams:
     fast_damping : "jackson" or "lanczos" damping of the fast filter.
     rows : "p" (square system) or "ring" (the paper's over-determined least squares).
     bulge_threshold : point-to-plane threshold of the bulge test in mean edge lengths (0 = off).
+    bulge_fix : "plane" (a bulge moves along its normal onto its 1-ring plane, by at most
+        ``bulge_cap`` mean edge lengths) or "average" (the paper: reset to the 1-ring average).
+    bulge_cap : the largest move of the "plane" fix, in mean edge lengths.
     poisson_depth, poisson_trim, poisson_scale : screened Poisson octree depth, density-quantile
         trim (0 keeps it closed) and box scale.
+    edit_tears : also edit the points of torn triangles (interpolated.ply's side 3: the walls
+        interpolate builds across a depth discontinuity inside one map). Off: they keep their
+        interpolated place and only the side strip and the filled points are completed. The
+        k-band shape blurs an arm into the torso behind it, so editing those walls folds them
+        through the surfaces (p03_across, arms across the body: Chamfer 0.285 cm edited, 0.197
+        kept, 0.206 for linear; 6 527 self-intersecting faces edited, 84 kept).
+    untangle : where an edit of p (``ours``, ``direct``) made faces intersect, blend the points
+        of p there back towards the interpolated mesh until none do
+        (:mod:`stages.complete.untangle`; what it did goes into complete.json).
+    self_intersections : count each variant's self-intersecting faces (pymeshlab) into complete.json.
     preview : write previews.
     """
 
@@ -75,9 +94,14 @@ class CompleteParams:
     fast_damping: Literal["jackson", "lanczos"] = "jackson"
     rows: Literal["p", "ring"] = "p"
     bulge_threshold: float = 0.5
+    bulge_fix: Literal["plane", "average"] = "plane"
+    bulge_cap: float = 1.0
     poisson_depth: int = 10
     poisson_trim: float = 0.0
     poisson_scale: float = 1.5
+    edit_tears: bool = False
+    untangle: bool = True
+    self_intersections: bool = True
     preview: bool = True
 
 
@@ -98,13 +122,15 @@ class Spectral:
 
 @dataclass(frozen=True)
 class Variant:
-    """One completed mesh: V (n, 3), F (m, 3), region (n,) bool or None, reset (r,) int64, seconds."""
+    """One completed mesh: V (n, 3), F (m, 3), region (n,) bool or None, reset (r,) int64, seconds,
+    untangled (the repair's stats, None when it did not run)."""
 
     V: np.ndarray
     F: np.ndarray
     region: Optional[np.ndarray]
     reset: np.ndarray
     seconds: float
+    untangled: Optional[dict] = None
 
 
 def band_limit(V, L, M, k: int, mode: str, area: float, band: int = 200, rel_width: float = 0.1,
@@ -122,6 +148,13 @@ def band_limit(V, L, M, k: int, mode: str, area: float, band: int = 200, rel_wid
         return Spectral(f.X, np.zeros(0), f.coefficients, time.perf_counter() - t0,
                         {"cutoff": f.cutoff, "lambda_max": f.lambda_max, "degree": f.degree, "damping": damping})
     raise ValueError(f"mode must be 'exact', 'fast' or 'fast_plain', got {mode!r}")
+
+
+def _untangle(Y: np.ndarray, V: np.ndarray, F: np.ndarray, region: np.ndarray, params: CompleteParams):
+    if not params.untangle:
+        return Y, None
+    u = untangle(Y, V, F, region)
+    return u.V, dict(u.stats(), max_revert=float(np.linalg.norm((1 - u.share)[:, None] * (Y - V), axis=1).max()))
 
 
 def complete_variants(V: np.ndarray, F: np.ndarray, region: np.ndarray, params: CompleteParams,
@@ -153,11 +186,14 @@ def complete_variants(V: np.ndarray, F: np.ndarray, region: np.ndarray, params: 
         elif name == "direct":
             Y = V.copy()
             Y[region] = spec.Xk[region]
-            out[name] = Variant(Y, F, region, np.zeros(0, np.int64), time.perf_counter() - t0 + spec.seconds)
+            Y, info = _untangle(Y, V, F, region, params)
+            out[name] = Variant(Y, F, region, np.zeros(0, np.int64), time.perf_counter() - t0 + spec.seconds, info)
         elif name == "ours":
-            thr = params.bulge_threshold * mean_edge_length(V, F) if params.bulge_threshold > 0 else None
-            r = complete_region(V, F, L, region, spec.Xk, thr, params.rows)
-            out[name] = Variant(r.V, F, region, r.reset, time.perf_counter() - t0 + spec.seconds)
+            h = mean_edge_length(V, F)
+            thr = params.bulge_threshold * h if params.bulge_threshold > 0 else None
+            r = complete_region(V, F, L, region, spec.Xk, thr, params.rows, params.bulge_fix, params.bulge_cap * h)
+            Y, info = _untangle(r.V, V, F, region, params)
+            out[name] = Variant(Y, F, region, r.reset, time.perf_counter() - t0 + spec.seconds, info)
         elif name == "poisson":
             if holed is not None:
                 P, N = oriented_points(*holed)
@@ -208,9 +244,15 @@ def run(inputs: Inputs, params: CompleteParams, out: Path) -> None:
         if len(hm.F) == 0:
             raise InputError(hp, f"expected front + back triangles, got {len(hm.V)} vertices and no faces")
         holed = (hm.V, hm.F)
-    variants, spec = complete_variants(mesh.V, mesh.F, region, params, holed)
+    edit = region
+    if not params.edit_tears and "side" in mesh.vertex:
+        edit = region & (np.asarray(mesh.vertex["side"]) != 3)
+        if not edit.any():
+            edit = region
+    variants, spec = complete_variants(mesh.V, mesh.F, edit, params, holed)
     spacing = mean_edge_length(mesh.V, mesh.F)
     log = {"k": params.k, "mode": params.mode, "rows": params.rows, "mean_edge": spacing,
+           "edited": int(edit.sum()),
            "bulge_threshold_rel": params.bulge_threshold,
            "bulge_threshold": params.bulge_threshold * spacing if params.bulge_threshold > 0 else None,
            "vertices": int(len(mesh.V)), "interpolated": int(region.sum()), "variants": {}}
@@ -229,11 +271,13 @@ def run(inputs: Inputs, params: CompleteParams, out: Path) -> None:
     for name, var in variants.items():
         d = out / name
         d.mkdir()
-        vert = {"interpolated": var.region.astype(np.uint8)} if var.region is not None else None
+        vert = {"interpolated": region.astype(np.uint8)} if var.region is not None else None
         write_ply(d / "complete.ply", var.V, var.F, vertex=vert, float64=True)
         entry = {"variant": name, "k": params.k if name in ("ours", "direct") else None,
                  "seconds": var.seconds, "vertices": int(len(var.V)), "faces": int(len(var.F)),
-                 "watertight_manifold": bool(is_watertight_manifold(var.F, len(var.V)))}
+                 "watertight_manifold": bool(is_watertight_manifold(var.F, len(var.V))),
+                 "surface": surface_report(var.V, var.F, params.self_intersections),
+                 "untangled": var.untangled}
         if name == "ours":
             entry.update(threshold=log["bulge_threshold"], reset=int(len(var.reset)), reset_vertices=var.reset.tolist(),
                          max_anchor_move_rel=float(np.abs(var.V[~region] - mesh.V[~region]).max() / diag))
