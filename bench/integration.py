@@ -21,6 +21,20 @@ fits time ~ pixels^p per solver on the person.
 
     .venv/bin/python -m bench.integration [--data DIR] [--sizes 256,512,1024] [--repeat 3]
                                           [--skip-person] [--skip-diligent] [--name integration]
+    .venv/bin/python -m bench.integration --icon [--icon-solvers amg,cg-jacobi-c] [--name integration_icon]
+
+``--icon`` (instead of the above): the front + back maps of the 8 bundled people at 512^2 as an
+image-format tool writes them (ICON / ECON ``normal_F`` / ``normal_B``): rendered at 2x,
+``(n + 1) / 2`` on black averaged over each pixel's 2 x 2 footprint (the anti-aliased rim),
+quantised to 8 bits, decoded as ``v / 255 * 2 - 1`` and **not** renormalised, mask = any
+coverage; against the float maps of the 512^2 render. Methods: ``float``; ``8bit`` (the default
+``rim_tol``: the rim left out); ``8bit-rim`` (``rim_tol=0``: the rim integrated, as before);
+``quantised`` (the float maps quantised to 8 bits, no blend, float mask: quantisation alone).
+Depth error: offset-aligned MADE against the 512^2 render's depth, in pixels, over the pixels
+both the render and the method cover. Integrated as the depth stage does (front map, negated back
+map, one integrator). Records per (person, method, solver): seconds (best of ``--repeat``,
+methods interleaved), IRLS iterations, CG iterations, pixels left out as rim, MADE; prints the
+totals and the 8-bit / float time ratio per solver.
 """
 from __future__ import annotations
 
@@ -71,6 +85,68 @@ def person(size: int):
     return render(mesh.V, mesh.F, cam), cam
 
 
+PEOPLE = ("p00_skirt", "p01_dress", "p02_trousers", "p03_across", "p04_hips", "p05_walk_skirt", "p06_dress_top",
+          "p07_random")
+
+
+def icon_maps(name: str, size: int = 512):
+    """Float and ICON-style 8-bit maps of a bundled person (see the module docstring, ``--icon``).
+
+    Returns (render at size, camera, {"8bit": (front, back, mask), "quantised": (...)}).
+    """
+    from pipeline.camera import Camera
+    from pipeline.io import load_mesh
+    from stages.common.render import Renderer
+
+    mesh = load_mesh(ROOT / f"data/synthetic/meshes/{name}.ply")
+    r = Renderer(mesh.V, mesh.F)
+    cam = Camera.look_from_front(size, size, mesh.V.min(0), mesh.V.max(0))
+    R = r.render(cam)
+    R2 = r.render(Camera.look_from_front(2 * size, 2 * size, mesh.V.min(0), mesh.V.max(0)))
+
+    def image_format(n2, m2):
+        img = np.where(m2[..., None], (n2 + 1.0) * 0.5, 0.0).reshape(size, 2, size, 2, 3).mean(axis=(1, 3))
+        q = np.clip(np.round(img * 255.0), 0, 255).astype(np.uint8)
+        return q.astype(np.float32) / 255.0 * 2.0 - 1.0
+
+    cover = R2.mask.reshape(size, 2, size, 2).any(axis=(1, 3))
+    quant = lambda n: np.where(R.mask[..., None], np.round((n + 1.0) * 0.5 * 255.0) / 255.0 * 2.0 - 1.0, 0.0)  # noqa: E731
+    maps = {"8bit": (image_format(R2.normal_front, R2.mask), image_format(R2.normal_back, R2.mask), cover),
+            "quantised": (quant(R.normal_front), quant(R.normal_back), R.mask)}
+    return R, cam, maps
+
+
+def icon_bench(solvers: list[str], repeat: int, people=PEOPLE) -> list[dict]:
+    """The ``--icon`` records (see the module docstring)."""
+    from stages.depth import BilateralIntegrator, integrate_back
+
+    rec = []
+    for name in people:
+        R, cam, maps = icon_maps(name)
+        cases = {"float": (R.normal_front, R.normal_back, R.mask, None), "8bit": maps["8bit"] + (None,),
+                 "8bit-rim": maps["8bit"] + (0.0,), "quantised": maps["quantised"] + (None,)}
+        for solver in solvers:
+            def both(method):
+                nf, nb, mask, rim_tol = cases[method]
+                kw = dict(k=2.0, max_iter=100, tol=1e-4, nonpositive="clamp")
+                if rim_tol is not None:
+                    kw["rim_tol"] = rim_tol
+                integ = BilateralIntegrator(mask, pixel_size=cam.pixel_size)
+                return (integ.integrate(nf, solver=solver_for(solver), **kw),
+                        integrate_back(nb, mask, integrator=integ, pixel_size=cam.pixel_size,
+                                       solver=solver_for(solver), **kw))
+            runs = _timed(both, list(cases), repeat)
+            for method, (best, allt, (rf, rb)) in runs.items():
+                made = 0.5 * (made_offset(rf.depth, R.depth_front, R.mask) + made_offset(rb.depth, R.depth_back, R.mask))
+                rec.append(dict(case=name, method=method, solver=solver, pixels=2 * int(cases[method][2].sum()),
+                                iterations=rf.iterations + rb.iterations,
+                                linear_iterations=int(rf.linear_iterations.sum() + rb.linear_iterations.sum()),
+                                rim=rf.n_rim + rb.n_rim, clamped=rf.n_clamped + rb.n_clamped, seconds=best,
+                                seconds_all=allt, made_px=made / cam.pixel_size))
+                print(rec[-1], flush=True)
+    return rec
+
+
 def solver_for(method: str):
     """A fresh solver for a method name: a solver of ``stages.depth``, ``NAME@T`` for T threads."""
     from stages.depth import make_solver
@@ -106,8 +182,43 @@ def main() -> None:
     ap.add_argument("--repeat", type=int, default=3)
     ap.add_argument("--skip-person", action="store_true")
     ap.add_argument("--skip-diligent", action="store_true")
-    ap.add_argument("--name", default="integration", help="results file bench/results/<name>.json")
+    ap.add_argument("--name", default=None, help="results file bench/results/<name>.json (default integration, "
+                                                 "integration_icon with --icon)")
+    ap.add_argument("--icon", action="store_true", help="the 8-bit image-format maps of the bundled people instead")
+    ap.add_argument("--icon-solvers", default="amg,cg-jacobi-c")
     args = ap.parse_args()
+    if args.icon:
+        load_before = _loadavg()
+        solvers = args.icon_solvers.split(",")
+        for s in solvers:     # warm-up outside the timings
+            warm = np.zeros((32, 32, 3))
+            warm[..., 2] = 1.0
+            bilateral_integration(warm, np.ones((32, 32), bool), solver=solver_for(s))
+        rec = icon_bench(solvers, args.repeat)
+        load_after = _loadavg()
+        print_table(rec, ("case", "method", "solver", "iterations", "linear_iterations", "rim", "seconds", "made_px"),
+                    title=f"8-bit image-format maps against float maps, 512^2 (best of {args.repeat}; load "
+                          f"{load_before} -> {load_after})")
+        totals = {}
+        for r in rec:
+            t = totals.setdefault((r["solver"], r["method"]), {"seconds": 0.0, "iterations": 0, "linear_iterations": 0,
+                                                               "made_px": 0.0, "n": 0})
+            for k in ("seconds", "iterations", "linear_iterations", "made_px"):
+                t[k] += r[k]
+            t["n"] += 1
+        summary = []
+        for (solver, method), t in totals.items():
+            base = totals[(solver, "float")]["seconds"]
+            summary.append(dict(solver=solver, method=method, seconds=t["seconds"], ratio_to_float=t["seconds"] / base,
+                                iterations=t["iterations"], linear_iterations=t["linear_iterations"],
+                                mean_made_px=t["made_px"] / t["n"]))
+        print_table(summary, ("solver", "method", "seconds", "ratio_to_float", "iterations", "linear_iterations",
+                              "mean_made_px"), title="totals over the people")
+        write_results(args.name or "integration_icon", rec, extra={"summary": summary, "load_before": load_before,
+                                                                  "load_after": load_after,
+                                                                  "omp_num_threads": os.environ.get("OMP_NUM_THREADS")})
+        return
+    args.name = args.name or "integration"
     threads = os.environ.get("OMP_NUM_THREADS")
     load_before = _loadavg()
     rec = []

@@ -415,3 +415,25 @@ def test_prebuilt_structures_give_the_same_numbers():
                                                    gt_renderer=Renderer(V, F)))
     with pytest.raises(ValueError, match="one renderer per mesh"):
         pictures.error_maps(V, F, err, (cams[0], cams[2]), renderers=[r, r])
+
+
+@pytest.mark.parametrize("case", ["random", "lattice", "duplicates", "far"])
+def test_grid_neighbours_are_the_kd_trees(distance_kernel, case):
+    from scipy.spatial import cKDTree
+
+    D = distance_kernel
+    rng = np.random.default_rng(7)
+    if case == "lattice":     # exact ties everywhere: the k-d tree's answer is taken there
+        g = np.arange(12, dtype=float)
+        V = np.stack(np.meshgrid(g, g, g[:3]), -1).reshape(-1, 3)
+        P = V[rng.choice(len(V), 300)] + rng.choice([0.0, 0.5], size=(300, 3))
+    else:
+        V = rng.normal(size=(3000, 3)) * [1.0, 0.5, 0.05]       # a flattened cloud
+        if case == "duplicates":
+            V = np.vstack([V, V[:500]])
+        P = rng.normal(size=(2000, 3)) * (8.0 if case == "far" else 1.0)
+    for k in (1, 4, 7):
+        got = D.nearest_vertices(P, V, k, lib=D.load())
+        d_kd, i_kd = cKDTree(V).query(P, k=k)
+        i_kd = np.asarray(i_kd).reshape(len(P), k)
+        assert np.array_equal(np.sort(got, 1), np.sort(i_kd, 1)), (case, k)

@@ -259,8 +259,9 @@ class Renderer:
         face[np.asarray(res["geomID"]) < 0] = -1
         return face, res["u"], res["v"], res["tfar"]
 
-    def _cast(self, o: np.ndarray, d: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """First hits of world rays ``o + t d`` (d need not be unit).
+    def _cast(self, o: np.ndarray, d: np.ndarray, refine: bool = True) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """First hits of world rays ``o + t d`` (d need not be unit); ``refine=False`` leaves t as
+        embree gives it (float32 accuracy), for callers that need the hit triangle only.
 
         Returns
         -------
@@ -276,6 +277,8 @@ class Renderer:
         u = np.asarray(u, np.float64)
         v = np.asarray(v, np.float64)
         t = np.asarray(tfar, np.float64) / self._scale
+        if not refine:
+            return face, t, np.stack([1.0 - u - v, u, v], axis=1)
         # refine t in float64 on the plane of the hit triangle (embree's float32 t is ~1e-5 off)
         k = np.flatnonzero(face >= 0)
         n = self.face_normals[face[k]]
@@ -297,7 +300,6 @@ class Renderer:
         ``world_to_camera`` (A, b). Every quantity is computed per ray, so a ray gets the same
         numbers whichever others are cast with it.
         """
-        o, d = camera.rays()
         T = camera.T
         A, b = T[:3, :3], T[:3, 3]
         Ainv = np.linalg.inv(A)
@@ -306,39 +308,50 @@ class Renderer:
         ext = float(np.linalg.norm(hi - lo)) + 1e-9
         if camera.projection == "orthographic":
             # embree casts in float32 on the mesh scaled to ~100 units: 1e-4 of the extent is
-            # thousands of times its rounding, so no ray outside the margin can hit
+            # thousands of times its rounding, so no ray outside the margin can hit. The pixels
+            # within it form a rectangle (x grows with u, y falls with v); their rays are those of
+            # Camera.rays(), the same numbers (pixel_xy's expressions, one pixel at a time)
             pad = 1e-4 * ext
-            x, y = o[:, 0], o[:, 1]
-            pix = np.flatnonzero((x >= lo[0] - pad) & (x <= hi[0] + pad) & (y >= lo[1] - pad) & (y <= hi[1] + pad))
-            o, d = o[pix], d[pix]
+            H, W, s = camera.height, camera.width, camera.pixel_size
+            x = camera.center[0] + (np.arange(W, dtype=np.float64) - (W - 1) / 2) * s
+            y = camera.center[1] - (np.arange(H, dtype=np.float64) - (H - 1) / 2) * s
+            us = np.flatnonzero((x >= lo[0] - pad) & (x <= hi[0] + pad))
+            vs = np.flatnonzero((y >= lo[1] - pad) & (y <= hi[1] + pad))
+            pix = (vs[:, None] * W + us[None, :]).ravel()
+            o = np.stack([np.tile(x[us], len(vs)), np.repeat(y[vs], len(us)), np.full(len(pix), 1e3)], axis=1)
+            d = np.broadcast_to(np.array([0.0, 0.0, -1.0]), (len(pix), 3))
             oc_f = o.copy()
             oc_f[:, 2] = hi[2] + 0.01 * ext
             oc_b = o.copy()
             oc_b[:, 2] = lo[2] - 0.01 * ext
             ow_f = _mul(oc_f - b, Ainv)
             ow_b = ow_f + (oc_b[0, 2] - oc_f[0, 2]) * Ainv[:, 2][None, :] if len(pix) else ow_f.copy()
+            dw = np.broadcast_to(_mul(d[:1], Ainv), d.shape)   # the same direction for every ray
         else:
+            o, d = camera.rays()
             pix = np.arange(len(o))
             far = float(np.linalg.norm(Vc, axis=1).max()) + 0.01 * ext
             oc_f = o
             oc_b = o + far * d
             ow_f = np.broadcast_to(_mul(oc_f[:1] - b, Ainv), o.shape)
             ow_b = _mul(oc_b - b, Ainv)
-        return dict(pix=pix, oc_f=oc_f, oc_b=oc_b, dc=d, ow_f=ow_f, ow_b=ow_b, dw=_mul(d, Ainv), Ainv=Ainv)
+            dw = _mul(d, Ainv)
+        return dict(pix=pix, oc_f=oc_f, oc_b=oc_b, dc=d, ow_f=ow_f, ow_b=ow_b, dw=dw, Ainv=Ainv)
 
-    def _hits(self, camera: Camera) -> tuple[dict[str, np.ndarray], dict[str, tuple], np.ndarray]:
+    def _hits(self, camera: Camera, need_t: bool = True) -> tuple[dict[str, np.ndarray], dict[str, tuple], np.ndarray]:
         """Rays, both casts of the pixels hit from both sides, and those pixels' flat indices.
 
         The forward cast runs over the rays of :meth:`_rays`, the reversed cast only over the
         rays the forward one hit (a pixel is in the mask when both hit). Returns
         ``(rays, {"front": (face, t, w), "back": (face, t, w)}, idx)``, the casts restricted to
         the rays of the mask (``rays`` restricted to them too) and ``idx`` their flat pixel indices.
+        ``need_t=False``: the ray parameters are left unrefined (embree's float32; for normals only).
         """
         R = self._rays(camera)
         dw = R["dw"]
-        f_face, f_t, f_w = self._cast(R["ow_f"], dw)
+        f_face, f_t, f_w = self._cast(R["ow_f"], dw, need_t)
         j = np.flatnonzero(f_face >= 0)
-        b_face, b_t, b_w = self._cast(np.ascontiguousarray(R["ow_b"][j]), -dw[j])
+        b_face, b_t, b_w = self._cast(np.ascontiguousarray(R["ow_b"][j]), -dw[j], need_t)
         k = np.flatnonzero(b_face >= 0)
         sel = j[k]
         casts = {"front": (f_face[sel], f_t[sel], f_w[sel]), "back": (b_face[k], b_t[k], b_w[k])}
@@ -396,7 +409,7 @@ class Renderer:
 
     def front_hits(self, camera: Camera, smooth: bool = True) -> Hits:
         """The front hits of the pixels of the mask (see :class:`Hits`), without the maps of :meth:`render`."""
-        R, casts, idx = self._hits(camera)
+        R, casts, idx = self._hits(camera, need_t=False)
         face, _, w = casts["front"]
         return Hits(pixels=idx, face=face, bary=w, normal=self._normals(face, w, R["Ainv"], smooth))
 

@@ -22,6 +22,9 @@
  *                  nearest triangle); ties go to the smallest triangle index, so the answer
  *                  does not depend on the traversal order.
  *
+ * grid_cells(), grid_knn(): the k nearest vertices of each point by a uniform grid (for the fan
+ * search; distance.nearest_vertices checks ties against the k-d tree).
+ *
  * Every function is pure: arrays in, arrays out, no allocation that outlives the call.
  */
 #include <math.h>
@@ -320,4 +323,100 @@ int bvh_nearest(int64_t n, const double *P, const double *T, const double *lo, c
         d2[i] = best;
     }
     return status;
+}
+
+/* ------------------------------------------------------------------ k nearest vertices */
+/* A uniform grid over the n points V: cells of side h over their box (at most ~2 points per cell
+ * on average), points bucketed by cell (cell_start (ncell + 1,), cell_pts (n,)). grid_knn finds,
+ * for each query, its k + 1 nearest points by rings of cells around the query's cell (a ring at
+ * Chebyshev distance r is only reached while the (k + 1)-th best squared distance exceeds the
+ * squared distance (r - 1) h to it), keeping the k + 1 best in order (ties: the smaller index
+ * first). Squared distances are summed in order, (dx^2 + dy^2) + dz^2. */
+int64_t grid_cells(int64_t n, const double *V, double h, const double *lo, const int64_t *dims,
+                   int64_t *cell_start, int64_t *cell_pts) {
+    int64_t nx = dims[0], ny = dims[1], nz = dims[2], ncell = nx * ny * nz;
+    int64_t *cell = (int64_t *)malloc((size_t)(n > 0 ? n : 1) * sizeof(int64_t));
+    if (!cell) return -1;
+    for (int64_t c = 0; c <= ncell; c++) cell_start[c] = 0;
+    for (int64_t i = 0; i < n; i++) {
+        int64_t ix = (int64_t)((V[3 * i] - lo[0]) / h), iy = (int64_t)((V[3 * i + 1] - lo[1]) / h),
+                iz = (int64_t)((V[3 * i + 2] - lo[2]) / h);
+        ix = ix < 0 ? 0 : (ix >= nx ? nx - 1 : ix);
+        iy = iy < 0 ? 0 : (iy >= ny ? ny - 1 : iy);
+        iz = iz < 0 ? 0 : (iz >= nz ? nz - 1 : iz);
+        cell[i] = (iz * ny + iy) * nx + ix;
+        cell_start[cell[i] + 1]++;
+    }
+    for (int64_t c = 0; c < ncell; c++) cell_start[c + 1] += cell_start[c];
+    int64_t *fill = (int64_t *)malloc((size_t)(ncell > 0 ? ncell : 1) * sizeof(int64_t));
+    if (!fill) { free(cell); return -1; }
+    for (int64_t c = 0; c < ncell; c++) fill[c] = cell_start[c];
+    for (int64_t i = 0; i < n; i++) cell_pts[fill[cell[i]]++] = i;     /* increasing index per cell */
+    free(fill);
+    free(cell);
+    return 0;
+}
+
+static inline void keep_best(int64_t kk, double *bd, int64_t *bi, double d, int64_t i) {
+    /* insert (d, i) into the sorted best list (bd ascending, ties by index) if it belongs there */
+    if (d > bd[kk - 1] || (d == bd[kk - 1] && i > bi[kk - 1])) return;
+    int64_t j = kk - 1;
+    while (j > 0 && (bd[j - 1] > d || (bd[j - 1] == d && bi[j - 1] > i))) {
+        bd[j] = bd[j - 1];
+        bi[j] = bi[j - 1];
+        j--;
+    }
+    bd[j] = d;
+    bi[j] = i;
+}
+
+/* m queries Q; out_i (m, kk), out_d (m, kk) squared distances, kk <= 64 and <= n */
+int grid_knn(int64_t m, const double *Q, int64_t n, const double *V, double h, const double *lo,
+             const int64_t *dims, const int64_t *cell_start, const int64_t *cell_pts, int64_t kk,
+             int64_t *out_i, double *out_d) {
+    if (kk > 64 || kk > n || kk < 1) return -1;
+    int64_t nx = dims[0], ny = dims[1], nz = dims[2];
+    int64_t rmax = nx > ny ? nx : ny;
+    rmax = rmax > nz ? rmax : nz;
+    for (int64_t q = 0; q < m; q++) {
+        const double *p = Q + 3 * q;
+        double bd[64];
+        int64_t bi[64];
+        for (int64_t j = 0; j < kk; j++) { bd[j] = INFINITY; bi[j] = INT64_MAX; }
+        double fx = (p[0] - lo[0]) / h, fy = (p[1] - lo[1]) / h, fz = (p[2] - lo[2]) / h;
+        int64_t cx = (int64_t)floor(fx), cy = (int64_t)floor(fy), cz = (int64_t)floor(fz);
+        /* distance from the query to the grid box (0 inside): rings are counted from the nearest cell */
+        int64_t ox = cx < 0 ? 0 : (cx >= nx ? nx - 1 : cx), oy = cy < 0 ? 0 : (cy >= ny ? ny - 1 : cy),
+                oz = cz < 0 ? 0 : (cz >= nz ? nz - 1 : cz);
+        for (int64_t r = 0; r <= rmax; r++) {
+            /* every point in ring r lies at least (r - 1) h from the query, minus the query's offset
+             * from its (clamped) cell, which is at most one cell: use (r - 1) h as the bound */
+            if (r >= 2) {
+                double bound = (double)(r - 1) * h;
+                if (bound * bound > bd[kk - 1]) break;
+            }
+            for (int64_t iz = oz - r; iz <= oz + r; iz++) {
+                if (iz < 0 || iz >= nz) continue;
+                for (int64_t iy = oy - r; iy <= oy + r; iy++) {
+                    if (iy < 0 || iy >= ny) continue;
+                    int edge = (iz == oz - r || iz == oz + r || iy == oy - r || iy == oy + r);
+                    for (int64_t ix = ox - r; ix <= ox + r; ix += (edge ? 1 : 2 * r > 0 ? 2 * r : 1)) {
+                        if (ix < 0 || ix >= nx) continue;
+                        int64_t c = (iz * ny + iy) * nx + ix;
+                        for (int64_t s = cell_start[c]; s < cell_start[c + 1]; s++) {
+                            int64_t i = cell_pts[s];
+                            double e0 = p[0] - V[3 * i], e1 = p[1] - V[3 * i + 1], e2 = p[2] - V[3 * i + 2];
+                            keep_best(kk, bd, bi, (e0 * e0 + e1 * e1) + e2 * e2, i);
+                        }
+                        if (r == 0) break;
+                    }
+                }
+            }
+        }
+        for (int64_t j = 0; j < kk; j++) {
+            out_i[q * kk + j] = bi[j];
+            out_d[q * kk + j] = bd[j];
+        }
+    }
+    return 0;
 }

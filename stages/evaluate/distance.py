@@ -57,6 +57,10 @@ def load():
         lib.bvh_build.restype = i64
         lib.bvh_nearest.argtypes = [i64] + [P] * 10
         lib.bvh_nearest.restype = ctypes.c_int
+        lib.grid_cells.argtypes = [i64, P, ctypes.c_double, P, P, P, P]
+        lib.grid_cells.restype = i64
+        lib.grid_knn.argtypes = [i64, P, i64, P, ctypes.c_double, P, P, P, P, i64, P, P]
+        lib.grid_knn.restype = ctypes.c_int
     _state["lib"] = lib
     return lib
 
@@ -456,27 +460,63 @@ def ring_distance(P: np.ndarray, V: np.ndarray, F: np.ndarray, k: int = 4, kerne
     order = np.argsort(F.ravel(), kind="stable")
     fan_idx = order // 3
     counts = np.bincount(F.ravel(), minlength=len(V))
-    if tree is None:
-        tree = cKDTree(V)
-    elif tree.n != len(V):
+    if tree is not None and tree.n != len(V):
         raise ValueError(f"tree must be the k-d tree of V ({len(V)} points), got one of {tree.n}")
     if lib is None:
-        return _ring_distance_numpy(P, V, F, k, tree, fan_idx, counts)
+        return _ring_distance_numpy(P, V, F, k, cKDTree(V) if tree is None else tree, fan_idx, counts)
     fan_ptr = np.zeros(len(V) + 1, np.int64)
     np.cumsum(counts, out=fan_ptr[1:])
-    out = np.empty(len(P))
-    block = 1 << 16
     Fc = np.ascontiguousarray(F)
     stamp = np.empty(len(F), np.int64)
-    for s in range(0, len(P), block):
-        Pb = np.ascontiguousarray(P[s:s + block])
-        _, nn = tree.query(Pb, k=k)
-        nn = np.ascontiguousarray(np.asarray(nn, np.int64).reshape(len(Pb), k))
-        d2 = np.empty(len(Pb))
-        lib.ring_min_d2(len(Pb), _ptr(Pb), _ptr(V), _ptr(Fc), k, _ptr(nn), _ptr(fan_ptr), _ptr(fan_idx), _ptr(stamp),
-                        len(F), _ptr(d2))
-        out[s:s + block] = np.sqrt(d2)
-    return out
+    P = np.ascontiguousarray(P)
+    nn = np.ascontiguousarray(nearest_vertices(P, V, k, tree, lib))
+    d2 = np.empty(len(P))
+    lib.ring_min_d2(len(P), _ptr(P), _ptr(V), _ptr(Fc), k, _ptr(nn), _ptr(fan_ptr), _ptr(fan_idx), _ptr(stamp),
+                    len(F), _ptr(d2))
+    return np.sqrt(d2)
+
+
+def nearest_vertices(P: np.ndarray, V: np.ndarray, k: int, tree=None, lib=None) -> np.ndarray:
+    """(n, k) int64: the k nearest points of V to each point of P, as ``cKDTree(V).query(P, k)``.
+
+    With the compiled kernel: a uniform grid search (``distance.c``, ``grid_knn``) for the k + 1
+    nearest; where the k-th and the (k+1)-th are closer than a relative 1e-9 (a tie, or too near
+    one to tell), that point's neighbours come from the k-d tree instead, so the *set* of k
+    neighbours is always the k-d tree's (their order may differ; the fan search does not depend
+    on it). Without it: the k-d tree (``tree``, or one built here).
+    """
+    from scipy.spatial import cKDTree
+
+    n = len(V)
+    if lib is None or k + 1 > n or k + 1 > 64 or len(P) == 0:
+        tree = cKDTree(V) if tree is None else tree
+        return np.asarray(tree.query(P, k=k)[1], np.int64).reshape(len(P), k)
+    V = np.ascontiguousarray(V)
+    P = np.ascontiguousarray(P)
+    lo = V.min(0)
+    ext = np.maximum(V.max(0) - lo, 1e-12)
+    h = float(max(np.prod(ext) / n, 1e-300) ** (1.0 / 3.0)) / 3.0   # points on a surface: ~1-5 per cell
+    h = max(h, float(ext.max()) / 1024.0)          # at most 1024 cells along the longest side
+    dims = np.maximum(1, np.ceil(ext / h).astype(np.int64))
+    while int(np.prod(dims)) > 8 * n + 1024:       # flat or thin point sets: coarser cells
+        h *= 2.0
+        dims = np.maximum(1, np.ceil(ext / h).astype(np.int64))
+    cell_start = np.empty(int(np.prod(dims)) + 1, np.int64)
+    cell_pts = np.empty(n, np.int64)
+    if lib.grid_cells(n, _ptr(V), h, _ptr(lo), _ptr(dims), _ptr(cell_start), _ptr(cell_pts)) != 0:
+        raise MemoryError("no memory for the vertex grid")
+    kk = k + 1
+    idx = np.empty((len(P), kk), np.int64)
+    d2 = np.empty((len(P), kk))
+    if lib.grid_knn(len(P), _ptr(P), n, _ptr(V), h, _ptr(lo), _ptr(dims), _ptr(cell_start), _ptr(cell_pts), kk,
+                    _ptr(idx), _ptr(d2)) != 0:
+        raise ValueError(f"grid_knn refused k={k} for {n} points")
+    nn = idx[:, :k].copy()
+    near = ~(d2[:, k] - d2[:, k - 1] > 1e-9 * d2[:, k])
+    if near.any():
+        tree = cKDTree(V) if tree is None else tree
+        nn[near] = np.asarray(tree.query(P[near], k=k)[1], np.int64).reshape(-1, k)
+    return nn
 
 
 def _ring_distance_numpy(P, V, F, k, tree, fan_idx, counts) -> np.ndarray:
