@@ -222,3 +222,58 @@ def test_every_synthetic_person_closes(path):
     ok, vman, nc, genus, vol = topology(c.V, c.F)
     assert ok and vman and vol > 0
     assert nc >= 1 and sum(genus) == c.stats["boundary_loops"] - nc
+
+
+def test_zipper_matches_its_reference():
+    from stages.interpolate.strip import zipper, zipper_reference
+
+    rng = np.random.default_rng(0)
+    na, nb = rng.integers(1, 12, 60), rng.integers(1, 12, 60)
+    na[:3], nb[:3] = (1, 4, 7), (1, 4, 2)                   # equal counts give the regular grid
+    pair, ia, ib, adv = zipper(na, nb)
+    for e in range(60):
+        got = [("A" if a else "B", int(i), int(j)) for a, i, j in zip(adv[pair == e], ia[pair == e], ib[pair == e])]
+        assert got == zipper_reference(int(na[e]), int(nb[e]))
+        assert len(got) == na[e] + nb[e] + 2
+    assert zipper_reference(1, 1) == [("A", 0, 0), ("B", 1, 0), ("A", 1, 1), ("B", 2, 1)]
+
+
+def test_soft_thickness_is_a_smooth_increasing_floor():
+    from stages.interpolate.bridge import soft_thickness
+
+    g = np.linspace(-3.0, 10.0, 2001)
+    t = soft_thickness(g, 0.5)
+    assert np.all(t > 0.5) and np.all(np.diff(t) > 0)            # above the floor, strictly increasing
+    assert np.allclose(t[g > 6], g[g > 6], atol=0.5 * np.exp(-10))  # the gap itself where it is large
+
+
+def test_outward_normals_of_a_square_and_pinch_separation():
+    from stages.interpolate.bridge import separate_pinches, split_pinches
+    from stages.interpolate.strip import outward_normals
+
+    m = np.zeros((6, 6), bool)
+    m[1:5, 1:5] = True
+    T = grid_faces(m)
+    cam = Camera(width=6, height=6)
+    x, y = cam.pixel_xy()
+    P = np.stack([x.ravel(), y.ravel(), np.zeros(36)], 1)
+    src, dst = T.ravel(), T[:, [1, 2, 0]].ravel()
+    key = src * 36 + dst
+    bnd = ~np.isin(dst * 36 + src, key)
+    bs, bd = src[bnd], dst[bnd]
+    c = np.unique(bs)
+    n = outward_normals(P, bs, bd, c)
+    assert np.allclose(np.linalg.norm(n, axis=1), 1) and np.all(np.einsum("ij,ij->i", n, P[c, :2]) > 0)
+    # a pinch: two squares meeting at one pixel; its two copies move apart, nothing else moves
+    m = np.zeros((12, 12), bool)
+    m[1:6, 1:5] = True
+    m[5:10, 6:10] = True
+    m[5, 5] = True                       # the one pixel both blocks' triangles use
+    Tc, copy_of = split_pinches(grid_faces(m))
+    cam = Camera(width=12, height=12)
+    x, y = cam.pixel_xy()
+    P = np.stack([x.ravel(), y.ravel(), np.zeros(144)], 1)[copy_of]
+    Q = separate_pinches(P, Tc, copy_of, 0.2)
+    moved = np.nonzero(np.linalg.norm(Q - P, axis=1) > 0)[0]
+    assert len(moved) == 2 and np.all(copy_of[moved] == 5 * 12 + 5)
+    assert np.linalg.norm(Q[moved[0]] - Q[moved[1]]) > 0.1
