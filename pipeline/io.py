@@ -235,6 +235,25 @@ _PLY_NAMES = {"float": "f4", "float32": "f4", "double": "f8", "float64": "f8", "
               "int": "i4", "int32": "i4", "uint": "u4", "uint32": "u4"}
 
 
+QUALITY_FLAG = "interpolated"  # the vertex flag also written as the vertex ``quality`` scalar
+
+
+def with_quality(vertex: Mapping[str, np.ndarray] | None) -> dict[str, np.ndarray]:
+    """``vertex`` with ``quality`` (float32, 1.0 where the flag is set) right after the
+    :data:`QUALITY_FLAG` property, when that flag is given and no ``quality`` is.
+
+    MeshLab / pymeshlab and trimesh read a PLY vertex ``quality`` scalar; other custom
+    properties are dropped by most tools (pymeshlab, pyvista, open3d), so the interpolated set
+    *p* stays visible there. The project's reader returns both properties.
+    """
+    out: dict[str, np.ndarray] = {}
+    for name, arr in (vertex or {}).items():
+        out[name] = arr
+        if name == QUALITY_FLAG and "quality" not in (vertex or {}):
+            out["quality"] = (np.asarray(arr) > 0).astype(np.float32)
+    return out
+
+
 def write_ply(path: str | Path, V: np.ndarray, F: np.ndarray, vertex: Mapping[str, np.ndarray] | None = None,
               colors: np.ndarray | None = None, float64: bool = False) -> None:
     """Write a binary little-endian PLY with optional per-vertex properties and colours.
@@ -243,11 +262,13 @@ def write_ply(path: str | Path, V: np.ndarray, F: np.ndarray, vertex: Mapping[st
     ----------
     V : (n, 3) float
     F : (m, 3) int
-    vertex : name -> (n,) array, written as extra vertex properties (bool becomes uchar)
+    vertex : name -> (n,) array, written as extra vertex properties (bool becomes uchar); an
+        ``interpolated`` flag is also written as the vertex ``quality`` (:func:`with_quality`)
     colors : (n, 3) uint8, written as red/green/blue
     float64 : write coordinates as double (default float32, as DESIGN §2 allows)
     """
     path = Path(path)
+    vertex = with_quality(vertex)
     V = np.asarray(V)
     F = np.asarray(F)
     n = len(V)
