@@ -70,8 +70,8 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("-j", "--jobs", type=int, default=1,
                    help="parallel task processes (local), or LocalCluster workers (local-cluster)")
     r.add_argument("--executor", choices=EXECUTORS, default=os.environ.get("SPECTRAL_EXECUTOR", "local"),
-                   help="where tasks run: local processes (default), a Dask LocalCluster here, or the Dask "
-                        "cluster of --scheduler (needs the [dask] extra)")
+                   help="where tasks run: local processes (default, or $SPECTRAL_EXECUTOR), a Dask LocalCluster "
+                        "here, or the Dask cluster of --scheduler (needs the [dask] extra)")
     r.add_argument("--scheduler", default=os.environ.get("SPECTRAL_SCHEDULER"), metavar="tcp://HOST:PORT",
                    help="the `dask scheduler` of --executor dask (default: $SPECTRAL_SCHEDULER)")
     r.add_argument("--task-threads", type=int, default=None, metavar="T",

@@ -179,10 +179,10 @@ def _child_main(argv: list[str]) -> None:
                                        f"({type(exc).__name__}: {exc})"}))
         return
     if why:
-        conn.send(("failed", {"error": f"{task.id}: the key this worker computes differs from the client's "
-                                       f"({why}; worker -> client): install the same code, data and parameter "
-                                       f"files on every "
-                                       f"worker ({os.environ.get(WORKER_ENV, '?')})"}))
+        where = os.environ.get(WORKER_ENV, "?")
+        conn.send(("failed", {"error": f"the key the worker {where} computes differs from the client's ({why}; "
+                                       "worker -> client): install the same code, data and parameter files on "
+                                       "every worker, and do not edit the code during a run"}))
         return
     _child(stage, params, task, dirs, cache_root, dataset, log_path, conn, int(argv[1]))
 
