@@ -26,6 +26,15 @@ Solvers (``make_solver(name)``):
     Python loop ~360-430 us: one scipy CSR product ~150 us plus eight numpy passes), ~105 us with
     two, i.e. 1.9-2.2x faster than the baseline end to end on one thread and 2.6-4.6x on two
     (``bench/integration.py``), not more.
+    Measured again for issue 15 (one bear system, 428 CG iterations, one thread, loaded machine):
+    the kernel takes 2.2 ns per row and iteration while its arrays fit in the 2 MB L2 cache (1-5k
+    rows), 3.0 at 20k, 3.6-4.5 at 40-46k (DiLiGenT) and 6.2 at 128k rows: bound by the memory
+    behind L2. Tried and not kept: 8 independent partial sums per dot product with vectorisable
+    passes (4.1-5.4 ns, no gain: the single running sums were not the limit); an AVX-512 build
+    (-march=native, 3.8 against 3.7); float32 matrix coefficients (3.9 against 3.6, and the
+    iterate moves by 1e-5 relative); the p update fused into the matrix product (a look-ahead
+    along the rows, neighbours of other threads recomputed: 7-9 ns). The kernel is 69 % of the
+    4 DiLiGenT objects' time (4.45 of 6.41 s, cProfile), so even a free rest would give 1.44x.
 ``amg``  (the default)
     Conjugate gradients preconditioned by one symmetric V-cycle of smoothed-aggregation
     algebraic multigrid (pyamg; symmetric Gauss-Seidel smoothing, so the preconditioner is
