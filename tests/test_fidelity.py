@@ -229,3 +229,26 @@ def test_closed_outputs_have_no_self_intersections(tmp_path):
     for name in ("ours", "linear", "direct", "poisson"):
         s = cj["variants"][name]["surface"]
         assert s["self_intersecting_faces"] == 0 and s["watertight"] and s["components"] == 1, (name, s)
+
+
+def test_perspective_sphere_stays_where_it_is_and_closes_cleanly():
+    """A perspective camera's origin is the eye: without a prior the fit keeps the front's depth
+    (no box centring), puts the back against it, and the closed surface is clean."""
+    from stages.interpolate.bridge import close_holed
+    from stages.interpolate.stage import holed_to_maps
+
+    n = 96
+    cam = Camera(width=n, height=n, projection="perspective", K=((100.0, 0, 47.5), (0, 100.0, 47.5), (0, 0, 1)))
+    v, u = np.mgrid[0:n, 0:n].astype(float)
+    d = np.stack([(u - 47.5) / 100, -(v - 47.5) / 100, -np.ones_like(u)])
+    c = np.array([0.0, 0.0, -3.0])[:, None, None]
+    dd, b = (d ** 2).sum(0), (d * c).sum(0)
+    disc = b ** 2 - dd * ((c ** 2).sum() - 0.8 ** 2)
+    root = np.sqrt(np.where(disc > 0, disc, np.nan))
+    near, far = (b - root) / dd, (b + root) / dd                # distances along the axis (d_z = -1)
+    h = stitch(-near, -far + 0.3, cam, StitchParams())          # heights = -depth; the back off by 0.3
+    assert h.stats["anchor"]["center"] == "none"
+    mp = holed_to_maps(h.V, h.F, h.side, h.pix // n, h.pix % n, (n, n))
+    cl = close_holed(mp.height_front, mp.height_back, mp.faces_front, mp.faces_back, cam)
+    assert surface_report(cl.V, cl.F)["self_intersecting_faces"] == 0
+    assert np.abs(np.linalg.norm(cl.V - [0.0, 0.0, -3.0], axis=1) - 0.8).max() < 0.03 * 0.8

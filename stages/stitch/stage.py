@@ -58,7 +58,8 @@ class StitchParams:
     fit_prior, fit_contact : weight of one prior residual and of one contact residual against
         one silhouette residual (anchor "fit").
     fit_center : without a body prior, "box" (the z range centred on 0, as prepare frames the
-        subject) or "none" (the largest front region keeps the depth stage's offset).
+        subject for an orthographic camera) or "none" (the largest front region keeps the depth
+        stage's offset; always so for a perspective camera, whose origin is the eye).
     fit_rim_slope : a contour pixel couples front and back only where one of the surfaces falls
         towards it faster than this (pixels per pixel): a rim; where both still face the camera
         it is a wall (a sole, a hem seen edge-on), where front and back do not meet.
@@ -195,14 +196,16 @@ def fit_regions(hf: np.ndarray, hb: np.ndarray, camera: Camera, params: StitchPa
     fit = fit_offsets(hf, hb, rf.labels, rb.labels, rim.pix[turns], rim.rim_f[turns], rim.rim_b[turns], pix,
                       np.asarray(prior_front, np.float64) if have else None,
                       np.asarray(prior_back, np.float64) if have else None,
-                      w_prior=params.fit_prior, w_contact=params.fit_contact, center=params.fit_center)
+                      w_prior=params.fit_prior, w_contact=params.fit_contact,
+                      center=params.fit_center if camera.projection == "orthographic" else "none")
     hf2 = hf + np.where(rf.labels >= 0, fit.front[np.maximum(rf.labels, 0)], np.nan)
     hb2 = hb + np.where(rb.labels >= 0, fit.back[np.maximum(rb.labels, 0)], np.nan)
     comps = ([{"side": "front", "label": i, "pixels": int(n), "offset": float(o)}
               for i, (n, o) in enumerate(zip(rf.sizes, fit.front))]
              + [{"side": "back", "label": i, "pixels": int(n), "offset": float(o)}
                 for i, (n, o) in enumerate(zip(rb.sizes, fit.back))])
-    anchor = {"rule": "fit", "prior": bool(have), "center": params.fit_center if not have else "prior",
+    centre = params.fit_center if camera.projection == "orthographic" else "none"
+    anchor = {"rule": "fit", "prior": bool(have), "center": centre if not have else "prior",
               "regions_front": int(len(rf.sizes)), "regions_back": int(len(rb.sizes)),
               "steep_front": int(rf.steep.sum()), "steep_back": int(rb.steep.sum()),
               "rim_pixels": int(turns.sum()), "wall_pixels": int((~turns).sum()),
