@@ -166,14 +166,85 @@ def overhead_of(run: dict[str, Any]) -> float:
     return sum(d) / max(1, len(d))
 
 
+def _label(run: dict[str, Any]) -> str:
+    return f"{run['executor']} W={run['workers']}"
+
+
+def summarize(runs: list[dict[str, Any]], order: Sequence[str]) -> tuple[list[dict], list[dict], list[dict], dict]:
+    """The three tables of the benchmark from its runs (the first is local W=2).
+
+    Returns
+    -------
+    (measured, checks, projections, extra)
+        ``measured``: one record per run; ``checks``: the projection of every measured run from
+        the task times of each local run (basis), with its error; ``projections``: N samples on
+        W workers from the per-stage means of the basis with one task per worker (local W=1
+        when it ran: no second task of ours on the same cores); ``extra``: the per-stage means,
+        overheads and the slow-down of a task when two run at once here.
+    """
+    base = runs[0]
+    measured = [{"case": f"{r['samples']} people", "method": _label(r), "seconds": round(r["seconds"], 1),
+                 "startup_s": round(r["startup_s"], 1), "vs_local_W2": round(r["seconds"] / base["seconds"], 3),
+                 "overhead_per_task_s": round(overhead_of(r), 2), "load_before": r["load_before"],
+                 "load_after": r["load_after"]} for r in runs]
+    bases = [r for r in runs if r["executor"] == "local"]
+    checks = []
+    for b in bases:
+        chains = chains_of(b, order)
+        for r in runs:
+            predicted = project(chains, r["workers"], overhead_of(b))
+            checks.append({"case": f"{r['samples']} people", "method": f"{_label(r)} from {_label(b)}",
+                           "seconds": round(r["seconds"], 1), "projected_s": round(predicted, 1),
+                           "projection_error": round(predicted / r["seconds"] - 1.0, 3)})
+    alone = min(bases, key=lambda r: r["workers"])
+    chains = chains_of(alone, order)
+    mean_chain = [sum(c[i] for c in chains) / len(chains) for i in range(len(chains[0]))]
+    over = overhead_of(alone)
+    projections = []
+    for n in PROJECT_N:
+        for w in PROJECT_W:
+            t = project([mean_chain] * n, w, over)
+            projections.append({"case": f"{n} samples", "method": f"W={w} from {_label(alone)}",
+                                "seconds": round(t, 1), "hours": round(t / 3600.0, 2)})
+    walls = {_label(r): sum(float(t["wall_s"]) for t in r["tasks"]) for r in bases}
+    extra = {"stage_means_s": dict(zip(order, mean_chain)), "projection_basis": _label(alone),
+             "overhead_per_task_s": {_label(r): overhead_of(r) for r in runs},
+             "task_seconds_total": walls, "sample_seconds": sum(mean_chain)}
+    if len(bases) > 1:
+        extra["slowdown_two_at_once"] = walls[_label(base)] / walls[_label(alone)]
+    return measured, checks, projections, extra
+
+
+def report(runs: list[dict[str, Any]], order: Sequence[str]) -> None:
+    """Print the tables and write ``bench/results/scale.json``."""
+    measured, checks, projections, extra = summarize(runs, order)
+    print_table(measured, ["case", "method", "seconds", "startup_s", "vs_local_W2", "overhead_per_task_s",
+                           "load_before", "load_after"],
+                title=f"measured runs (BLAS threads per task: {_THREADS})")
+    print_table(checks, ["case", "method", "seconds", "projected_s", "projection_error"],
+                title="the projection checked: each run replayed from one local run's meta.json wall_s + overhead")
+    slow = extra.get("slowdown_two_at_once")
+    print_table(projections, ["case", "method", "seconds", "hours"],
+                title=f"projected: W workers each running one task like {extra['projection_basis']} here "
+                      f"(one sample = {extra['sample_seconds']:.1f} s of tasks)"
+                      + (f"; two tasks at once on this machine took {slow:.2f}x the task time" if slow else ""))
+    write_results("scale", measured + checks + projections,
+                  {**extra, "threads_per_task": int(_THREADS), "runs": runs, "quick": list(QUICK)})
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--samples", type=int, default=8, help="how many of the bundled people (default 8)")
     ap.add_argument("--no-w1", action="store_true", help="skip the W=1 run (the projection is then unchecked)")
+    ap.add_argument("--from-json", type=Path, default=None,
+                    help="print the tables again from the runs of an earlier scale.json (runs nothing)")
     args = ap.parse_args()
     from pipeline.stage import load_stages
 
     order = list(load_stages())
+    if args.from_json is not None:
+        report(json.loads(args.from_json.read_text())["runs"], order)
+        return
     root = Path(tempfile.mkdtemp(prefix="spectral-scale-"))
     runs = []
     try:
@@ -184,33 +255,7 @@ def main() -> None:
             print(f"   {runs[-1]['seconds']:.1f} s", flush=True)
     finally:
         shutil.rmtree(root, ignore_errors=True)
-    base = runs[0]
-    chains = chains_of(base, order)
-    over = overhead_of(base)
-    records = []
-    for r in runs:
-        predicted = project(chains, r["workers"], over)
-        records.append({"case": f"{r['samples']} people", "method": f"{r['executor']} W={r['workers']}",
-                        "seconds": round(r["seconds"], 1), "startup_s": round(r["startup_s"], 1),
-                        "vs_local_W2": round(r["seconds"] / base["seconds"], 3),
-                        "overhead_per_task_s": round(overhead_of(r), 2),
-                        "projected_s": round(predicted, 1),
-                        "projection_error": round(predicted / r["seconds"] - 1.0, 3),
-                        "load_before": r["load_before"], "load_after": r["load_after"]})
-    print_table(records, ["case", "method", "seconds", "startup_s", "vs_local_W2", "overhead_per_task_s",
-                          "projected_s", "projection_error", "load_before", "load_after"],
-                title=f"measured runs (BLAS threads per task: {_THREADS}; projection from local W=2's meta.json)")
-    mean_chain = [sum(c[i] for c in chains) / len(chains) for i in range(len(chains[0]))]
-    stage_means = dict(zip([st for st in order], mean_chain))
-    projections = [{"case": f"{n} samples", "method": f"W={w}", "seconds": round(project([mean_chain] * n, w, over), 1),
-                    "hours": round(project([mean_chain] * n, w, over) / 3600.0, 2)}
-                   for n in PROJECT_N for w in PROJECT_W]
-    print_table(projections, ["case", "method", "seconds", "hours"],
-                title=f"projected (per-stage means of local W=2 + {over:.2f} s per task; "
-                      f"one sample = {sum(mean_chain):.1f} s of tasks)")
-    write_results("scale", records + projections,
-                  {"stage_means_s": stage_means, "overhead_per_task_s": over, "threads_per_task": int(_THREADS),
-                   "runs": runs, "quick": list(QUICK)})
+    report(runs, order)
 
 
 if __name__ == "__main__":
