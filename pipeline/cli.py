@@ -172,17 +172,19 @@ def cmd_status(args: argparse.Namespace) -> int:
 
 
 def cmd_show(args: argparse.Namespace) -> int:
-    args.only = [args.sample]
+    args.only = [args.sample]          # a sample name or a file stem as written (Adapter.select)
     stages, params, adapter, plan, cache = _plan(args)
-    dirs = artifact_dirs(plan, cache, args.sample)
-    for t in plan.for_sample(args.sample):
-        if t.stage not in dirs:
-            print(f"# {t.stage}: not built ({t.reason})", file=sys.stderr)
-            continue
-        d = dirs[t.stage]
-        for f in sorted(d.rglob("*")):
-            if f.is_file():
-                print(f"{t.stage}/{f.relative_to(d)}\t{f}")
+    names = sorted({t.sample.name for t in plan.tasks.values()})
+    for name in names:
+        dirs = artifact_dirs(plan, cache, name)
+        for t in plan.for_sample(name):
+            if t.stage not in dirs:
+                print(f"# {t.stage}: not built ({t.reason})", file=sys.stderr)
+                continue
+            d = dirs[t.stage]
+            for f in sorted(d.rglob("*")):
+                if f.is_file():
+                    print((f"{name}:" if len(names) > 1 else "") + f"{t.stage}/{f.relative_to(d)}\t{f}")
     return 0
 
 

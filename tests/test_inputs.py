@@ -136,6 +136,8 @@ def test_cli_only_by_stem_and_separate_refs(tmp_path):
     r = cli("run", f"meshes:{tmp_path / 'x y'}", "--only", "my scan é")
     assert r.returncode == 0, r.stderr
     assert "a/my-scan-é" in r.stdout and "bob" not in r.stdout
+    r = cli("show", f"meshes:{tmp_path / 'x y'}", "my scan é")      # show takes the stem as written too
+    assert r.returncode == 0 and "a/meta.json" in r.stdout and "# a: not built" not in r.stderr, r.stdout + r.stderr
     r = cli("run", f"meshes:{tmp_path / 'x-y'}")
     assert r.returncode == 0, r.stderr
     refs = sorted(p.name for p in (tmp_path / "cache" / "refs").glob("*.json"))
