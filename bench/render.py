@@ -1,7 +1,9 @@
 """Benchmark of the renderer: a ~100k-face bumpy sphere, front + back maps at 512².
 
 Methods: ``two-cast`` (:class:`stages.common.render.Renderer`, one forward and one reversed
-first-hit cast per pixel; BVH build timed separately) against the baseline ``multi-hit``
+first-hit cast per pixel; BVH build timed separately), with Embree called by the compiled
+caller (``engine=direct``) and through embreex (``engine=embreex``), and ``normal image`` (the
+evaluation's front normals only, direct), against the baseline ``multi-hit``
 (:func:`stages.common.render.render_reference`, every hit along every ray). Accuracy: pixels
 whose mask differs and the largest depth difference between the two.
 
@@ -48,22 +50,33 @@ def main() -> None:
                 T[2, 3] = -4.0
                 cam = Camera(512, 512, projection="perspective", K=((900.0, 0, 255.5), (0, 900.0, 255.5), (0, 0, 1)),
                              world_to_camera=tuple(map(tuple, T.tolist())))
-            with Timer() as tb:
-                rend = Renderer(Vc, Fc)
-            rend.render(cam)  # warm-up
-            times = []
-            for _ in range(5):
-                with Timer() as t:
-                    r = rend.render(cam)
-                times.append(t.seconds)
+            runs = {}
+            for engine in ("direct", "embreex"):
+                with Timer() as tb:
+                    rend = Renderer(Vc, Fc, engine=engine)
+                    rend.render(cam)  # the first cast commits embreex's scene: part of the build
+                times, ntimes = [], []
+                for _ in range(5):
+                    with Timer() as t:
+                        r = rend.render(cam)
+                    times.append(t.seconds)
+                    with Timer() as t:
+                        rend.normal_image(cam)
+                    ntimes.append(t.seconds)
+                runs[engine] = (r, min(times), min(ntimes), tb.seconds)
             with Timer() as tr:
                 ref = render_reference(Vc, Fc, cam)
-            both_m = r.mask & ref.mask
-            dd = max(float(np.abs(r.depth_front - ref.depth_front)[both_m].max()),
-                     float(np.abs(r.depth_back - ref.depth_back)[both_m].max()))
-            base = dict(case=case, projection=proj, faces=len(Fc), resolution="512x512", pixels=int(r.mask.sum()))
-            records.append(dict(base, method="two-cast", seconds=min(times), build_seconds=tb.seconds,
-                                mask_mismatch_px=int((r.mask != ref.mask).sum()), max_depth_diff=dd))
+            base = dict(case=case, projection=proj, faces=len(Fc), resolution="512x512")
+            for engine, (r, sec, nsec, bsec) in runs.items():
+                both_m = r.mask & ref.mask
+                dd = max(float(np.abs(r.depth_front - ref.depth_front)[both_m].max()),
+                         float(np.abs(r.depth_back - ref.depth_back)[both_m].max()))
+                acc = dict(pixels=int(r.mask.sum()), mask_mismatch_px=int((r.mask != ref.mask).sum()), max_depth_diff=dd)
+                records.append(dict(base, method=f"two-cast ({engine})", seconds=sec, build_seconds=bsec, **acc))
+                records.append(dict(base, method=f"normal image ({engine})", seconds=nsec, build_seconds=bsec, **acc))
+            same = all(np.array_equal(getattr(runs["direct"][0], f), getattr(runs["embreex"][0], f), equal_nan=True)
+                       for f in ("mask", "face_front", "face_back", "depth_front", "depth_back"))
+            print(f"{case} {proj}: direct and embreex maps identical: {same}", flush=True)
             records.append(dict(base, method="multi-hit (baseline)", seconds=tr.seconds, build_seconds=None,
                                 mask_mismatch_px=0, max_depth_diff=0.0))
     print_table(records, ["case", "projection", "faces", "method", "seconds", "build_seconds", "pixels",
