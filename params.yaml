@@ -30,7 +30,7 @@ stitch:
   region_slope: 2.0
   region_min_pixels: 50
   fit_prior: 0.1
-  fit_contact: 0.01
+  fit_contact: 1.0
   fit_center: box
   fit_rim_slope: 0.5
   discontinuity: jump

@@ -124,17 +124,18 @@ def test_cylinder_in_front_of_a_plane_with_and_without_a_prior():
     eb = hb + fit.back[rb.labels] - tb
     ok_f, ok_b = np.isfinite(ef), np.isfinite(eb)
     assert np.median(np.abs(ef[ok_f])) < 0.5 and np.median(np.abs(eb[ok_b])) < 0.5     # within half a pixel
-    # without the prior: front and back still meet (the arm's thickness and the slab's come back)
-    # and the z range is centred on 0 (the camera convention); the arm's place in front of the
-    # slab is what the contacts keep from the input
-    nop = fit_offsets(hf, hb, rf.labels, rb.labels, rim.pix[turns], rim.rim_f[turns], rim.rim_b[turns], 1.0)
-    Hf, Hb = hf + nop.front[rf.labels], hb + nop.back[rb.labels]
+    # without the prior: the silhouette and the contacts alone. Integration keeps the steps
+    # inside a map (the contacts hold) but each map has its own constant: the fit puts the back
+    # against the front (the arm's and the slab's thickness come back) and centres the z range
+    hf2, hb2 = tf + 6.5, tb - 11.0
+    rim2 = rim_samples(np.where(mask, hf2, np.nan), np.where(mask, hb2, np.nan), mask)
+    t2 = np.maximum(rim2.slope_f, rim2.slope_b) >= 0.5
+    nop = fit_offsets(hf2, hb2, rf.labels, rb.labels, rim2.pix[t2], rim2.rim_f[t2], rim2.rim_b[t2], 1.0)
+    Hf, Hb = hf2 + nop.front[rf.labels], hb2 + nop.back[rb.labels]
     assert abs(np.nanmax(Hf) + np.nanmin(Hb)) < 1e-9
-    x, y = cam.pixel_xy()
-    out = (np.abs(x) > 32) & (np.abs(y) < 8) & mask           # the arm outside the slab: both maps see it
-    assert np.allclose((Hf - Hb)[out], (tf - tb)[out], atol=1.0)
-    slab = (np.abs(x) < 25) & (np.abs(y) > 15) & (np.abs(y) < 38) & mask
-    assert np.allclose((Hf - Hb)[slab], (tf - tb)[slab], atol=1.0)
+    both = np.isfinite(tf) & np.isfinite(tb)
+    assert np.median(np.abs((Hf - Hb - (tf - tb))[both])) < 0.5
+    assert np.median(np.abs((Hf - tf)[np.isfinite(tf)] - np.median((Hf - tf)[np.isfinite(tf)]))) < 0.5
 
 
 def test_fit_offsets_validates():

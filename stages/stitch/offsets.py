@@ -17,15 +17,16 @@ values (weighted) is minimised by iteratively reweighted least squares::
                 pixels do not count
     contact     (every grid edge between two regions of one map)
                 c[r1] - c[r2]                                              weight w_c
-                where nothing else speaks, a region keeps the step BiNI gave it (small weight)
+                a region keeps the step BiNI gave it unless the other evidence outweighs it
 
 Without a body prior nothing fixes the common constant of all offsets; it comes from the
 camera: ``prepare`` frames the subject's box centred on the camera-frame origin
 (:meth:`pipeline.camera.Camera.look_from_front`), so the front's highest and the back's lowest
 point are put symmetrically about z = 0 (``center="box"``).
 
-Each residual's weight is divided by max(|r|, delta) every iteration (delta: a pixel size), the
-usual IRLS for an L1 fit; a tiny ridge keeps the system regular when a region has no evidence.
+Each residual's weight is divided by max(|r|, delta) every iteration, the usual IRLS for an L1
+fit, with delta halved from a pixel size down to a hundredth of one; a tiny ridge keeps the
+system regular when a region has no evidence.
 """
 from __future__ import annotations
 
@@ -77,8 +78,8 @@ def region_contacts(labels: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 def fit_offsets(height_front: np.ndarray, height_back: np.ndarray, labels_front: np.ndarray,
                 labels_back: np.ndarray, rim_pixels: np.ndarray, rim_front: np.ndarray, rim_back: np.ndarray,
                 pixel: float, prior_front: np.ndarray | None = None, prior_back: np.ndarray | None = None,
-                w_silhouette: float = 1.0, w_prior: float = 0.1, w_contact: float = 0.01,
-                center: str = "box", iterations: int = 30) -> OffsetFit:
+                w_silhouette: float = 1.0, w_prior: float = 0.1, w_contact: float = 1.0,
+                center: str = "box", iterations: int = 60) -> OffsetFit:
     """Robust offsets of every region of both maps (module docstring).
 
     Parameters
@@ -87,7 +88,7 @@ def fit_offsets(height_front: np.ndarray, height_back: np.ndarray, labels_front:
     labels_front, labels_back : (H, W) int     regions (0..n-1, -1 outside), :func:`.regions.depth_regions`
     rim_pixels : (k,) int                      flat indices of the contour pixels of the common mask
     rim_front, rim_back : (k,) float           the maps' rim heights there (:func:`.align.rim_heights`)
-    pixel : float                              pixel footprint (the IRLS delta)
+    pixel : float                              pixel footprint (the scale of the IRLS floor)
     prior_front, prior_back : (H, W) float or None   the body prior's heights, NaN off the body
     w_silhouette, w_prior, w_contact : float   weight of one residual of each kind
     center : "box" or "none"                   without a prior: centre the z range on 0, or keep
@@ -153,15 +154,18 @@ def fit_offsets(height_front: np.ndarray, height_back: np.ndarray, labels_front:
     # gauge: a ridge towards 0 on every offset (tiny; with a prior the prior fixes the constant)
     ridge = 1e-6 * max(float(w0.sum()), 1.0) / n
     x = np.zeros(n)
-    delta = float(pixel)
     it = 0
     for it in range(1, iterations + 1):
+        # the floor under |r| shrinks from a pixel to a hundredth of one: a Huber fit first,
+        # then ever closer to the L1 fit (a fixed floor leaves a bias where one kind of
+        # evidence sits inside the floor and another outside it)
+        delta = float(pixel) * max(0.5 ** (it - 1), 0.01)
         r = A @ x - b
         w = w0 / np.maximum(np.abs(r), delta)
         AtW = A.T.multiply(w)
         N = (AtW @ A).toarray() + ridge * np.eye(n)
         x_new = np.linalg.solve(N, AtW @ b)
-        done = np.max(np.abs(x_new - x)) < 1e-3 * delta
+        done = delta <= 0.01 * pixel and np.max(np.abs(x_new - x)) < 1e-4 * pixel
         x = x_new
         if done:
             break

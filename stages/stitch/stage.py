@@ -56,7 +56,13 @@ class StitchParams:
         (anchor "fit"; regions are the calm cores grown over the steep pixels).
     region_min_pixels : smaller calm cores are grown over like steep pixels.
     fit_prior, fit_contact : weight of one prior residual and of one contact residual against
-        one silhouette residual (anchor "fit").
+        one silhouette residual (anchor "fit"). Mean |depth error| over the 8 bundled people
+        (GT renders), front / back mm: contact 0.01: 3.1 / 4.4 with the prior, 23.2 / 22.6
+        without; 0.3: 3.1 / 4.3 and 18.7 / 17.1; 1.0 (default): 3.3 / 4.2 and 13.0 / 11.6; 3.0:
+        4.1 / 4.7 and 8.6 / 10.1 (before this stage fitted regions: 8.1 / 15.6 and 81 / 89). The
+        silhouette coupling alone pulls a region whose contour is mostly a wall seen along its
+        length (the side of a foot: toes and heel 25 cm apart) onto the other map; the contacts
+        keep it where integration put it.
     fit_center : without a body prior, "box" (the z range centred on 0, as prepare frames the
         subject for an orthographic camera) or "none" (the largest front region keeps the depth
         stage's offset; always so for a perspective camera, whose origin is the eye).
@@ -75,7 +81,7 @@ class StitchParams:
     region_slope: float = 2.0
     region_min_pixels: int = 50
     fit_prior: float = 0.1
-    fit_contact: float = 0.01
+    fit_contact: float = 1.0
     fit_center: Literal["box", "none"] = "box"
     fit_rim_slope: float = 0.5
     discontinuity: Literal["jump", "weights", "both"] = "jump"
