@@ -379,13 +379,16 @@ def test_error_maps_colour_each_variant_by_its_error():
     zero, big = np.zeros(len(V)), np.full(len(V), 50.0)
     img = pictures.error_maps(V, F, [("a", V, F, zero, big), ("b", V, F, big, zero)], (cams[0], cams[2]),
                               clim_cm=5.0, tile=(40, 60))
-    assert img.shape == (4 * 60, 2 * 40, 3) and img.dtype == np.uint8
-    centre = lambda i, j: img[i * 60 + 20, j * 40 + 20].astype(int)  # noqa: E731  (on the box, above the bar)
+    ph = 60 + pictures.TITLE_BAND                                        # each panel: title band + render
+    assert img.shape == (4 * ph, 2 * 40, 3) and img.dtype == np.uint8
+    centre = lambda i, j: img[i * ph + pictures.TITLE_BAND + 20, j * 40 + 20].astype(int)  # noqa: E731
     assert np.all(img[0, 0] == 255)                                     # white background
     for i, j, low in ((0, 0, True), (1, 0, True), (2, 0, False), (3, 0, False), (0, 1, False), (2, 1, True)):
         c = centre(i, j)
         # viridis: 0 is dark purple (blue > green), the top of the scale yellow (red, green > blue)
         assert (c[2] > c[1]) if low else (c[0] > c[2] and c[1] > c[2]), (i, j, c)
+    band = img[:pictures.TITLE_BAND, :40]
+    assert (band < 128).any() and (img[pictures.TITLE_BAND:ph, :40] == 255).any()   # a title, above the render
     with pytest.raises(ValueError, match="at least one mesh"):
         pictures.error_maps(V, F, [], (cams[0], cams[2]))
 

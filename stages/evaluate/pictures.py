@@ -95,6 +95,19 @@ def colour_error(values_cm: np.ndarray, normal_z: np.ndarray, clim_cm: float) ->
     return np.clip(rgb * shade[:, None] * 255.0 + 0.5, 0, 255).astype(np.uint8)
 
 
+TITLE_BAND = 24      # pixels above each error panel for its title (cv2 scale 0.55: ~12 px letters)
+
+
+def _title(panel: np.ndarray, text: str, width: int) -> None:
+    """The panel's title in its top band, shrunk (down to 0.4) rather than cut when it is long."""
+    import cv2
+
+    scale = 0.55
+    while scale > 0.4 and cv2.getTextSize(text, cv2.FONT_HERSHEY_SIMPLEX, scale, 1)[0][0] > width - 8:
+        scale -= 0.05
+    _text(panel, text, (4, 17), scale, (0, 0, 0))
+
+
 def _viridis() -> np.ndarray:
     """(256, 3) uint8 RGB viridis (OpenCV's table: matplotlib's viridis rounded to 8 bits, the same
     numbers; cv2 is loaded anyway and matplotlib would add ~0.25 s of imports)."""
@@ -112,8 +125,8 @@ def _colour_bar(img: np.ndarray, clim_cm: float) -> None:
     img[y0:y1, x0:x1] = lut[None]
     for k, frac in enumerate((0.0, 0.5, 1.0)):
         x = int(x0 + frac * (x1 - x0)) - 12
-        _text(img, f"{frac * clim_cm:.1f}", (max(0, x), h - 8), 0.4, (0, 0, 0))
-    _text(img, "cm", (x1 + 4, y1), 0.4, (0, 0, 0))
+        _text(img, f"{frac * clim_cm:.1f}", (max(0, x), h - 6), 0.5, (0, 0, 0))
+    _text(img, "cm", (x1 + 4, y1), 0.5, (0, 0, 0))
 
 
 def error_maps(V_gt: np.ndarray, F_gt: np.ndarray,
@@ -136,7 +149,8 @@ def error_maps(V_gt: np.ndarray, F_gt: np.ndarray,
 
     Returns
     -------
-    (4 * height, len(meshes) * width, 3) uint8 RGB
+    (4 * (height + TITLE_BAND), len(meshes) * width, 3) uint8 RGB: each panel's title sits in a
+    white band above its render (readable at 100 %, never over the mesh)
     """
     from stages.common.render import Renderer
 
@@ -147,7 +161,8 @@ def error_maps(V_gt: np.ndarray, F_gt: np.ndarray,
     if renderers is not None and len(renderers) != len(meshes):
         raise ValueError(f"renderers must hold one renderer per mesh ({len(meshes)}), got {len(renderers)}")
     gt_hits = None
-    out = np.full((4 * th, len(meshes) * tw, 3), 255, np.uint8)
+    ph = th + TITLE_BAND
+    out = np.full((4 * ph, len(meshes) * tw, 3), 255, np.uint8)
     for j, (label, V, F, rec2gt, p2s) in enumerate(meshes):
         r = renderers[j] if renderers is not None else Renderer(V, F)
         rec_hits = [r.front_hits(c) for c in cams]
@@ -160,9 +175,9 @@ def error_maps(V_gt: np.ndarray, F_gt: np.ndarray,
             panel = np.full((th * tw, 3), 255, np.uint8)
             vals = np.einsum("ij,ij->i", h.bary, np.asarray(values, np.float64)[np.asarray(Fm)[h.face]])
             panel[h.pixels] = colour_error(vals, h.normal[:, 2], clim_cm)
-            panel = panel.reshape(th, tw, 3)
-            _text(panel, f"{label}: {what}{title_suffix}"[:40], (4, 14), 0.38, (0, 0, 0))
+            panel = np.concatenate([np.full((TITLE_BAND, tw, 3), 255, np.uint8), panel.reshape(th, tw, 3)])
+            _title(panel, f"{label}: {what}{title_suffix}", tw)
             if i == 0:
                 _colour_bar(panel, clim_cm)
-            out[i * th:(i + 1) * th, j * tw:(j + 1) * tw] = panel
+            out[i * ph:(i + 1) * ph, j * tw:(j + 1) * tw] = panel
     return out
