@@ -287,3 +287,15 @@ def test_untangle_blends_back_only_what_folds():
     assert u2.rounds == 1 and u2.before == 0 and np.array_equal(u2.V, ok)
     with pytest.raises(ValueError, match="V_edit, V_base and region"):
         untangle(ok, V[:-1], F, cap)
+
+
+def test_screened_poisson_keeps_its_largest_piece():
+    from stages.complete.poisson import oriented_points, screened_poisson
+    from stages.interpolate.quality import surface_report
+
+    c = band_sphere(48, 24, 0.4)
+    P, N = oriented_points(c.holed_V, c.holed_F)
+    far = P[:60] * 0.1 + [3.0, 0.0, 0.0]                       # a small cluster far away: its own blob
+    r = screened_poisson(np.vstack([P, far]), np.vstack([N, N[:60]]), depth=6)
+    assert surface_report(r.V, r.F, intersections=False)["components"] == 1
+    assert np.linalg.norm(r.V, axis=1).max() < 1.5

@@ -6,6 +6,9 @@ detail; this module gives the comparison on identical inputs.
 
     front + back points, vertex normals  ->  octree of depth `depth`  ->  closed surface
     optional trim: drop faces whose vertices all have a sampling density below a quantile
+    then only its largest connected piece is kept (the solver leaves small closed blobs where
+    the indicator function ripples, e.g. in the gap between the legs: 2 pieces on p01_dress
+    and p04_hips)
 """
 from __future__ import annotations
 
@@ -44,7 +47,7 @@ def oriented_points(V: np.ndarray, F: np.ndarray) -> tuple[np.ndarray, np.ndarra
 
 def screened_poisson(P: np.ndarray, N: np.ndarray, depth: int = 10, trim_quantile: float = 0.0,
                      point_weight: float = 4.0, scale: float = 1.5,
-                     threads: int = 1) -> PoissonResult:
+                     threads: int = 1, largest_only: bool = True) -> PoissonResult:
     """Screened Poisson surface of oriented points.
 
     Parameters
@@ -58,6 +61,7 @@ def screened_poisson(P: np.ndarray, N: np.ndarray, depth: int = 10, trim_quantil
         indicator leaks through the gap and at pymeshlab's default 1.1 the surface runs into
         the box and comes back open; 1.5 closes it (measured on the band-cut sphere)
     threads : worker threads of the reconstruction
+    largest_only : keep only the connected piece with the most faces
 
     Returns
     -------
@@ -90,6 +94,12 @@ def screened_poisson(P: np.ndarray, N: np.ndarray, depth: int = 10, trim_quantil
     if trim_quantile > 0:
         thr = np.quantile(dens, trim_quantile)
         F = F[~(dens[F] < thr).all(axis=1)]
+    if largest_only and len(F):
+        from stages.interpolate.quality import component_labels
+
+        _, lab = component_labels(F, len(V))
+        fl = lab[F[:, 0]]
+        F = F[fl == np.bincount(fl).argmax()]
     used = np.zeros(len(V), bool)
     used[F.ravel()] = True
     remap = np.cumsum(used) - 1
