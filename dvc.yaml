@@ -58,7 +58,7 @@ stages:
     - stages/normals/stage.py
     - stages/normals/train.py
     - stages/normals/weights/README.md
-    - stages/normals/weights/normals_small.pt
+    - stages/normals/weights/normals_256.pt
     - dvc/prepare.json
     params:
     - normals
