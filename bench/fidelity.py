@@ -1,0 +1,173 @@
+"""Fidelity of the whole pipeline (issue 14): accuracy per person and the state of every output
+surface, under each setting the issue names.
+
+Settings (``--settings``, any of):
+
+* ``render``   the bundled people, ground-truth normals (``normals.source=render``), body prior;
+* ``network``  the same with the shipped normal network (``normals.source=network``);
+* ``noprior``  the bundled scans without their ``_body`` files (a ``meshes:`` folder of links
+               made here), ground-truth normals: every offset from the silhouette, the region
+               contacts and the camera alone.
+
+For each setting the pipeline runs once (``python -m pipeline run``; every variant for
+``render``, ``ours`` and ``linear`` for the others, unless ``--variants`` says; no previews or
+pictures) into its own report folder;
+the scores come from that report's ``summary.csv`` (the evaluation protocol, DESIGN §4) and
+the surface checks from each sample's ``interpolate.json`` and ``complete.json`` (pymeshlab's
+self-intersecting faces, watertightness, components, genus), found with ``pipeline show``.
+
+    .venv/bin/python -m bench.fidelity [--settings render network noprior] [-j 2] [--cache DIR]
+
+Prints per setting a table per person and a summary (mean / median per variant, how many
+people ``ours`` beats ``linear`` on, the largest self-intersection count), and writes
+``bench/results/fidelity.json`` (``--name``).
+"""
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import os
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+from bench.common import print_table, write_results
+
+ROOT = Path(__file__).resolve().parents[1]
+METRICS = ("chamfer_cm", "p2s_cm", "normal")
+SETTINGS = {
+    "render": {"dataset": "synthetic", "set": ["normals.source=render"], "variants": "ours,linear,direct,poisson"},
+    "network": {"dataset": "synthetic", "set": ["normals.source=network"], "variants": "ours,linear"},
+    "noprior": {"dataset": None, "set": ["normals.source=render"], "variants": "ours,linear"},
+}
+
+
+def scans_without_prior(folder: Path) -> Path:
+    """A folder of links to the bundled scans, their ``_body`` priors left out."""
+    folder.mkdir(parents=True, exist_ok=True)
+    src = ROOT / "data" / "synthetic" / "meshes"
+    for p in sorted(src.glob("*.ply")):
+        if not p.stem.endswith("_body") and not (folder / p.name).exists():
+            os.symlink(p.resolve(), folder / p.name)
+    return folder
+
+
+def pipeline_args(dataset: str, sets: list[str], variants: str, jobs: int, cache: str | None) -> list[str]:
+    args = [dataset, "--set", f"complete.variants={variants}", "--set", f"evaluate.variants={variants}",
+            "--set", "complete.preview=false", "--set", "evaluate.pictures=false"]
+    for s in sets:
+        args += ["--set", s]
+    if cache:
+        args += ["--cache", cache]
+    return args
+
+
+def run_setting(dataset: str, sets: list[str], variants: str, jobs: int, reports: Path,
+                cache: str | None) -> tuple[dict, dict, float]:
+    """One pipeline run; -> ({variant: {sample: metrics}}, {sample: surface checks}, seconds)."""
+    base = pipeline_args(dataset, sets, variants, jobs, cache)
+    cmd = [sys.executable, "-m", "pipeline", "run", *base, "-j", str(jobs), "--reports", str(reports)]
+    t = time.perf_counter()
+    proc = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True)
+    seconds = time.perf_counter() - t
+    if proc.returncode != 0:
+        raise SystemExit(f"pipeline run failed (exit {proc.returncode}):\n{proc.stdout[-3000:]}\n{proc.stderr[-3000:]}")
+    found = sorted(reports.glob("*/summary.csv"))
+    if len(found) != 1:
+        raise SystemExit(f"expected one report under {reports}, found {[str(f) for f in found]}")
+    summary = found[0]
+    scores: dict = {}
+    with open(summary, newline="") as fh:
+        for row in csv.DictReader(fh):
+            scores.setdefault(row["variant"], {})[row["sample"]] = {m: float(row[m]) for m in METRICS}
+    surfaces = {}
+    for sample in sorted(next(iter(scores.values()))):
+        show = subprocess.run([sys.executable, "-m", "pipeline", "show", base[0], sample, *base[1:]], cwd=ROOT,
+                              capture_output=True, text=True)
+        paths = dict(line.split("\t", 1) for line in show.stdout.splitlines() if "\t" in line)
+        entry = {}
+        if "interpolate/interpolate.json" in paths:
+            js = json.loads(Path(paths["interpolate/interpolate.json"]).read_text())
+            entry["interpolated"] = dict(js.get("surface", {}), rows_max=js.get("rows"),
+                                         rows_capped=js.get("rows_capped"),
+                                         strip_fraction=js.get("interpolated_vertices", 0) / max(js.get("vertices", 1), 1))
+        if "complete/complete.json" in paths:
+            js = json.loads(Path(paths["complete/complete.json"]).read_text())
+            for v, e in js.get("variants", {}).items():
+                entry[v] = dict(e.get("surface", {}), reset=e.get("reset"))
+        if "stitch/stitch.json" in paths:
+            js = json.loads(Path(paths["stitch/stitch.json"]).read_text())
+            a = js.get("anchor", {})
+            entry["stitch"] = {"rule": a.get("rule"), "regions_front": a.get("regions_front"),
+                               "regions_back": a.get("regions_back"), "prior": a.get("prior")}
+        surfaces[sample] = entry
+    return scores, surfaces, seconds
+
+
+def summarise(setting: str, scores: dict, surfaces: dict) -> list[dict]:
+    rec = []
+    samples = sorted(next(iter(scores.values())))
+    for v, per in scores.items():
+        r = {"case": setting, "method": v, "samples": len(per)}
+        for m in METRICS:
+            vals = np.array([per[s][m] for s in samples if s in per])
+            r[f"{m}_mean"], r[f"{m}_median"] = float(vals.mean()), float(np.median(vals))
+        si = [(surfaces[s].get(v) or {}).get("self_intersecting_faces") for s in samples]
+        si = [x for x in si if x is not None]
+        r["self_intersections_max"] = max(si) if si else None
+        if v == "ours" and "linear" in scores:
+            for m in ("chamfer_cm", "p2s_cm"):
+                r[f"beats_linear_{m}"] = int(sum(per[s][m] < scores["linear"][s][m] for s in samples))
+        r["per_sample"] = {s: dict(per[s], **{"surface": surfaces[s].get(v)}) for s in samples}
+        rec.append(r)
+    return rec
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--settings", nargs="+", default=["render", "network", "noprior"], choices=sorted(SETTINGS))
+    ap.add_argument("--variants", default=None, help="comma-separated; default: per setting")
+    ap.add_argument("-j", "--jobs", type=int, default=2)
+    ap.add_argument("--cache", default=None, help="cache folder (default: the pipeline's)")
+    ap.add_argument("--set", action="append", default=[], help="extra STAGE.KEY=VALUE for every setting")
+    ap.add_argument("--name", default="fidelity")
+    args = ap.parse_args()
+    records, per_person = [], []
+    with tempfile.TemporaryDirectory(prefix="fidelity_") as tmp:
+        for setting in args.settings:
+            spec = SETTINGS[setting]
+            dataset = spec["dataset"] or f"meshes:{scans_without_prior(Path(tmp) / 'scans')}"
+            variants = args.variants or spec["variants"]
+            scores, surfaces, seconds = run_setting(dataset, spec["set"] + args.set, variants, args.jobs,
+                                                    Path(tmp) / f"reports_{setting}", args.cache)
+            print(f"{setting}: {seconds:.0f} s", flush=True)
+            rows = summarise(setting, scores, surfaces)
+            for r in rows:
+                r["seconds"] = seconds
+            records += rows
+            for s in sorted(surfaces):
+                row = {"case": setting, "sample": s}
+                for v in scores:
+                    row.update({f"{v}_{m}": scores[v][s][m] for m in METRICS})
+                for v in ("interpolated", *scores):
+                    row[f"{v}_si"] = (surfaces[s].get(v) or {}).get("self_intersecting_faces")
+                row["strip"] = (surfaces[s].get("interpolated") or {}).get("strip_fraction")
+                per_person.append(row)
+    variants = sorted({v for r in records for v in [r["method"]]}, key=["ours", "linear", "direct", "poisson"].index)
+    cols = ["case", "sample"] + [f"{v}_{m}" for v in variants for m in METRICS] + \
+           ["interpolated_si"] + [f"{v}_si" for v in variants] + ["strip"]
+    print_table(per_person, cols, title="per person (cm, cm, normal error; self-intersecting faces)")
+    print_table(records, ["case", "method", "chamfer_cm_mean", "chamfer_cm_median", "p2s_cm_mean", "p2s_cm_median",
+                          "normal_mean", "normal_median", "beats_linear_chamfer_cm", "beats_linear_p2s_cm",
+                          "self_intersections_max", "seconds"], title="summary")
+    write_results(args.name, records, extra={"per_person": per_person, "settings": args.settings,
+                                            "variants": variants, "set": args.set})
+
+
+if __name__ == "__main__":
+    main()
