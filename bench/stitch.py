@@ -1,6 +1,8 @@
 """Benchmark of ``stitch`` and ``interpolate`` on the synthetic people.
 
-1. Alignment accuracy, ``align=contour`` against the paper's ``align=top`` (the baseline), on
+1. Alignment accuracy, ``align=contour`` and the stage's default ``anchor=fit`` (one offset per
+   region of each map, :mod:`stages.stitch.offsets`, here without a body prior) against the
+   paper's ``align=top`` (the baseline), on
    front/back depth maps of every ``data/synthetic/meshes/*.ply`` person with free offsets:
    * ``oracle``: the renderer's depth maps (512²) plus random offsets per map;
    * ``bini``: BiNI (:mod:`stages.depth.bini`, k = 2) integrated from the renderer's oracle
@@ -52,7 +54,7 @@ def main() -> None:
     from stages.interpolate.bridge import close_holed
     from stages.interpolate.stage import holed_to_maps
     from stages.stitch.align import align_back
-    from stages.stitch.stage import StitchParams, stitch
+    from stages.stitch.stage import StitchParams, fit_regions, stitch
 
     paths = sorted(p for p in glob.glob(os.path.join(ROOT, "data", "synthetic", "meshes", "*.ply"))
                    if not p.endswith("_body.ply"))
@@ -88,15 +90,23 @@ def main() -> None:
                 acc.append({"case": f"{name}/{kind}{c.width}", "method": method, "seconds": t.seconds,
                             "offset_err_mm": 1000 * e, "offset_err_px": e / c.pixel_size,
                             "floor_mm": 1000 * floor})
+            # the stage's default: one offset per region of each map, no body prior here
+            with Timer() as t:
+                hf2, hb2, _, _, _ = fit_regions(hf, hb, c, StitchParams())
+            shift = (hb2 - hb) - (hf2 - hf)                      # what the fit did to z_b - z_f
+            e, floor = offset_error(hf, hb, gf, gb, shift, al.labels)
+            acc.append({"case": f"{name}/{kind}{c.width}", "method": "fit", "seconds": t.seconds,
+                        "offset_err_mm": 1000 * e, "offset_err_px": e / c.pixel_size, "floor_mm": 1000 * floor})
         # speed at full resolution, oracle maps with offsets
         cam, gf, gb, hf, hb = inputs["oracle"]
-        for method in ("top", "contour"):
+        for method in ("top", "contour", "fit"):
+            sp = StitchParams(anchor="fit") if method == "fit" else StitchParams(anchor="none", align=method)
             with Timer() as ts:
-                h = stitch(hf, hb, cam, StitchParams(align=method))
+                h = stitch(hf, hb, cam, sp)
             mp = holed_to_maps(h.V, h.F, h.side, h.pix // cam.width, h.pix % cam.width, (cam.height, cam.width))
             with Timer() as ti:
                 c = close_holed(mp.height_front, mp.height_back, mp.faces_front, mp.faces_back, cam)
-            speed.append({"case": f"{name}/{cam.width}", "method": f"align={method}", "seconds": ts.seconds + ti.seconds,
+            speed.append({"case": f"{name}/{cam.width}", "method": f"align={method}" if method != "fit" else "anchor=fit", "seconds": ts.seconds + ti.seconds,
                           "stitch_s": ts.seconds, "interpolate_s": ti.seconds, "holed_V": len(h.V),
                           "closed_V": len(c.V), "interp_V": int(c.interpolated.sum()), "rows": c.rows,
                           "loops": c.stats["boundary_loops"], "discarded": h.stats["discarded_back"]})
@@ -104,7 +114,7 @@ def main() -> None:
                 "front-back offset error against the ground truth (median over the mask)")
     summary = []
     for kind in sorted({r["case"].split("/")[1] for r in acc}):
-        for method in ("top", "contour"):
+        for method in ("top", "contour", "fit"):
             errs = [r["offset_err_mm"] for r in acc if r["method"] == method and r["case"].endswith("/" + kind)]
             floors = [r["floor_mm"] for r in acc if r["method"] == method and r["case"].endswith("/" + kind)]
             summary.append({"case": f"median over people/{kind}", "method": method, "seconds": 0.0,
