@@ -74,6 +74,8 @@ stages:
     - pipeline/io.py
     - pipeline/stage.py
     - stages/__init__.py
+    - stages/common/__init__.py
+    - stages/common/native.py
     - stages/depth/__init__.py
     - stages/depth/bini.py
     - stages/depth/grid.py

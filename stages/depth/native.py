@@ -12,59 +12,25 @@ the identical Python loop.
 from __future__ import annotations
 
 import ctypes
-import hashlib
 import os
-import subprocess
-import tempfile
 import warnings
 from pathlib import Path
 
 import numpy as np
 
+from stages.common.native import FLAGS, build_library
+
 SOURCE = Path(__file__).with_name("jacobi_pcg.c")
-FLAGS = ("-O3", "-ffp-contract=off", "-fPIC", "-shared", "-pthread")
 _state: dict = {}
 
 
-def cache_dir() -> Path:
-    env = os.environ.get("SPECTRAL_HUMAN_NATIVE_DIR")
-    if env:
-        return Path(env)
-    base = os.environ.get("XDG_CACHE_HOME") or str(Path.home() / ".cache")
-    return Path(base) / "spectral-human" / "native"
-
-
-def _compiler_version(cc: str) -> str:
-    out = subprocess.run([cc, "--version"], capture_output=True, text=True, timeout=30, check=True)
-    return out.stdout.splitlines()[0] if out.stdout else ""
-
-
 def build(directory: Path | None = None) -> Path:
-    """Compile the kernel (if not cached) and return the library's path; raises RuntimeError."""
-    cc = os.environ.get("CC", "cc")
-    try:
-        version = _compiler_version(cc)
-    except (OSError, subprocess.SubprocessError) as e:
-        raise RuntimeError(f"no C compiler {cc!r} ({e})") from e
-    src = SOURCE.read_bytes()
-    directory = Path(directory) if directory is not None else cache_dir()
-    directory.mkdir(parents=True, exist_ok=True)
-    key = hashlib.sha256(src + repr((FLAGS, version)).encode()).hexdigest()[:16]
-    lib = directory / f"jacobi_pcg-{key}.so"
-    if lib.is_file():
-        return lib
-    fd, tmp = tempfile.mkstemp(dir=directory, prefix=".build-", suffix=".so")
-    os.close(fd)
-    try:
-        res = subprocess.run([cc, *FLAGS, "-o", tmp, str(SOURCE), "-lm"], capture_output=True, text=True,
-                             timeout=120)
-        if res.returncode != 0:
-            raise RuntimeError(f"compiling {SOURCE} with {cc} {' '.join(FLAGS)} failed: {res.stderr.strip()[-600:]}")
-        os.replace(tmp, lib)
-        return lib
-    finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
+    """Compile the kernel (if not cached) and return the library's path; raises RuntimeError.
+
+    The build itself is :func:`stages.common.native.build_library` (shared with the evaluation's
+    kernels): same compiler, flags, content-hashed name and atomic rename.
+    """
+    return build_library(SOURCE, FLAGS, directory)
 
 
 def load():
