@@ -42,10 +42,14 @@ def write_json(path: str | Path, obj: Any) -> None:
     """Write ``obj`` as indented JSON (numpy scalars and arrays converted)."""
     path = Path(path)
     tmp = _tmp_beside(path)
-    with open(tmp, "w") as f:
-        json.dump(obj, f, indent=2, default=_json_default, allow_nan=True)
-        f.write("\n")
-    _commit(tmp, path)
+    try:
+        with open(tmp, "w") as f:
+            json.dump(obj, f, indent=2, default=_json_default, allow_nan=True)
+            f.write("\n")
+        _commit(tmp, path)
+    finally:
+        if tmp.exists():  # a value json cannot encode leaves no ``.part`` file behind
+            tmp.unlink()
 
 
 def _json_default(o: Any) -> Any:

@@ -519,3 +519,15 @@ def test_a_worker_deaf_to_sigterm_is_killed_after_the_grace_time_and_its_folder_
     assert not p.is_alive() and p.exitcode == -signal.SIGKILL
     assert not tmp.exists()
     assert signal.getsignal(signal.SIGINT) is signal.default_int_handler  # the caller's handler is back
+
+
+def test_write_json_that_fails_to_encode_leaves_neither_the_file_nor_a_part_file(tmp_path):
+    from pipeline.io import write_json
+
+    target = tmp_path / "meta.json"
+    with pytest.raises(TypeError, match="not JSON serialisable"):
+        write_json(target, {"ok": 1, "bad": object()})
+    assert not target.exists()
+    assert list(tmp_path.iterdir()) == []
+    write_json(target, {"ok": 1})  # and a good value still lands
+    assert [p.name for p in tmp_path.iterdir()] == ["meta.json"]
