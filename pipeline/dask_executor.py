@@ -63,8 +63,8 @@ from typing import Any, Callable, Iterator, Mapping
 
 from .cache import Cache
 from .errors import ConfigError
-from .executor import (GRACE_S, STOP_SIGNALS, TICK_S, WORKER_ENV, Interrupted, _child, dep_state, record_outcome,
-                       skip, stopped_detail)
+from .executor import (GRACE_S, STOP_SIGNALS, TICK_S, WORKER_ENV, Interrupted, _child, dispatch, record_outcome,
+                       stopped_detail)
 
 THREADS = "threads"           # the worker resource a task asks for, one unit per BLAS thread
 STOP_WAIT_S = 5.0             # beyond GRACE_S: how long a stopped run waits for remote tasks to end
@@ -405,22 +405,10 @@ def execute_tasks_dask(plan: Any, stages: Mapping[str, Any], params: Mapping[str
 
     try:
         while True:
-            progressed = False
             if time.monotonic() - checked >= tick_s:
                 slots = max(1, worker_slots(client.scheduler_info(n_workers=-1)["workers"], threads))
                 checked = time.monotonic()
-            for t in todo:
-                if t.state != "pending":
-                    continue
-                if skip(t, by_id, plan.fault):
-                    progressed = True
-                    if progress:
-                        progress(plan, t)
-                elif dep_state(t, by_id) == "ready" and len(running) < slots:
-                    start(t)
-                    progressed = True
-                    if progress:
-                        progress(plan, t)
+            progressed = dispatch(todo, by_id, plan, lambda: len(running) < slots, start, progress)
             if not running:
                 if progressed:
                     continue

@@ -306,6 +306,29 @@ def record_outcome(plan: Any, task: Any, msg: tuple[str, dict] | None, died: str
 
 
 # ----------------------------------------------------------------------------- the parent
+def dispatch(todo: list[Any], by_id: Mapping[tuple[str, str], Any], plan: Any, free: Callable[[], bool],
+             start: Callable[[Any], None], progress: Callable | None) -> bool:
+    """One pass over the pending tasks: settle the ones an upstream failure skips, start the
+    ready ones while ``free()`` says a slot is left. True when any task changed state.
+
+    Shared by the local and the Dask executors, so both skip and start in the same order.
+    """
+    progressed = False
+    for t in todo:
+        if t.state != "pending":
+            continue
+        if skip(t, by_id, plan.fault):
+            progressed = True
+        elif dep_state(t, by_id) == "ready" and free():
+            start(t)
+            progressed = True
+        else:
+            continue
+        if progress:
+            progress(plan, t)
+    return progressed
+
+
 def _stop_workers(running: Mapping[Any, tuple[Any, Any, Any]], cache: Cache) -> list[Any]:
     """:func:`_terminate` the workers with SIGINT/SIGTERM ignored meanwhile; returns the tasks
     that did not finish."""
@@ -394,19 +417,7 @@ def execute_tasks(plan: Any, stages: Mapping[str, Stage], params: Mapping[str, A
 
     try:
         while True:
-            progressed = False
-            for t in todo:
-                if t.state != "pending":
-                    continue
-                if skip(t, by_id, plan.fault):
-                    progressed = True
-                    if progress:
-                        progress(plan, t)
-                elif dep_state(t, by_id) == "ready" and len(running) < jobs:
-                    start(t)
-                    progressed = True
-                    if progress:
-                        progress(plan, t)
+            progressed = dispatch(todo, by_id, plan, lambda: len(running) < jobs, start, progress)
             if not running:
                 if progressed:
                     continue
