@@ -63,8 +63,8 @@ from typing import Any, Callable, Iterator, Mapping
 
 from .cache import Cache
 from .errors import ConfigError
-from .executor import (GRACE_S, STOP_SIGNALS, TICK_S, WORKER_ENV, Interrupted, _child, dispatch, record_outcome,
-                       stopped_detail)
+from .executor import (GRACE_S, STOP_SIGNALS, TICK_S, WORKER_ENV, Interrupted, _child, dispatch, receive,
+                       record_outcome, stopped_detail)
 
 THREADS = "threads"           # the worker resource a task asks for, one unit per BLAS thread
 STOP_WAIT_S = 5.0             # beyond GRACE_S: how long a stopped run waits for remote tasks to end
@@ -261,12 +261,7 @@ def run_remote(payload: bytes, key: str, stage: str, cache_key: str, cache_root:
                 if _cancelled(key):
                     _stop(proc)
                     stopped = True
-        msg = None
-        try:
-            if conn.poll():
-                msg = conn.recv()
-        except (EOFError, OSError):
-            msg = None
+        msg = receive(conn)
         conn.close()
         if msg is None:
             err.seek(0)

@@ -306,6 +306,14 @@ def record_outcome(plan: Any, task: Any, msg: tuple[str, dict] | None, died: str
 
 
 # ----------------------------------------------------------------------------- the parent
+def receive(conn: Any) -> Any:
+    """The worker's one message on ``conn``, or None when it died before sending it."""
+    try:
+        return conn.recv() if conn.poll() else None
+    except (EOFError, OSError):
+        return None
+
+
 def dispatch(todo: list[Any], by_id: Mapping[tuple[str, str], Any], plan: Any, free: Callable[[], bool],
              start: Callable[[Any], None], progress: Callable | None) -> bool:
     """One pass over the pending tasks: settle the ones an upstream failure skips, start the
@@ -404,12 +412,7 @@ def execute_tasks(plan: Any, stages: Mapping[str, Stage], params: Mapping[str, A
             ran.append(t)
 
     def finish(p: Any, conn: Any, t: Any) -> None:
-        msg = None
-        try:
-            if conn.poll():
-                msg = conn.recv()
-        except (EOFError, OSError):
-            msg = None
+        msg = receive(conn)
         p.join()
         conn.close()
         t.wall_s = time.perf_counter() - t.started
