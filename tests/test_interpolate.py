@@ -277,3 +277,77 @@ def test_outward_normals_of_a_square_and_pinch_separation():
     moved = np.nonzero(np.linalg.norm(Q - P, axis=1) > 0)[0]
     assert len(moved) == 2 and np.all(copy_of[moved] == 5 * 12 + 5)
     assert np.linalg.norm(Q[moved[0]] - Q[moved[1]]) > 0.1
+
+
+# --------------------------------------------------------------------------- false handles (issue 14)
+def arm_loop_maps(hand_in_front: bool):
+    """A torso slab and an arm beside it, joined at the shoulder by a smooth ramp; the hand at
+    the bottom reaches over the torso. The silhouette has a hole (between arm and torso). With
+    ``hand_in_front`` the arm and hand lie 15 px in front of the torso (a depth step where the
+    hand overlaps it: the loop is closed only by an occlusion, genus 0 in 3D); otherwise the hand
+    is fused to the torso at its depth (a real handle, genus 1)."""
+    n = 80
+    cam = Camera(width=n, height=n, pixel_size=1.0)
+    zf, zb = np.full((n, n), np.nan), np.full((n, n), np.nan)
+    zf[10:70, 40:70], zb[10:70, 40:70] = 5.0, -5.0                    # torso
+    arm_f, arm_b = (20.0, 12.0) if hand_in_front else (5.0, -5.0)
+    zf[10:70, 20:30], zb[10:70, 20:30] = arm_f, arm_b                 # arm
+    t = (np.arange(30, 40) - 29.5) / 10.0                             # shoulder ramp, arm -> torso
+    zf[10:20, 30:40] = arm_f + t * (5.0 - arm_f)
+    zb[10:20, 30:40] = arm_b + t * (-5.0 - arm_b)
+    zf[60:70, 30:45] = arm_f                                          # hand, over the torso's edge
+    zb[60:70, 30:40] = arm_b
+    return cam, zf, zb
+
+
+def test_a_hole_closed_by_an_occlusion_is_cut_and_a_fused_one_kept():
+    from stages.interpolate.quality import surface_report
+
+    cam, zf, zb = arm_loop_maps(hand_in_front=True)
+    c = close(cam, zf, zb)
+    ok, vman, nc, genus, vol = topology(c.V, c.F)
+    assert ok and vman and nc == 1 and genus == [0] and vol > 0
+    assert c.stats["handles"]["holes"] == 1 and c.stats["handles"]["cut"] == 1
+    assert surface_report(c.V, c.F)["self_intersecting_faces"] == 0
+    c0 = close(cam, zf, zb, cut_handles=False)                       # the earlier behaviour: a handle
+    assert topology(c0.V, c0.F)[3] == [1]
+    cam, zf, zb = arm_loop_maps(hand_in_front=False)
+    c = close(cam, zf, zb)
+    ok, vman, nc, genus, vol = topology(c.V, c.F)
+    assert ok and vman and nc == 1 and genus == [1]
+    assert c.stats["handles"] == {"holes": 1, "cut": 0, "kept": 1, "removed_faces": 0, "filled_hole_pixels": 0}
+
+
+def test_fill_small_holes_and_boundary_loops():
+    from stages.interpolate.handles import boundary_loops, fill_small_holes
+
+    m = np.zeros((20, 20), bool)
+    m[2:18, 2:18] = True
+    m[5, 5] = False                                   # 1 pixel: filled
+    m[10:14, 10:14] = False                           # 16 pixels: kept
+    out, n = fill_small_holes(m, 4)
+    assert n == 1 and out[5, 5] and not out[10:14, 10:14].any() and not out[0].any()
+    assert fill_small_holes(m, 0)[1] == 0
+    Tc, copy_of = split_pinches(grid_faces(out))
+    loop, is_hole, piece = boundary_loops(Tc, len(copy_of))
+    assert len(is_hole) == 2 and is_hole.sum() == 1
+    outer = loop[np.nonzero(copy_of == 2 * 20 + 2)[0][0]]
+    assert not is_hole[outer]
+
+
+def test_cut_false_handles_only_through_torn_triangles():
+    from stages.interpolate.handles import cut_false_handles
+
+    m = np.zeros((20, 20), bool)
+    m[2:18, 2:18] = True
+    m[8:12, 8:12] = False                             # an annulus: one hole
+    T = grid_faces(m)
+    vv, uu = np.divmod(T, 20)
+    v, u = vv.mean(axis=1), uu.mean(axis=1)           # triangle centroids, pixel rows and columns
+    radial = (np.abs(v - 9.5) < 1.0) & (u > 11)       # a band of torn triangles from hole to outside
+    keep, st = cut_false_handles(T, radial)
+    assert st["holes"] == 1 and st["cut"] == 1 and st["kept"] == 0
+    assert 0 < (~keep).sum() <= radial.sum() and not (~keep & ~radial).any()
+    ring = (np.abs(v - 9.5) > 5.5) | (np.abs(u - 9.5) > 5.5)   # torn triangles only near the outside
+    keep, st = cut_false_handles(T, ring & ~((np.abs(v - 9.5) > 6.5) | (np.abs(u - 9.5) > 6.5)))
+    assert st == {"holes": 1, "cut": 0, "kept": 1, "removed_faces": 0} and keep.all()

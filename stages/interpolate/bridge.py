@@ -12,7 +12,9 @@ Pairing, made robust by building it from the pixel grid, not from the two meshes
 
 so every boundary pixel is a boundary vertex of *both* surfaces by construction, and the
 result is the boundary of a thickened planar region: closed, orientable, with one handle per
-hole of the silhouette (arm-torso gap, between the legs) and one closed component per piece::
+hole of T (an arm-torso gap closed by a fused hand) and one closed component per piece. Holes
+of T closed only by an occlusion (a hand in front of the hip: torn triangles) are cut open and
+tiny holes of the mask filled first (:mod:`.handles`), as the scans are not joined there::
 
       a_f ---- b_f          front boundary edge (a -> b as in its front triangle)
        |  \\     |
@@ -50,6 +52,7 @@ import numpy as np
 
 from stages.stitch.grid_mesh import grid_faces, small_component_faces
 
+from .handles import cut_false_handles, fill_small_holes
 from .strip import build_strip
 
 FRONT, BACK, STRIP, TEAR = 0, 1, 2, 3
@@ -291,7 +294,8 @@ def separate_pinches(P: np.ndarray, Tc: np.ndarray, copy_of: np.ndarray, shift: 
 
 def close_holed(height_front: np.ndarray, height_back: np.ndarray, faces_front: np.ndarray, faces_back: np.ndarray,
                 camera, ratio: float = 1.0, max_rows: int = 256, tear: float = 2.0, min_faces: int = 20,
-                min_gap: float = 0.05, rim: float = 0.45, pinch_shift: float = 0.2, tent: float = 0.2) -> Closed:
+                min_gap: float = 0.05, rim: float = 0.45, pinch_shift: float = 0.2, tent: float = 0.2,
+                fill_holes: int = 4, cut_handles: bool = True) -> Closed:
     """Close a holed body into a 2-manifold (module docstring; paper §3.3, Figure 6(a)).
 
     Parameters
@@ -312,6 +316,10 @@ def close_holed(height_front: np.ndarray, height_back: np.ndarray, faces_front: 
     pinch_shift : float  how far pinch copies move apart (:func:`separate_pinches`)
     tent : float    a torn triangle's fan apex leaves the triangle's plane by this many edge
                     lengths, outwards (:func:`_subdivide`)
+    fill_holes : int     holes of the pixel mask with at most this many pixels are filled
+                    (:func:`stages.interpolate.handles.fill_small_holes`)
+    cut_handles : bool   remove the holes closed only through torn triangles
+                    (:func:`stages.interpolate.handles.cut_false_handles`)
 
     Returns
     -------
@@ -336,11 +344,19 @@ def close_holed(height_front: np.ndarray, height_back: np.ndarray, faces_front: 
                          f"got {min_gap}, {rim} and {pinch_shift}")
     H, W = hf.shape
     pf, pb = np.isfinite(hf), np.isfinite(hb)
-    T = grid_faces(pf | pb)
+    P, n_hole_fill = fill_small_holes(pf | pb, fill_holes)
+    T = grid_faces(P)
     T = T[~small_component_faces(T, min_faces)] if len(T) else T
     if len(T) == 0:
         raise ValueError(f"no piece of the silhouette has {min_faces} grid triangles or more "
                          f"({int((pf | pb).sum())} pixels)")
+    kf = np.isin(_tri_keys(T, W), _tri_keys(np.asarray(faces_front, np.int64), W))
+    kb = np.isin(_tri_keys(T, W), _tri_keys(np.asarray(faces_back, np.int64), W))
+    handle_stats = {"holes": None, "cut": 0, "kept": None, "removed_faces": 0}
+    if cut_handles:
+        keep, handle_stats = cut_false_handles(T, ~(kf & kb))
+        T, kf, kb = T[keep], kf[keep], kb[keep]
+    handle_stats["filled_hole_pixels"] = n_hole_fill
     region = np.zeros(H * W, bool)
     region[T.ravel()] = True
     region = region.reshape(H, W)
@@ -352,8 +368,6 @@ def close_holed(height_front: np.ndarray, height_back: np.ndarray, faces_front: 
         d = h if camera.projection == "orthographic" else -h
         return camera.backproject(np.where(region, d, 1.0)).reshape(-1, 3)
 
-    kf = np.isin(_tri_keys(T, W), _tri_keys(np.asarray(faces_front, np.int64), W))
-    kb = np.isin(_tri_keys(T, W), _tri_keys(np.asarray(faces_back, np.int64), W))
     Tk = T[kf] if kf.any() else T
     s, d = _face_edges(Tk)
     Pf = points(hf2)
@@ -474,7 +488,7 @@ def close_holed(height_front: np.ndarray, height_back: np.ndarray, faces_front: 
              "filled_front": int(filled_f.sum()), "filled_back": int(filled_b.sum()),
              "min_gap": g_min, "thickened_pixels": thickened, "rim_bulge_mean": float(st.bulge.mean()),
              "strip_vertices": int(len(st.V)), "tear_vertices": int(n_tear),
-             "tears": tear_stats, "vertices": int(len(V)), "faces": int(len(F))}
+             "tears": tear_stats, "handles": handle_stats, "vertices": int(len(V)), "faces": int(len(F))}
     return Closed(V=V, F=F, interpolated=np.concatenate(interp_parts), side=np.concatenate(side_parts),
                   pix=np.concatenate(pix_parts), rows=rows, stats=stats)
 

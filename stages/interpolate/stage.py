@@ -112,6 +112,13 @@ class InterpolateParams:
         just below so that two contours one background pixel apart cannot meet); 0 = straight.
     pinch_shift : pinch copies of a pixel move this fraction of the way to their fan's centroid.
     tent : a torn triangle's fan apex leaves its plane by this many edge lengths, outwards.
+    fill_holes : holes of the silhouette mask with at most this many pixels (a pixel missing
+        on both maps) are filled; each would be a handle of its own. 4 keeps every hole a limb
+        can leave (the smallest arm-body gap of the bundled people is 19 pixels at 512^2).
+    cut_handles : a hole of the silhouette closed only through torn triangles (a hand in front
+        of the hip, a forearm across the torso) is cut open along the shortest chain of them
+        (:mod:`stages.interpolate.handles`): the scans are not joined there. Without it
+        p02 / p03 / p04 came out at genus 1 / 2 / 1 (the scans: 0).
     self_intersections : count self-intersecting faces (pymeshlab) into interpolate.json.
     preview : write ``interpolated.png``.
     """
@@ -124,6 +131,8 @@ class InterpolateParams:
     rim: float = 0.45
     pinch_shift: float = 0.2
     tent: float = 0.2
+    fill_holes: int = 4
+    cut_handles: bool = True
     self_intersections: bool = True
     preview: bool = True
 
@@ -146,7 +155,8 @@ def run(inputs: Inputs, params: InterpolateParams, out: Path) -> None:
         closed = close_holed(maps.height_front, maps.height_back, maps.faces_front, maps.faces_back, camera,
                              ratio=params.ratio, max_rows=params.max_rows, tear=params.tear,
                              min_faces=params.min_faces, min_gap=params.min_gap, rim=params.rim,
-                             pinch_shift=params.pinch_shift, tent=params.tent)
+                             pinch_shift=params.pinch_shift, tent=params.tent,
+                             fill_holes=params.fill_holes, cut_handles=params.cut_handles)
     except ValueError as exc:
         raise InputError(path, f"cannot close the holed body: {exc}") from None
     W = camera.width
