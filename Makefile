@@ -13,7 +13,7 @@ ARGS    ?=
 
 RUN_ARGS := $(DATASET) -j $(JOBS) $(if $(UNTIL),--until $(UNTIL)) $(foreach s,$(SET),--set $(s)) $(ARGS)
 
-.PHONY: all reconstruct reconstruct-oracle status test test-fast bench train clean distclean venv
+.PHONY: all reconstruct reconstruct-oracle status test test-fast bench train clean distclean venv body-extra
 
 all: reconstruct
 
@@ -37,6 +37,14 @@ reconstruct: $(STAMP)
 reconstruct-oracle: $(STAMP)
 	@start=$$(date +%s); $(PY) -m pipeline run $(RUN_ARGS) --set normals.source=render; rc=$$?; \
 	  echo "make reconstruct-oracle: $$(( $$(date +%s) - start )) s"; exit $$rc
+
+# The optional person detector of the body stage (a plain photo: mask, keypoints, body fit).
+# mediapipe 0.10.21 is the last release whose wheel carries its models; its metadata pins
+# numpy<2, which the project cannot take, so it goes in without its dependencies and these are
+# the ones `import mediapipe` needs (pyproject's [body] extra, less mediapipe itself).
+body-extra: $(STAMP)
+	$(PY) -m pip install -q --disable-pip-version-check --no-deps mediapipe==0.10.21 "protobuf>=4.25.3,<5" absl-py "attrs>=19.1" "flatbuffers>=2.0"
+	$(PY) -c "import mediapipe; mediapipe.solutions.pose; print('mediapipe', mediapipe.__version__, 'ready')"
 
 status: $(STAMP)
 	$(PY) -m pipeline status $(DATASET)

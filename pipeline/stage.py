@@ -26,6 +26,7 @@ from .errors import ConfigError
 # The order of the pipeline; a stage module missing from the tree is simply not registered.
 STAGE_MODULES = (
     "stages.prepare.stage",
+    "stages.body.stage",
     "stages.normals.stage",
     "stages.depth.stage",
     "stages.stitch.stage",

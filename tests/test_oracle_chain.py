@@ -12,7 +12,7 @@ from pipeline.config import load_config
 from pipeline.io import read_ply
 from pipeline.stage import Inputs, load_stages
 
-CHAIN = ("prepare", "normals", "depth", "stitch", "interpolate")
+CHAIN = ("prepare", "body", "normals", "depth", "stitch", "interpolate")
 PEOPLE = open_dataset("synthetic").samples()
 
 

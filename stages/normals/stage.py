@@ -4,7 +4,7 @@ Sources (``normals.source``)::
 
     network  (default: the paper's system) stages.normals.infer.predict_normals(image, mask,
              body_front, body_back, checkpoint), with the body prior's normals rendered from
-             body.ply through the same camera; needs a body prior
+             the body stage's body.ply through the same camera; needs a body prior
     files    the maps that came with the sample (prepare's normal_front_in.exr /
              normal_back_in.exr), resampled to the resolution: normals bilinear (area when
              shrinking) and renormalised, masks nearest
@@ -14,6 +14,9 @@ Sources (``normals.source``)::
 ``normals.json`` records where the maps came from (``source``, a human ``label``, and for the
 network the checkpoint's file name, sha256 and training size), so every later number can say
 which normals it rests on.
+
+The body prior is the ``body`` stage's ``body.ply`` (given with the sample, or fitted to the
+photo); the mask is that stage's ``mask.png`` when it made one (a plain photo), else prepare's.
 
 Every map is written at ``resolution`` rows; the camera is prepare's camera rescaled to it
 (same field of view, pixel size / focal length scaled), written as camera.json. Outputs::
@@ -38,8 +41,8 @@ import numpy as np
 
 from pipeline.camera import Camera
 from pipeline.errors import ConfigError, InputError
-from pipeline.io import (normals_to_png, read_exr_channel, read_mask, read_ply, read_png, write_exr, write_json,
-                         write_mask, write_png)
+from pipeline.io import (normals_to_png, read_exr_channel, read_json, read_mask, read_ply, read_png, write_exr,
+                         write_json, write_mask, write_png)
 from pipeline.stage import Inputs, stage
 from stages.common.render import Renderer
 
@@ -172,30 +175,43 @@ def _from_files(prep: Path, cam: Camera):
     return maps[0], maps[1], masks[0], masks[1]
 
 
-def _render_body(prep: Path, cam: Camera, params: NormalsParams):
-    """The body prior (body.ply) rendered through ``cam``, or None when the sample has none."""
-    body = prep / "body.ply"
+def sample_mask_path(prep: Path, body: Path) -> Path:
+    """The sample's mask: the body stage's mask.png when it made one (a plain photo), else prepare's."""
+    made = Path(body) / "mask.png"
+    return made if made.is_file() else Path(prep) / "mask.png"
+
+
+def _render_body(body_dir: Path, cam: Camera, params: NormalsParams):
+    """The body prior (the body stage's body.ply) rendered through ``cam``, or None when the sample has none."""
+    body = body_dir / "body.ply"
     if not body.is_file():
         return None
     b = read_ply(body)
     return Renderer(b.V, b.F).render(cam, smooth=params.smooth_normals)
 
 
-def _from_network(prep: Path, cam: Camera, params: NormalsParams, rb):
+def _from_network(prep: Path, body_dir: Path, cam: Camera, params: NormalsParams, rb):
     import cv2
 
     if rb is None:
-        body = prep / "body.ply"
-        raise InputError(body, "normals.source=network (the default) needs a body prior, which this sample has "
-                               "not: put the body-model fit beside the scan or image as NAME_body.ply/.obj (in "
-                               "the sample's frame), or use --set normals.source=files (normal maps given as "
-                               "NAME_normal_front/back.png) or --set normals.source=render (ground-truth "
-                               "normals from the scan: the upper-bound ablation)")
+        info = body_dir / "body.json"
+        why = ""
+        if info.is_file():
+            reason = read_json(info).get("reason")
+            why = f" (the body stage fitted none: {reason})" if reason else ""
+        raise InputError(body_dir / "body.ply",
+                         f"normals.source=network (the default) needs a body prior, which this sample has not{why}: "
+                         "install the person detector with `make body-extra` so that the body stage fits one, or "
+                         "put the body-model fit beside the scan or image as NAME_body.ply/.obj (in the sample's "
+                         "frame), or use --set normals.source=files (normal maps given as "
+                         "NAME_normal_front/back.png) or --set normals.source=render (ground-truth normals from "
+                         "the scan: the upper-bound ablation)")
     from stages.normals.infer import predict_normals
 
     H, W = cam.height, cam.width
     image = _resize_image(read_png(prep / "image.png")[..., :3], W, H)
-    mask = cv2.resize(read_mask(prep / "mask.png").astype(np.uint8), (W, H), interpolation=cv2.INTER_NEAREST) > 0
+    mask = cv2.resize(read_mask(sample_mask_path(prep, body_dir)).astype(np.uint8), (W, H),
+                      interpolation=cv2.INTER_NEAREST) > 0
     nf, nb = predict_normals(image, mask, rb.normal_front, rb.normal_back, params.checkpoint,
                              expect_size=params.network_size)
     out = []
@@ -219,21 +235,24 @@ def preview_pair(front: np.ndarray, back: np.ndarray, mask_front: np.ndarray, ma
     return np.concatenate([a, sep, b], axis=1)
 
 
-@stage(name="normals", after=("prepare",), params=NormalsParams,
+@stage(name="normals", after=("prepare", "body"), params=NormalsParams,
        outputs=("normal_front.exr", "normal_back.exr", "mask_front.png", "mask_back.png", "normal_front.png",
                 "normal_back.png", "camera.json", "preview.png", "normals.json", "prior_front.exr?",
                 "prior_back.exr?"))
 def run(inputs: Inputs, params: NormalsParams, out: Path) -> None:
     """Front and back normal maps from the oracle render, the sample's files, or a network."""
     prep = inputs["prepare"]
+    # the runner always passes the body stage; a direct call without it (a test, a tool that
+    # predates the stage) reads prepare's folder, where a body given with the sample lies
+    body_dir = inputs.dirs.get("body", prep)
     cam = rescale_camera(Camera.load(prep / "camera.json"), params.resolution)
-    rb = _render_body(prep, cam, params)  # once: the network's input and the depth prior
+    rb = _render_body(body_dir, cam, params)  # once: the network's input and the depth prior
     if params.source == "render":
         nf, nb, mf, mb = _from_render(prep, cam, params)
     elif params.source == "files":
         nf, nb, mf, mb = _from_files(prep, cam)
     elif params.source == "network":
-        nf, nb, mf, mb = _from_network(prep, cam, params, rb)
+        nf, nb, mf, mb = _from_network(prep, body_dir, cam, params, rb)
     else:
         raise ConfigError(f"normals.source must be render, files or network, got {params.source!r}")
     if not mf.any() or not mb.any():

@@ -1,0 +1,260 @@
+"""Stage ``body``: the body prior of a sample, given or fitted to the photo (issue 16).
+
+::
+
+    prepare/body.ply given  --copy-->  body.ply, body.json {"source": "given"}
+
+    otherwise:
+    prepare/image.png --detect_person (mediapipe)--> 33 landmarks, world landmarks, mask probability
+    mask: prepare/mask.png when the sample came with one (NAME_mask.png, an alpha channel, a
+          normal map's alpha: a given mask always wins), else the detector's mask cut to the
+          region that holds the landmarks (several people: the others are dropped, and said)
+    framing checks (detect.framing): too small / too little visible -> an error naming why;
+          parts cut off by the frame -> warnings
+    stages.body.fit.fit_body(keypoints, visibility, mask, camera, world) --> body.ply (camera's world frame)
+
+Outputs: ``body.ply``, ``body.json`` (source, where the mask came from, warnings, times and the
+fit's info), ``keypoints.json`` (the 33 landmarks, pixel and metric), ``mask.png`` (only when
+the sample had none), ``overlay.png`` (the photo with the person's outline, the fitted body
+and the skeleton drawn over it).
+
+mediapipe is optional (``make body-extra``). Without it a sample that needs detection (a plain
+photo: no mask, no body) fails with the install command; one that has a mask but no body gets
+``body.json {"source": "none"}`` and no body.ply, so the stages that do not need a body (normal
+maps given as files) still run, and the network normals say what is missing.
+
+Every problem is a clear line in the task's log (``warning: ...``) and in ``body.json``'s
+``warnings``, which the report shows; an error fails this sample only.
+"""
+from __future__ import annotations
+
+import dataclasses
+import shutil
+import time
+import typing
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from pipeline.camera import Camera
+from pipeline.errors import InputError
+from pipeline.io import read_json, read_mask, read_png, write_json, write_mask, write_png, write_ply
+from pipeline.stage import Inputs, stage
+
+from .detect import (INSTALL_COMMAND, LANDMARK_NAMES, SKELETON, DetectorMissing, detect_person, framing,
+                     person_mask, seen)
+
+try:  # engineer A's fit; the stage still loads (and says so when it must fit) while it is missing
+    from .fit import BodyFitParams, fit_body
+except ModuleNotFoundError as _exc:  # pragma: no cover - only while stages/body/fit.py is not in the tree
+    if _exc.name != f"{__package__}.fit":
+        raise
+    BodyFitParams, fit_body = None, None
+
+
+@dataclass(frozen=True)
+class DetectParams:
+    """The detection part of the ``body:`` section (the fit's parameters follow, flat)."""
+
+    min_height_px: int = 64        # a shorter person is refused (detect.framing explains the 64)
+    min_visibility: float = 0.5    # a landmark is seen at mediapipe's own drawing threshold
+    mask_threshold: float = 0.5    # person where the mask probability is above even odds
+    detect_confidence: float = 0.5  # mediapipe's min_detection_confidence, its default
+
+    def __post_init__(self) -> None:
+        if isinstance(self.min_height_px, bool) or not isinstance(self.min_height_px, int) or self.min_height_px < 1:
+            raise ValueError(f"body.min_height_px must be a positive integer, got {self.min_height_px!r}")
+        for name in ("min_visibility", "mask_threshold", "detect_confidence"):
+            v = getattr(self, name)
+            if not 0.0 <= v <= 1.0:
+                raise ValueError(f"body.{name} must be in [0, 1], got {v!r}")
+
+
+def _combine(own: type, fit: type | None) -> type:
+    """One frozen dataclass with the fields of ``own`` then ``fit`` (the flat ``body:`` section).
+
+    Its ``__post_init__`` runs both validations; ``.detect`` and ``.fit`` give the two parts back.
+    """
+    if fit is None:
+        return own
+    own_hints, fit_hints = typing.get_type_hints(own), typing.get_type_hints(fit)
+    clash = set(own_hints) & set(fit_hints)
+    if clash:
+        raise TypeError(f"body params: the fit's fields {sorted(clash)} clash with the detection's")
+    fields = [(f.name, own_hints[f.name], dataclasses.field(default=f.default)) for f in dataclasses.fields(own)]
+    fields += [(f.name, fit_hints[f.name],
+                dataclasses.field(default=f.default) if f.default is not dataclasses.MISSING
+                else dataclasses.field(default_factory=f.default_factory)) for f in dataclasses.fields(fit)]
+    own_names = [f.name for f in dataclasses.fields(own)]
+    fit_names = [f.name for f in dataclasses.fields(fit)]
+
+    def part_detect(self):
+        return own(**{n: getattr(self, n) for n in own_names})
+
+    def part_fit(self):
+        return fit(**{n: getattr(self, n) for n in fit_names})
+
+    def post_init(self) -> None:
+        part_detect(self)
+        part_fit(self)
+
+    return dataclasses.make_dataclass(
+        "BodyParams", fields, frozen=True, module=__name__,
+        namespace={"__post_init__": post_init, "detect": property(part_detect), "fit": property(part_fit),
+                   "__doc__": "The ``body:`` section of params.yaml: detection (DetectParams) and fit "
+                              "(stages.body.fit.BodyFitParams) fields, flat."})
+
+
+BodyParams = _combine(DetectParams, BodyFitParams)
+
+
+# --------------------------------------------------------------------------- pure kernels
+def draw_overlay(image: np.ndarray, person: np.ndarray | None, body: np.ndarray | None,
+                 body_shade: np.ndarray | None, keypoints: np.ndarray, visible: np.ndarray) -> np.ndarray:
+    """The photo with the person's outline, the body and the skeleton drawn over it.
+
+    Parameters
+    ----------
+    image : (H, W, 3) uint8 RGB
+    person : (H, W) bool or None      the person mask: its outline in green
+    body : (H, W) bool or None        pixels the fitted body covers: blended in blue
+    body_shade : (H, W) float or None  shading in [0, 1] of those pixels (e.g. n_z)
+    keypoints : (33, 2) float, pixel (u, v)
+    visible : (33,) bool               seen landmarks are filled dots, the others hollow
+
+    Returns
+    -------
+    (H, W, 3) uint8 RGB, a new array
+    """
+    import cv2
+
+    img = np.asarray(image, np.uint8)
+    H, W = img.shape[:2]
+    out = img.astype(np.float32)
+    if body is not None and body.any():
+        s = np.ones((H, W), np.float32) if body_shade is None else np.clip(body_shade, 0.0, 1.0).astype(np.float32)
+        colour = np.stack([60 + 80 * s, 110 + 90 * s, 200 + 55 * s], axis=-1)
+        out[body] = 0.45 * out[body] + 0.55 * colour[body]
+    out = np.clip(out + 0.5, 0, 255).astype(np.uint8)
+    scale = max(1, int(round(max(H, W) / 512)))
+    if person is not None and person.any():
+        cs, _ = cv2.findContours(person.astype(np.uint8), cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
+        cv2.drawContours(out, cs, -1, (40, 220, 60), scale)
+    kp = np.asarray(keypoints, float)
+    vis = np.asarray(visible, bool)
+    for a, b in SKELETON:
+        if vis[a] and vis[b]:
+            cv2.line(out, tuple(int(round(x)) for x in kp[a]), tuple(int(round(x)) for x in kp[b]), (255, 200, 0),
+                     scale, cv2.LINE_AA)
+    for (u, v), ok in zip(kp, vis):
+        cv2.circle(out, (int(round(u)), int(round(v))), 2 * scale + 1, (255, 60, 30), -1 if ok else scale,
+                   cv2.LINE_AA)
+    return out
+
+
+# --------------------------------------------------------------------------- stage I/O
+def mask_given(prep: Path) -> bool:
+    """Whether prepare's mask.png came with the sample (and was not left for this stage to make)."""
+    if not (prep / "mask.png").is_file():
+        return False
+    info = read_json(prep / "sample.json") if (prep / "sample.json").is_file() else {}
+    return not (isinstance(info, dict) and info.get("mask") == "none")
+
+
+def _log(msg: str, warnings: list[str]) -> None:
+    warnings.append(msg)
+    print(f"warning: {msg}", flush=True)
+
+
+def _keypoints_json(det, ok: np.ndarray, shape: tuple[int, int], min_visibility: float) -> dict:
+    H, W = shape
+    return {"format": "mediapipe BlazePose 33 landmarks", "image_size": [W, H],
+            "pixel_convention": "u right, v down, pixel centres at integers",
+            "world_convention": "metres, origin between the hips, x right, y up, z towards the viewer",
+            "min_visibility": min_visibility,
+            "landmarks": [{"name": n, "u": round(float(u), 3), "v": round(float(v), 3),
+                           "visibility": round(float(vis), 4), "seen": bool(s),
+                           **({"world": [round(float(x), 5) for x in det.world[i]]} if det.world is not None else {})}
+                          for i, (n, (u, v), vis, s) in enumerate(zip(LANDMARK_NAMES, det.keypoints, det.visibility,
+                                                                      ok))]}
+
+
+@stage(name="body", after=("prepare",), params=BodyParams,
+       outputs=("body.json", "body.ply?", "keypoints.json?", "mask.png?", "overlay.png?"))
+def run(inputs: Inputs, params, out: Path) -> None:
+    """The body prior: prepare's body.ply passed through, or a body-model fit to the detected person."""
+    prep = inputs["prepare"]
+    if (prep / "body.ply").is_file():
+        shutil.copyfile(prep / "body.ply", out / "body.ply")
+        write_json(out / "body.json", {"source": "given", "warnings": []})
+        return
+    dp = params.detect if hasattr(params, "detect") else params
+    source_image = Path(inputs.sample.files.get("image", prep / "image.png"))
+    image = read_png(prep / "image.png")[..., :3]
+    H, W = image.shape[:2]
+    cam = Camera.load(prep / "camera.json")
+    given = read_mask(prep / "mask.png") if mask_given(prep) else None
+    warnings: list[str] = []
+    t0 = time.perf_counter()
+    try:
+        det = detect_person(image, min_confidence=dp.detect_confidence)
+    except DetectorMissing as exc:
+        if given is None:
+            raise InputError(source_image, f"a plain photo (no mask, no body) needs person detection: {exc}") from None
+        _log(f"no body fitted: {exc}", warnings)
+        write_json(out / "body.json", {"source": "none", "mask": "given", "reason": str(exc),
+                                       "install": INSTALL_COMMAND, "warnings": warnings})
+        return
+    detect_s = time.perf_counter() - t0
+    if det is None:
+        raise InputError(source_image, f"no person found: mediapipe's pose model sees no one in this {W}x{H} image "
+                                       f"(expected one person, whole or mostly in the frame, at least "
+                                       f"{dp.min_height_px} px tall)")
+    ok = seen(det.keypoints, det.visibility, (H, W), dp.min_visibility)
+    if given is not None:
+        mask, mask_from = given, "given"
+    else:
+        if det.probability is None:
+            raise InputError(source_image, "mediapipe returned no segmentation mask (expected one with "
+                                           "enable_segmentation=True)")
+        choice = person_mask(det.probability, det.keypoints, ok, threshold=dp.mask_threshold)
+        mask, mask_from = choice.mask, "detected"
+        if not mask.any():
+            raise InputError(source_image, f"the person mask is empty: no pixel has a probability above "
+                                           f"body.mask_threshold={dp.mask_threshold}")
+        if choice.regions > 1:
+            _log(f"the person mask has {choice.regions} separate regions (several people?): kept the one with "
+                 f"the landmarks ({int(mask.sum())} px), dropped {choice.dropped_px} px; mediapipe's pose model "
+                 f"follows one person", warnings)
+    fr = framing(det.keypoints, det.visibility, mask, min_height_px=dp.min_height_px,
+                 min_visibility=dp.min_visibility)
+    if fr.error:
+        raise InputError(source_image, fr.error)
+    for w in fr.warnings:
+        _log(w, warnings)
+    if fit_body is None:
+        raise InputError(Path(__file__).with_name("fit.py"), "the body fit (stages/body/fit.py) is not in this tree")
+    t1 = time.perf_counter()
+    fit = fit_body(det.keypoints, det.visibility, mask, cam, world=det.world, params=getattr(params, "fit", None))
+    fit_s = time.perf_counter() - t1
+    V, F = np.asarray(fit.V, np.float64), np.asarray(fit.F, np.int64)
+    if V.ndim != 2 or V.shape[1] != 3 or not len(F) or not np.isfinite(V).all():
+        raise ValueError(f"fit_body must return finite (n, 3) vertices and faces, got V {V.shape}, F {F.shape}")
+    print(f"detected {int(ok.sum())}/33 landmarks seen, mask {mask_from} ({int(mask.sum())} px, "
+          f"{fr.height_px} px tall) in {detect_s:.2f} s; body fitted in {fit_s:.1f} s", flush=True)
+
+    write_ply(out / "body.ply", V, F)
+    write_json(out / "keypoints.json", _keypoints_json(det, ok, (H, W), dp.min_visibility))
+    if given is None:
+        write_mask(out / "mask.png", mask)
+    from stages.common.render import Renderer
+
+    r = Renderer(V, F).render(cam)
+    write_png(out / "overlay.png", draw_overlay(image, mask, r.mask, r.normal_front[..., 2], det.keypoints, ok))
+    body_iou = float((r.mask & mask).sum() / max((r.mask | mask).sum(), 1))
+    write_json(out / "body.json", {"source": "fitted", "mask": mask_from, "warnings": warnings,
+                                   "landmarks_seen": int(ok.sum()), "height_px": fr.height_px,
+                                   "detect_s": round(detect_s, 4), "fit_s": round(fit_s, 3),
+                                   "body_mask_iou": round(body_iou, 4), "fit": fit.info})
+
