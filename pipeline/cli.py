@@ -188,6 +188,25 @@ def cmd_show(args: argparse.Namespace) -> int:
     return 0
 
 
+def failed_task_error(plan: Plan, cache: Cache, sample: str) -> str | None:
+    """``"<stage>: <message>"`` of the first task of ``sample`` without an artifact, when its
+    latest log is of this very key and ends in an error line (the runner's traceback); else None."""
+    for t in plan.for_sample(sample):
+        if cache.exists(t.stage, t.key):
+            continue
+        log = cache.log_path(plan.dataset, sample, t.stage)
+        try:
+            lines = [x for x in log.read_text(errors="replace").splitlines() if x.strip()]
+        except OSError:
+            return None
+        if not lines or t.key not in lines[0]:
+            return None   # never attempted under this key
+        last = lines[-1]
+        name, sep, msg = last.partition(": ")
+        return f"{t.stage}: {msg if sep and name.endswith(('Error', 'Exception')) else last}"
+    return None
+
+
 def _report(plan: Plan, cache: Cache, adapter: Any, reports: Path, stages: Any = None, params: Any = None) -> None:
     """Build the dataset report when evaluation ran (or the report is missing).
 
@@ -207,13 +226,16 @@ def _report(plan: Plan, cache: Cache, adapter: Any, reports: Path, stages: Any =
     if stages is not None and params is not None:
         full = make_plan(stages, params, adapter.samples(), cache, adapter.name, until="evaluate")
     samples = sorted({t.sample.name for t in full.tasks.values()})
-    entries = []
+    entries, failures = [], []
     for s in samples:
         dirs = artifact_dirs(full, cache, s)
         if "evaluate" in dirs:
             entries.append({"sample": s, "dirs": dirs})
+        elif (err := failed_task_error(full, cache, s)) is not None:
+            failures.append({"sample": s, "dirs": dirs, "error": err})
     if not entries:
         return
+    entries += failures
     out = Path(reports) / adapter.name
     carried = []
     if (out / "sources.json").is_file():
@@ -221,7 +243,8 @@ def _report(plan: Plan, cache: Cache, adapter: Any, reports: Path, stages: Any =
             carried = list(json.loads((out / "sources.json").read_text()).get("sources", []))
         except (OSError, ValueError, AttributeError):
             carried = []   # an unreadable old summary is dropped, not fatal
-    stamp = ",".join(e["dirs"]["evaluate"].name for e in entries)
+    stamp = ",".join(e["dirs"]["evaluate"].name if "evaluate" in e["dirs"] else f"failed:{e['sample']}"
+                     for e in entries)
     if (out / "keys.txt").is_file() and (out / "keys.txt").read_text() == stamp:
         print(f"report fresh: {out / 'index.html'}")
         print((out / "summary.md").read_text() if (out / "summary.md").is_file() else "")

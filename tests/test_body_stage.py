@@ -383,3 +383,35 @@ def test_mediapipe_finds_the_rendered_person(tmp_path):
     assert det.world[0, 1] - det.world[23:25, 1].mean() > 0.3
     # and nothing in an empty picture
     assert D.detect_person(np.full((128, 128, 3), 200, np.uint8)) is None
+
+
+# --------------------------------------------------------------------------- the report
+def test_report_of_photos_shows_the_overlay_the_body_warnings_and_the_failures(tmp_path):
+    from stages.evaluate.report import build_report
+
+    entries = []
+    for name in ("me", "you"):
+        d = {k: tmp_path / name / k for k in ("prepare", "body", "normals", "complete", "evaluate")}
+        for p in d.values():
+            p.mkdir(parents=True)
+        write_png(d["prepare"] / "image.png", np.full((16, 8, 3), 120, np.uint8))
+        write_png(d["body"] / "overlay.png", np.full((16, 8, 3), 60, np.uint8))
+        write_json(d["body"] / "body.json", {"source": "fitted", "warnings": [f"{name}: ankles not seen"]})
+        write_png(d["normals"] / "preview.png", np.full((16, 20, 3), 200, np.uint8))
+        box = trimesh.creation.box(extents=(0.5, 1.5, 0.3))
+        (d["complete"] / "ours").mkdir()
+        write_ply(d["complete"] / "ours" / "complete.ply", np.asarray(box.vertices), np.asarray(box.faces))
+        write_json(d["evaluate"] / "metrics.json", {"sample": name, "ground_truth": False, "variants": {},
+                                                     "warnings": []})
+        entries.append({"sample": name, "dirs": d})
+    entries.append({"sample": "empty", "dirs": {}, "error": "body: /x/empty.png: no person found"})
+    out = tmp_path / "report"
+    text = build_report("images:photos", entries, out)
+    page = (out / "index.html").read_text()
+    for name in ("me", "you"):
+        for f in ("image.png", "overlay.png", "normals.png"):
+            assert (out / "samples" / name / f).is_file() and f"samples/{name}/{f}" in page
+        assert f"{name}: ankles not seen" in page
+    assert page.index("image.png") < page.index("overlay.png") < page.index("normals.png") < page.index("/mesh-")
+    assert "no person found" in page and "no person found" in (out / "summary.md").read_text()
+    assert "failed: empty: body: /x/empty.png: no person found" in text

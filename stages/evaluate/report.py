@@ -19,12 +19,18 @@ sample (``entry["dirs"]["evaluate"]``) and writes into ``out_dir``::
                      mesh-<key>-<variant>.png: the reconstruction itself (``ours``, else the first
                      variant there is), front | side, ray-cast and shaded at report-build time
                      (:func:`mesh_views`) and reused by the next build while the complete
-                     artifact's key is the same; without ground truth also image.png (the input)
-                     and normals.png (the front | back normal maps)
+                     artifact's key is the same; without ground truth also image.png (the input),
+                     overlay.png (the body stage's picture of the detected person and the body
+                     fitted to it, when it fitted one) and normals.png (the front | back normal maps)
     index.html       all of the above on one page
 
 A dataset without ground truth (``images:``) gets a page of its reconstructions: the caption
 says so, and there is no table of numbers that could not be measured.
+
+Warnings of the body stage (``body/body.json``: a person cut off by the frame, several people)
+are listed with the evaluation's. An entry with an ``"error"`` (the CLI passes the failing
+stage's message for a sample that did not reach evaluation: no person in the photo, a person
+too small) is listed under "Failed" with that message.
 
 A run with ``registration: icp`` says "ICP-registered" in every title and table caption.
 """
@@ -48,6 +54,7 @@ VARIANT_ORDER = ("ours", "linear", "direct", "poisson")
 PICTURES = ("views.png", "error.png")
 MESH_TILE = 256   # pixels of each of the two renders of the reconstruction
 INPUTS = (("prepare", "image.png", "image.png", "input image"),
+          ("body", "overlay.png", "overlay.png", "person found and body fitted (outline, body, keypoints)"),
           ("normals", "preview.png", "normals.png", "normal maps, front | back"))
 
 
@@ -273,6 +280,19 @@ def _mesh_picture(sample: str, dirs: dict, out_dir: Path, previous: Path | None)
     return rel, variant, ""
 
 
+def body_warnings(dirs: dict) -> list[str]:
+    """The ``warnings`` the body stage recorded in its ``body.json`` (none without the stage)."""
+    p = Path(dirs["body"]) / "body.json" if "body" in dirs else None
+    if p is None or not p.is_file():
+        return []
+    try:
+        d = read_json(p)
+    except (OSError, ValueError):
+        return []
+    w = d.get("warnings", []) if isinstance(d, dict) else []
+    return [str(x) for x in w] if isinstance(w, list) else []
+
+
 def _input_pictures(sample: str, dirs: dict, out_dir: Path) -> list[tuple[str, str]]:
     """Copy the input image and the normal maps' preview; [(relative path, caption)]."""
     out = []
@@ -345,7 +365,9 @@ def build_report(dataset: str, entries: list[dict], out_dir: Path, carried: list
     summaries = _ordered([current] + others) if scored else _ordered(others)
     write_json(out_dir / "sources.json", {"sources": summaries})
     side = [(_title(d), _markdown(summary_table(d["stats"], d["variants"])), d["caption"]) for d in summaries]
-    warned = [(m["sample"], w) for m in rows for w in m.get("warnings", [])]
+    warned = [(m["sample"], w) for m in rows
+              for w in body_warnings(m["_entry"].get("dirs", {})) + list(m.get("warnings", []))]
+    failed = [(str(e["sample"]), str(e["error"])) for e in entries if e.get("error")]
 
     # summary.csv
     with open(out_dir / "summary.csv", "w", newline="") as f:
@@ -385,6 +407,8 @@ def build_report(dataset: str, entries: list[dict], out_dir: Path, carried: list
         md += ["## Warnings", ""] + [f"- {s}: {w}" for s, w in warned] + [""]
     if times:
         md += ["## Stage times", "", _markdown(time_table), ""]
+    if failed:
+        md += ["## Failed", ""] + [f"- {s}: {e}" for s, e in failed] + [""]
     if missing:
         md += [f"Not evaluated (failed or missing): {', '.join(missing)}", ""]
     if no_gt and not truthless:
@@ -443,6 +467,9 @@ def build_report(dataset: str, entries: list[dict], out_dir: Path, carried: list
         h += ["<h2>Stage times</h2>", _html_table(time_table)]
     if scored:
         h += ["<h2>Per sample</h2>", "<img src=\"bars.png\" alt=\"per-sample bar plot\">"]
+    if failed:
+        h += ["<h2>Failed</h2>", "<ul>"] + [f"<li class=\"warn\">{esc(s_)}: {esc(e_)}</li>" for s_, e_ in failed] \
+            + ["</ul>"]
     if missing:
         h.append(f"<p>Not evaluated (failed or missing): {esc(', '.join(missing))}</p>")
     for m in rows:
@@ -471,4 +498,6 @@ def build_report(dataset: str, entries: list[dict], out_dir: Path, carried: list
         text += f"warning: {s_}: {w_}\n"
     for d_ in drawing:
         text += f"warning: {d_}\n"
+    for s_, e_ in failed:
+        text += f"failed: {s_}: {e_}\n"
     return text
