@@ -22,7 +22,8 @@ Specs
     In-the-wild images, no ground truth: ``NAME.png`` (or .jpg), optional ``NAME_mask.png``,
     optional normal maps from another tool ``NAME_normal_front.{exr,png}`` /
     ``NAME_normal_back.{exr,png}`` in the ICON / ECON convention (DESIGN §2; EXR wins when both
-    exist), optional ``NAME_body.{obj,ply,off}`` in the image's camera frame. The sample's
+    exist), optional ``NAME_body.{obj,ply,off}`` in the image's camera frame (else ECON's
+    ``NAME_smpl_00.obj`` or ICON's ``NAME_smpl.obj``; ``NAME`` less a ``_crop``). The sample's
     mask is the first of: ``NAME_mask.png``, the image's alpha channel, the front map's alpha,
     the back map's alpha; it is the silhouette of the image and of both maps (see
     :mod:`stages.prepare.stage`).
@@ -72,6 +73,7 @@ MESH_EXTS = (".obj", ".ply", ".off")
 IMAGE_EXTS = (".png", ".jpg", ".jpeg")
 NORMAL_EXTS = (".exr", ".png")  # the lossless float form first when both exist
 _AUX_SUFFIXES = ("_mask", "_normal_front", "_normal_back", "_body")
+ICON_BODY_SUFFIXES = ("_smpl_00", "_smpl")  # ECON's first person, ICON's fit: bodies when no NAME_body
 _DATASET_JSON_KEYS = {"up": str, "front": str, "scale": (int, float), "yaw_deg": (int, float)}
 BUILTIN_NAMES = ("synthetic", "cape")  # identities that are their own name (no hash)
 HASH_LEN = 8
@@ -323,6 +325,11 @@ class ImageFolderAdapter(Adapter):
                 p = _find(folder, f"{img.stem}_{role}", exts)
                 if p is not None:
                     files[role] = str(p.resolve())
+            if "body" not in files:  # ICON's / ECON's fit under its own name (stages/prepare/icon_body.py)
+                base = img.stem[:-len("_crop")] if img.stem.endswith("_crop") else img.stem
+                p = next(filter(None, (_find(folder, f"{base}{s}", (".obj",)) for s in ICON_BODY_SUFFIXES)), None)
+                if p is not None:
+                    files["body"] = str(p.resolve())
             out.append(Sample(dataset=self.spec, name=name, files=files, extra={}))
         return out
 

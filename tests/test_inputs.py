@@ -360,10 +360,10 @@ def test_mask_from_the_maps_alpha_when_nothing_else(tmp_path):
 
 
 def test_fully_opaque_alpha_alone_is_no_mask(tmp_path):
+    """A plain photo (issue 16): no mask.png, the body stage segments the person."""
     s = _image_folder(tmp_path, alpha=np.ones((H, W), bool))
-    with pytest.raises(InputError, match="no mask.*fully opaque") as e:
-        _prepare(s, tmp_path / "o")
-    assert e.value.path.endswith("me.png")
+    prep = _prepare(s, tmp_path / "o")
+    assert not (prep / "mask.png").exists() and read_json(prep / "sample.json")["mask"] == "none"
 
 
 def test_clean_normal_map_validates_its_arguments():

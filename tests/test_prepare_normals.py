@@ -345,11 +345,12 @@ def test_image_with_empty_mask(image_folder):
 
 
 def test_image_without_any_mask(tmp_path):
+    """A plain photo (issue 16): prepare writes no mask.png, the body stage segments the person."""
     write_png(tmp_path / "x.png", np.zeros((8, 8, 3), np.uint8))
     (s,) = open_dataset(f"images:{tmp_path}").samples()
-    with pytest.raises(InputError, match="no mask") as e:
-        _prepare(s, tmp_path / "o")
-    assert "x.png" in str(e.value)
+    prep = _prepare(s, tmp_path / "o")
+    assert (prep / "image.png").exists() and (prep / "camera.json").exists()
+    assert not (prep / "mask.png").exists()
 
 
 def test_mask_of_wrong_shape(image_folder):

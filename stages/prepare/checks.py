@@ -18,10 +18,22 @@ Normal maps (DESIGN §2, ICON / ECON form), on the sample's pixel grid::
 
 An 8-bit PNG stores (n + 1) / 2: quantisation leaves |n| off 1 by up to ~1 %, and the
 anti-aliased silhouette of a renderer blends n with the background, so rim pixels range
-|n| 0.1-1.7. :func:`clean_normal_map` renormalises every pixel with |n| >= 0.5 and fills the
-pixels within ``RIM_PX`` of the mask's edge that cannot be normals (|n| < 0.5, or alpha 0) from
-their nearest good pixel; such a pixel further inside is an error. An EXR holds n itself, so it
-must be unit length within ``UNIT_TOL`` wherever it is not zero.
+|n| 0.1-1.7. :func:`clean_normal_map` renormalises every pixel with |n| >= 0.5 and treats the
+rim pixels, those that are blends rather than normals:
+
+    partly covered   0 < alpha < full: the file says the pixel is c n + (1 - c) background
+                     (c = alpha / full), its direction biased towards the background's whatever
+                     |n| is. When the pixels just outside the alpha share one colour (the
+                     background the renderer blended with) the blend is undone; otherwise, or
+                     when the result is no unit vector, the pixel is filled from its nearest
+                     good fully covered pixel
+    near the edge    within ``RIM_PX`` of the mask's edge and |n| < 0.5 or alpha 0: filled
+
+On a person rendered at 4x and averaged (ICON's rim), the median error of the rim pixels
+against the mean normal of their covered area is 0.3 degrees unblended, 19 filled, 26 kept
+as blended with black (tests/test_dropins.py). A pixel that cannot be a normal (|n| < 0.5 or
+alpha 0) further inside is an error that gives the count and the first one. An EXR holds n
+itself, so it must be unit length within ``UNIT_TOL`` wherever it is not zero.
 """
 from __future__ import annotations
 
@@ -34,6 +46,12 @@ MIN_HEIGHT_M, MAX_HEIGHT_M = 0.3, 3.0
 UNIT_TOL = 1e-2      # EXR: |n| within 1 +- UNIT_TOL
 MIN_NORM = 0.5       # below this a decoded vector is no normal (a blend with the background)
 RIM_PX = 2.0         # anti-aliasing reaches this far (pixels) into the mask
+BG_RING_PX = 2       # the background is read this far (pixels) outside the alpha
+BG_TOL = 3 / 127.5   # ... and must be one colour within 3 of 255 levels (8-bit rounding is 1)
+UNBLEND_TOL = 0.1    # an unblended rim pixel is a normal when |n| is this close to 1 (ICON's are ~3 % short;
+                     # a wrong background or a tiny coverage lands far off)
+UNBLEND_MIN_SHARE = 0.5  # ... and so must most rim pixels be, else the background is another (measured on a
+                         # person: 80-90 % with the right one, the rest 8-bit noise at low cover; 15 % with a wrong one)
 _UNITS = ((1e-3, "millimetres"), (1e-2, "centimetres"), (0.0254, "inches"), (1.0, "metres"))
 
 
@@ -128,29 +146,69 @@ class CleanMap:
         Unit inside the mask, zeros outside.
     renormalised : int
         Pixels whose |n| was off 1 by more than ``UNIT_TOL`` (PNG only).
+    unblended : int
+        Partly covered rim pixels whose blend with the file's background was undone.
     filled : int
-        Rim pixels that could not be normals, filled from their nearest good pixel.
+        Rim pixels left without a normal (a blend that could not be undone, or no normal near
+        the edge), filled from their nearest good pixel.
     """
 
     normals: np.ndarray
     renormalised: int
     filled: int
+    unblended: int = 0
+
+
+def background_of(n: np.ndarray, has_data: np.ndarray) -> np.ndarray | None:
+    """The decoded colour (3,) of the pixels just outside ``has_data`` when they all share it
+    (within ``BG_TOL``): the background a renderer blended the rim with; None otherwise.
+
+    Parameters
+    ----------
+    n : (H, W, 3) float, the decoded map ((rgb * 2 - 1), background pixels included)
+    has_data : (H, W) bool, alpha > 0
+    """
+    from scipy.ndimage import binary_dilation
+
+    has_data = np.asarray(has_data, bool)
+    ring = binary_dilation(has_data, iterations=BG_RING_PX) & ~has_data
+    if ring.sum() < 8:
+        return None
+    vals = np.asarray(n, np.float64)[ring]
+    if not np.isfinite(vals).all():
+        return None
+    bg = np.median(vals, axis=0)
+    return bg if np.abs(vals - bg).max() <= BG_TOL else None
+
+
+def unblend(n: np.ndarray, coverage: np.ndarray, background: np.ndarray) -> np.ndarray:
+    """Undo ``blend = c n + (1 - c) background`` (decoded units, so it holds for the stored
+    (n + 1) / 2 as well): (H, W, 3) -> (H, W, 3), NaN where the coverage c is 0."""
+    c = np.asarray(coverage, np.float64)[..., None]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        return np.where(c > 0, (np.asarray(n, np.float64) - (1.0 - c) * np.asarray(background)) / c, np.nan)
 
 
 def clean_normal_map(n: np.ndarray, has_data: np.ndarray | None, mask: np.ndarray,
-                     encoding: Literal["png", "exr"]) -> CleanMap:
+                     encoding: Literal["png", "exr"], coverage: np.ndarray | None = None) -> CleanMap:
     """Validate and normalise a decoded normal map inside the sample's mask.
 
     Parameters
     ----------
     n : (H, W, 3) float
-        The decoded map (for a PNG already (rgb * 2 - 1)).
+        The decoded map (for a PNG already (rgb * 2 - 1)), the pixels outside included.
     has_data : (H, W) bool or None
-        Where the file says it holds a normal (a PNG's alpha); None: everywhere.
+        Where the file says it holds a normal (a PNG's alpha > 0); None: everywhere.
     mask : (H, W) bool
         The sample's silhouette; the map is read inside it only.
     encoding : "png" or "exr"
         PNG maps are renormalised; EXR maps must be unit (see the module docstring).
+    coverage : (H, W) float in [0, 1] or None
+        A PNG's alpha / full scale. Partly covered pixels (0 < c < 1) are blends: unblended with
+        the background of the file (:func:`background_of`) when it has one and the result is a
+        normal (|n| within ``UNBLEND_TOL`` of 1, and so for at least ``UNBLEND_MIN_SHARE`` of
+        them, else that background is not theirs), else filled from the nearest good fully
+        covered pixel; read like the rest when no pixel is fully covered.
 
     Returns
     -------
@@ -159,8 +217,9 @@ def clean_normal_map(n: np.ndarray, has_data: np.ndarray | None, mask: np.ndarra
     Raises
     ------
     NormalMapError
-        NaN / inf inside the mask; an EXR pixel off unit length; a pixel that cannot be a
-        normal (|n| < 0.5 or alpha 0) more than ``RIM_PX`` inside the mask's edge; no good pixel.
+        NaN / inf inside the mask; an EXR pixel off unit length; a fully covered pixel that
+        cannot be a normal (|n| < 0.5 or alpha 0) more than ``RIM_PX`` inside the mask's edge;
+        no good pixel.
     """
     from scipy.ndimage import distance_transform_edt
 
@@ -174,9 +233,30 @@ def clean_normal_map(n: np.ndarray, has_data: np.ndarray | None, mask: np.ndarra
     bad = mask & ~finite
     if bad.any():
         raise NormalMapError(f"normal map has {int(bad.sum())} NaN/inf pixels inside the mask; expected none")
-    length = np.linalg.norm(np.where(finite[..., None], n, 0.0), axis=2)
+    n = np.where(finite[..., None], n, 0.0)
+    length = np.linalg.norm(n, axis=2)
     data = mask if has_data is None else mask & np.asarray(has_data, bool)
     good = data & (length >= MIN_NORM)
+    soft = np.zeros_like(mask)
+    unblended = 0
+    if coverage is not None:
+        c = np.asarray(coverage, np.float64)
+        if c.shape != mask.shape:
+            raise ValueError(f"coverage must be (H, W) like the mask, got {c.shape} and {mask.shape}")
+        partial = (c > 0) & (c < 1)
+        if (good & ~partial).any():
+            soft = mask & partial
+            good &= ~soft
+            bg = background_of(n, c > 0)
+            if bg is not None and soft.any():
+                un = unblend(n, c, bg)
+                ul = np.linalg.norm(np.where(np.isfinite(un), un, 0.0), axis=2)
+                ok = soft & (np.abs(ul - 1.0) <= UNBLEND_TOL)
+                if ok.sum() < UNBLEND_MIN_SHARE * soft.sum():
+                    ok[:] = False  # most blends do not undo to normals: not the background they were made with
+                n[ok], length[ok] = un[ok], ul[ok]
+                good |= ok
+                unblended = int(ok.sum())
     renorm = 0
     if encoding == "exr":
         off = good & (np.abs(length - 1.0) > UNIT_TOL)
@@ -194,7 +274,7 @@ def clean_normal_map(n: np.ndarray, has_data: np.ndarray | None, mask: np.ndarra
                              + ("" if has_data is None else " and alpha > 0") + f"); got {int(mask.sum())} mask pixels")
     missing = mask & ~good
     depth = distance_transform_edt(np.pad(mask, 1))[1:-1, 1:-1]  # 1 on the outermost pixels, frame included
-    deep = missing & (depth > RIM_PX)
+    deep = missing & ~soft & (depth > RIM_PX)
     if deep.any():
         v, u = np.argwhere(deep)[0]
         why = (f"|n| < {MIN_NORM}" if has_data is None else f"|n| < {MIN_NORM} or alpha 0")
@@ -206,7 +286,7 @@ def clean_normal_map(n: np.ndarray, has_data: np.ndarray | None, mask: np.ndarra
     if missing.any():
         _, (iv, iu) = distance_transform_edt(~good, return_indices=True)
         out[missing] = out[iv[missing], iu[missing]]
-    return CleanMap(out, renorm, int(missing.sum()))
+    return CleanMap(out, renorm, int(missing.sum()), unblended)
 
 
 def mean_nz(n: np.ndarray, mask: np.ndarray) -> float:

@@ -27,15 +27,28 @@ Image samples (``Sample.files["image"]``, dataset ``images:``), kept at their ow
                                 3. the front map's alpha, 4. the back map's alpha
                                 an empty mask is an error; it is the silhouette of the image
                                 and of both maps (a map's own alpha only says where it holds data)
+                                none of them and no normal maps (a plain photo): NO mask.png,
+                                the ``body`` stage segments the person
+    sample.json                 {"mask": "given" | "image_alpha" | "normal_alpha" | "none",
+                                 "normal_maps": {role: {"file", "renormalised", "unblended", "filled"}},
+                                 "body": {"file", "frame", "checked", "iou", "inside", "cover"}}
     camera.json: orthographic, identity world_to_camera, pixel size 2 / H, so the image is
                  2.0 units high and centred on the camera axis (x right, y up, z to the viewer)
     NAME_normal_front/back.*    --> normal_front_in.exr / normal_back_in.exr (float32 "RGB",
                  camera frame, unit inside mask.png, zeros outside); validated
                  (:func:`stages.prepare.checks.clean_normal_map`): same (H, W) as the image, no
-                 NaN inside the mask; a PNG ((n + 1) / 2, ICON / ECON) renormalised, its
-                 anti-aliased rim filled; an EXR unit within 1e-2; mean n_z > 0 on the front
-                 and < 0 on the back (swapped maps are named as such)
-    NAME_body.*                 --> body.ply (must already be in the camera frame above)
+                 NaN inside the mask; a PNG ((n + 1) / 2, ICON / ECON, as they are) renormalised,
+                 its anti-aliased rim (0 < alpha < 255) unblended from the file's background
+                 or, failing that, filled from inner pixels like a rim pixel (2 px) with no
+                 normal; a pixel with |n| < 0.5 further in an error; an EXR
+                 unit within 1e-2; mean n_z > 0 on the front and < 0 on the back (swapped maps
+                 are named as such)
+    NAME_body.* or ICON's NAME_smpl.obj / ECON's NAME_smpl_00.obj
+                                --> body.ply in the camera frame above, which is ICON's and
+                 ECON's frame on the 512x512 crop they processed (that crop is the image);
+                 ICON's first releases' mirrored frame is told by the mask
+                 (:mod:`stages.prepare.icon_body`); a body that does not lie on the mask is an
+                 error
 """
 from __future__ import annotations
 
@@ -294,13 +307,16 @@ def load_image_rgb(path: Path) -> tuple[np.ndarray, np.ndarray | None]:
     return np.ascontiguousarray(img), alpha
 
 
-def read_given_normals(path: Path, shape: tuple[int, int], image: Path) -> tuple[np.ndarray, np.ndarray | None]:
+def read_given_normals(path: Path, shape: tuple[int, int], image: Path
+                       ) -> tuple[np.ndarray, np.ndarray | None, np.ndarray | None]:
     """A normal map that came with an image, decoded, and its alpha (EXR "RGB" or ICON PNG).
 
     Returns
     -------
     n : (H, W, 3) float32, camera frame, as stored (not yet normalised)
-    alpha : (H, W) bool or None when the file carries none
+    alpha : (H, W) bool or None when the file carries none (alpha > 0: the map holds data)
+    coverage : (H, W) float in [0, 1] or None: a PNG's alpha / full scale (its anti-aliased rim
+               is 0 < coverage < 1)
 
     Raises
     ------
@@ -313,39 +329,57 @@ def read_given_normals(path: Path, shape: tuple[int, int], image: Path) -> tuple
                                f"got shape {n.shape}")
     if alpha is not None and not alpha.any():
         raise InputError(path, "normal map's alpha mask is empty (no pixel inside)")
-    return n, alpha
+    coverage = None
+    if alpha is not None:
+        a = read_png(path)[..., 3]
+        coverage = a.astype(np.float64) / np.iinfo(a.dtype).max
+    return n, alpha, coverage
+
+
+#: where an images: sample's mask came from (sample.json "mask")
+MASK_SOURCES = ("given", "image_alpha", "normal_alpha", "none")
 
 
 def choose_mask(files, image: Path, shape: tuple[int, int], image_alpha: np.ndarray | None,
-                map_alpha: dict[str, tuple[Path, np.ndarray | None]]) -> tuple[np.ndarray, Path, str]:
+                map_alpha: dict[str, tuple[Path, np.ndarray | None]]
+                ) -> tuple[np.ndarray | None, Path | None, str, str]:
     """The sample's mask by the precedence of the module docstring.
 
     Returns
     -------
-    mask : (H, W) bool, not empty
-    path : the file it came from
+    mask : (H, W) bool, not empty; None for a plain photo (no mask file, no alpha, no maps)
+    path : the file it came from (None with no mask)
     what : how it is named in messages ("mask", "alpha channel", ...)
+    source : one of :data:`MASK_SOURCES`, for sample.json
+
+    Raises
+    ------
+    InputError
+        A mask of another size than the image; an empty mask; normal maps with no silhouette
+        to read them in (no mask file, no usable alpha anywhere).
     """
     H, W = shape
     opaque = image_alpha is not None and bool(image_alpha.all())
     if files.get("mask"):
-        path, what = Path(files["mask"]), "mask"
+        path, what, source = Path(files["mask"]), "mask", "given"
         mask = read_mask(path)
         if mask.shape != (H, W):
             raise InputError(path, f"mask must be {H}x{W} like the image {image.name}, "
                                    f"got {mask.shape[0]}x{mask.shape[1]}")
     elif image_alpha is not None and not opaque:
-        path, mask, what = image, image_alpha, "alpha channel (the mask)"
+        path, mask, what, source = image, image_alpha, "alpha channel (the mask)", "image_alpha"
     else:
         given = [(p, a) for p, a in map_alpha.values() if a is not None]
         if not given:
+            if not map_alpha:  # a plain photo: the body stage finds the person
+                return None, None, "no mask", "none"
             why = " (its alpha channel is fully opaque, so it outlines nothing)" if opaque else ""
-            raise InputError(image, f"no mask: expected {image.stem}_mask.png beside the image, an alpha channel in "
-                                    f"it or normal maps with alpha{why}")
-        (path, mask), what = given[0], "normal map's alpha (the mask)"
+            raise InputError(image, f"no mask to read the normal maps in: expected {image.stem}_mask.png beside "
+                                    f"the image, an alpha channel in it or normal maps with alpha{why}")
+        (path, mask), what, source = given[0], "normal map's alpha (the mask)", "normal_alpha"
     if not mask.any():
         raise InputError(path, f"{what} is empty: no pixel inside, expected the person's silhouette")
-    return mask, path, what
+    return mask, path, what, source
 
 
 def _facing_error(problem: str, maps: dict[str, Path], z: dict[str, float]) -> InputError:
@@ -365,46 +399,90 @@ def _facing_error(problem: str, maps: dict[str, Path], z: dict[str, float]) -> I
                          f"{z['normal_front']:+.3f}, expected > 0 {rule}")
 
 
+def image_body(path: Path, cam: Camera, mask: np.ndarray | None) -> tuple[np.ndarray, np.ndarray, dict]:
+    """The body prior of an images: sample in its camera frame, and its sample.json record.
+
+    ``NAME_body.*`` and ICON's / ECON's ``*_smpl*.obj`` are read alike: their frame
+    (:mod:`stages.prepare.icon_body`) is the image camera frame on their crop, except the
+    mirrored one of ICON's first releases, which :func:`icon_body.choose_frame` tells by the
+    mask. Without a mask the body is taken as saved (the documented frame).
+
+    Raises
+    ------
+    InputError
+        Unreadable mesh; a body that does not lie on the mask (less than
+        :data:`icon_body.MIN_INSIDE` of it inside, or covering less than
+        :data:`icon_body.MIN_COVER` of it) in either frame.
+    """
+    from . import icon_body
+
+    V, F, _ = load_scan(path)
+    if mask is None:
+        Vc, Fc = icon_body.to_camera_frame(V, F, icon_body.DEFAULT_FRAME)
+        return Vc, Fc, {"file": path.name, "frame": icon_body.DEFAULT_FRAME, "checked": False}
+    renderer = lambda Vx, Fx: Renderer(Vx, Fx).render(cam).mask  # noqa: E731
+    frame, fit = icon_body.choose_frame(V, F, mask, renderer)
+    if fit.inside < icon_body.MIN_INSIDE or fit.cover < icon_body.MIN_COVER:
+        raise InputError(path, f"the body does not lie on the mask: {fit.inside:.0%} of its silhouette is inside "
+                               f"the mask (expected >= {icon_body.MIN_INSIDE:.0%}) and it covers {fit.cover:.0%} "
+                               f"of the mask (expected >= {icon_body.MIN_COVER:.0%}), IoU {fit.iou:.2f}; the body "
+                               f"must be in the image's camera frame (x right, y up, z to the viewer, the image "
+                               f"2 units high, centred), as ICON's and ECON's *_smpl*.obj are on the 512x512 crop "
+                               f"they processed: give that crop as the image, not the photo")
+    Vc, Fc = icon_body.to_camera_frame(V, F, frame)
+    return Vc, Fc, {"file": path.name, "frame": frame, "checked": True, "iou": round(fit.iou, 4),
+                    "inside": round(fit.inside, 4), "cover": round(fit.cover, 4)}
+
+
 def _prepare_image(sample, out: Path) -> None:
     files = sample.files
     image = Path(files["image"])
     img, alpha = load_image_rgb(image)
     H, W = img.shape[:2]
-    raw: dict[str, tuple[Path, np.ndarray, np.ndarray | None]] = {}
+    raw: dict[str, tuple[Path, np.ndarray, np.ndarray | None, np.ndarray | None]] = {}
     for role in ("normal_front", "normal_back"):
         if files.get(role):
             p = Path(files[role])
             raw[role] = (p, *read_given_normals(p, (H, W), image))
-    mask, _, _ = choose_mask(files, image, (H, W), alpha, {r: (p, a) for r, (p, _, a) in raw.items()})
+    mask, _, _, source = choose_mask(files, image, (H, W), alpha, {r: (p, a) for r, (p, _, a, _) in raw.items()})
     maps: dict[str, Path] = {}
     z: dict[str, float] = {}
     cleaned: dict[str, np.ndarray] = {}
-    for role, (p, n, a) in raw.items():
+    record: dict = {"mask": source}
+    for role, (p, n, a, cov) in raw.items():
         try:
-            cm = clean_normal_map(n, a, mask, "exr" if p.suffix.lower() == ".exr" else "png")
+            cm = clean_normal_map(n, a, mask, "exr" if p.suffix.lower() == ".exr" else "png", coverage=cov)
         except NormalMapError as exc:
             raise InputError(p, str(exc)) from None
-        if cm.renormalised or cm.filled:
-            print(f"{p.name}: {cm.renormalised} pixels renormalised, {cm.filled} rim pixels without a normal "
-                  f"filled from their neighbours", flush=True)
+        if cm.renormalised or cm.filled or cm.unblended:
+            print(f"{p.name}: {cm.renormalised} pixels renormalised, {cm.unblended} anti-aliased rim pixels "
+                  f"unblended from the background, {cm.filled} rim pixels without a normal filled from their "
+                  f"neighbours", flush=True)
         maps[role], z[role], cleaned[role] = p, mean_nz(cm.normals, mask), cm.normals
+        record.setdefault("normal_maps", {})[role] = {"file": p.name, "renormalised": cm.renormalised,
+                                                      "unblended": cm.unblended, "filled": cm.filled}
     problem = facing_problem(z.get("normal_front"), z.get("normal_back"))
     if problem is not None:
         raise _facing_error(problem, maps, z)
+    cam = Camera(width=W, height=H, projection="orthographic", pixel_size=2.0 / H, center=(0.0, 0.0))
+    body = None
+    if files.get("body"):
+        body = image_body(Path(files["body"]), cam, mask)
+        record["body"] = body[2]
     for role, n in cleaned.items():
         write_exr(out / f"{role}_in.exr", {"RGB": n})
-    if files.get("body"):
-        Vb, Fb, _ = load_scan(Path(files["body"]))
-        write_ply(out / "body.ply", Vb, Fb)
-    cam = Camera(width=W, height=H, projection="orthographic", pixel_size=2.0 / H, center=(0.0, 0.0))
+    if body is not None:
+        write_ply(out / "body.ply", body[0], body[1])
     write_json(out / "camera.json", cam.to_json())
-    write_mask(out / "mask.png", mask)
+    if mask is not None:
+        write_mask(out / "mask.png", mask)
     write_png(out / "image.png", img)
+    write_json(out / "sample.json", record)
 
 
 # --------------------------------------------------------------------------- stage
 @stage(name="prepare", after=(), params=PrepareParams,
-       outputs=("image.png", "mask.png", "camera.json", "sample.json?", "gt.ply?", "body.ply?",
+       outputs=("image.png", "mask.png?", "camera.json", "sample.json?", "gt.ply?", "body.ply?",
                 "normal_front_in.exr?", "normal_back_in.exr?"))
 def run(inputs: Inputs, params: PrepareParams, out: Path) -> None:
     """Render or copy a sample into image.png, mask.png, camera.json (+ gt.ply, body.ply, normal maps)."""
