@@ -71,7 +71,8 @@ def render_camera(size: int, lo: np.ndarray, hi: np.ndarray) -> Camera:
     x, y = cam.pixel_xy()
     for (v, u), p in zip(icon_pixel(P, size), P):
         vi, ui = int(round(v)), int(round(u))
-        assert np.isclose(x[vi, ui] + (u - ui) * 2.0 / size, p[0]) and np.isclose(y[vi, ui] - (v - vi) * 2.0 / size, p[1])
+        assert np.isclose(x[vi, ui] + (u - ui) * 2.0 / size, p[0])
+        assert np.isclose(y[vi, ui] - (v - vi) * 2.0 / size, p[1])
     assert np.allclose(world_to_render(P, lo, hi), cam.to_camera(P))
     return cam
 
@@ -276,6 +277,22 @@ def test_econ_crop_image_finds_its_body(tmp_path, person):
     assert Path(s.files["body"]).name == "me_smpl_00.obj"
     prep = _prepare(folder)
     assert read_json(prep / "sample.json")["mask"] == "image_alpha" and (prep / "body.ply").exists()
+
+
+def test_econ_crop_strip_gives_its_left_third(tmp_path, person):
+    """ECON's png/<name>_crop.png: crop | normal_F | normal_B, each S x S; the body is the crop's."""
+    r1 = person["r1"]
+    strip = np.concatenate([person["image"]] + [np.round((getattr(r1, f"normal_{s}") + 1) / 2 * 255).astype(np.uint8)
+                                                for s in ("front", "back")], axis=1)
+    write_png(tmp_path / "me_crop.png", strip)
+    write_mask(tmp_path / "me_crop_mask.png", r1.mask)
+    write_obj(tmp_path / "me_smpl_00.obj", person["Vr"], person["Fb"])
+    prep = _prepare(tmp_path)
+    from pipeline.io import read_png
+    assert np.array_equal(read_png(prep / "image.png"), person["image"])
+    rec = read_json(prep / "sample.json")
+    assert rec["image"] == "econ_crop_left_third" and rec["body"]["frame"] == "crop" and rec["body"]["inside"] > 0.95
+    assert Camera.load(prep / "camera.json").width == S
 
 
 def test_body_of_another_image_is_an_error(tmp_path, person):

@@ -21,7 +21,8 @@ Mesh samples (``Sample.files["scan"]``, datasets ``synthetic`` / ``meshes:`` / `
 
 Image samples (``Sample.files["image"]``, dataset ``images:``), kept at their own resolution::
 
-    NAME.png                    --> image.png (RGB uint8)
+    NAME.png                    --> image.png (RGB uint8); ECON's NAME_crop.png (the crop, its
+                                    front and back normals side by side, H x 3H): its left third
     mask.png, the first of      1. NAME_mask.png            (an explicit mask always wins)
                                 2. the image's alpha        (unless fully opaque: no silhouette)
                                 3. the front map's alpha, 4. the back map's alpha
@@ -30,6 +31,7 @@ Image samples (``Sample.files["image"]``, dataset ``images:``), kept at their ow
                                 none of them and no normal maps (a plain photo): NO mask.png,
                                 the ``body`` stage segments the person
     sample.json                 {"mask": "given" | "image_alpha" | "normal_alpha" | "none",
+                                 "image": "econ_crop_left_third" (only then),
                                  "normal_maps": {role: {"file", "renormalised", "unblended", "filled"}},
                                  "body": {"file", "frame", "checked", "iou", "inside", "cover"}}
     camera.json: orthographic, identity world_to_camera, pixel size 2 / H, so the image is
@@ -434,10 +436,28 @@ def image_body(path: Path, cam: Camera, mask: np.ndarray | None) -> tuple[np.nda
                     "inside": round(fit.inside, 4), "cover": round(fit.cover, 4)}
 
 
+def econ_crop_panel(stem: str, img: np.ndarray) -> np.ndarray | None:
+    """The crop of ECON's ``png/<name>_crop.png`` (H, 3H, 3): the left third, or None.
+
+    ECON writes the crop it processed, its front and its back normal map side by side, each
+    H x H; its body mesh (``<name>_smpl_00.obj``) is in the frame of the first.
+    """
+    H, W = img.shape[:2]
+    return img[:, :H] if stem.endswith("_crop") and W == 3 * H else None
+
+
 def _prepare_image(sample, out: Path) -> None:
     files = sample.files
     image = Path(files["image"])
     img, alpha = load_image_rgb(image)
+    record: dict = {}
+    panel = econ_crop_panel(image.stem, img)
+    if panel is not None:
+        img = np.ascontiguousarray(panel)
+        alpha = None if alpha is None else np.ascontiguousarray(alpha[:, :img.shape[1]])
+        record["image"] = "econ_crop_left_third"
+        print(f"{image.name}: ECON's crop | normal_F | normal_B strip, the left {img.shape[1]}x{img.shape[0]} "
+              f"square taken as the image", flush=True)
     H, W = img.shape[:2]
     raw: dict[str, tuple[Path, np.ndarray, np.ndarray | None, np.ndarray | None]] = {}
     for role in ("normal_front", "normal_back"):
@@ -448,7 +468,7 @@ def _prepare_image(sample, out: Path) -> None:
     maps: dict[str, Path] = {}
     z: dict[str, float] = {}
     cleaned: dict[str, np.ndarray] = {}
-    record: dict = {"mask": source}
+    record["mask"] = source
     for role, (p, n, a, cov) in raw.items():
         try:
             cm = clean_normal_map(n, a, mask, "exr" if p.suffix.lower() == ".exr" else "png", coverage=cov)
