@@ -415,3 +415,39 @@ def test_report_of_photos_shows_the_overlay_the_body_warnings_and_the_failures(t
     assert page.index("image.png") < page.index("overlay.png") < page.index("normals.png") < page.index("/mesh-")
     assert "no person found" in page and "no person found" in (out / "summary.md").read_text()
     assert "failed: empty: body: /x/empty.png: no person found" in text
+
+
+# --------------------------------------------------------------------------- one command for a photo
+@pytest.mark.slow
+def test_a_folder_of_plain_photos_reconstructs_with_one_command(tmp_path):
+    """images:DIR with a plain photo and an empty one: the photo reconstructs (mask, body, network
+    normals, the rest), the empty one fails with its message, and the report shows both."""
+    import os
+    import subprocess
+
+    pytest.importorskip("mediapipe")
+    pytest.importorskip("stages.body.fit")
+    photos = tmp_path / "photos"
+    photos.mkdir()
+    plain_photo(photos / "person.png", size=256)
+    write_png(photos / "empty.jpg", np.full((256, 256, 3), 200, np.uint8))
+    env = {k: v for k, v in os.environ.items() if k != "SPECTRAL_STAGES"}
+    env.update(SPECTRAL_CACHE=str(tmp_path / "cache"), SPECTRAL_REPORTS=str(tmp_path / "reports"))
+    quick = ["--set", "normals.resolution=256", "--set", "complete.variants=ours", "--set", "evaluate.variants=ours",
+             "--set", "complete.preview=false", "--set", "evaluate.pictures=false"]
+    r = subprocess.run([sys.executable, "-m", "pipeline", "run", f"images:{photos}", *quick], cwd=ROOT, env=env,
+                       capture_output=True, text=True, timeout=900)
+    assert r.returncode == 1, r.stdout + r.stderr            # the empty photo failed, the other went on
+    assert "no person found" in r.stderr or "no person found" in r.stdout
+    s = subprocess.run([sys.executable, "-m", "pipeline", "show", f"images:{photos}", "person", *quick], cwd=ROOT,
+                       env=env, capture_output=True, text=True, timeout=300)
+    arts = dict(line.split("\t") for line in s.stdout.splitlines() if "\t" in line)
+    for a in ("body/body.ply", "body/mask.png", "body/overlay.png", "body/keypoints.json", "complete/ours/complete.ply"):
+        assert a in arts, f"{a} missing: {sorted(arts)}"
+    assert read_json(arts["body/body.json"])["source"] == "fitted"
+    m = read_ply(arts["complete/ours/complete.ply"])
+    assert trimesh.Trimesh(m.V, m.F, process=False).is_watertight
+    (report,) = (tmp_path / "reports").iterdir()
+    page = (report / "index.html").read_text()
+    assert "samples/person/overlay.png" in page and "samples/person/image.png" in page and "/mesh-" in page
+    assert "no person found" in page

@@ -357,7 +357,8 @@ def build_report(dataset: str, entries: list[dict], out_dir: Path, carried: list
     truthless = bool(rows) and not scored   # an images: dataset: reconstructions, nothing to measure
     if truthless:
         caption = (f"{dataset}: {len(rows)} samples reconstructed, no ground truth (nothing to measure: "
-                   f"the page shows each input, its normal maps and the reconstruction); normals: {normals['label']}")
+                   f"the page shows each input, the person found in it and the body fitted, its normal maps and the "
+                   f"reconstruction); normals: {normals['label']}")
     md_table = _markdown(table)
     times = _stage_times(rows)
     current = source_summary(scored, variants, caption)
