@@ -1,0 +1,1 @@
+"""Stage ``body``: person mask, keypoints and a body-model fit in the sample camera frame."""
