@@ -379,8 +379,8 @@ def test_mediapipe_finds_the_rendered_person(tmp_path):
     assert ok.sum() >= 25 and inside.mean() >= 0.9
     m = D.person_mask(det.probability, det.keypoints, ok).mask
     assert (m & sil).sum() / (m | sil).sum() > 0.85
-    # world landmarks in the camera frame's axes: the head above the hips, in metres
-    assert det.world[0, 1] - det.world[23:25, 1].mean() > 0.3
+    # world landmarks in mediapipe's axes (y down), metres: the head 0.3 m or more above the hips
+    assert det.world[23:25, 1].mean() - det.world[0, 1] > 0.3
     # and nothing in an empty picture
     assert D.detect_person(np.full((128, 128, 3), 200, np.uint8)) is None
 

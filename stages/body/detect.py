@@ -18,8 +18,8 @@ Everything after the detector is a pure function of arrays, tested without media
   off by the frame, too little of the torso visible to fit a body).
 
 Conventions: pixel coordinates ``(u, v)`` with u right, v down and pixel centres at integers
-(DESIGN §2); world landmarks in metres with the origin between the hips and the axes of the
-camera frame (x right, y up, z towards the viewer: mediapipe's y and z negated).
+(DESIGN §2); world landmarks as mediapipe gives them (the fit's contract): metres, origin between
+the hips, x right, y down, z away from the camera (smaller is nearer).
 """
 from __future__ import annotations
 
@@ -68,8 +68,8 @@ class Detection:
     visibility : (33,) float64
         mediapipe's visibility in [0, 1] (likelihood that the landmark is seen, not occluded).
     world : (33, 3) float64 or None
-        Metric 3D landmarks, origin between the hips, camera-frame axes (x right, y up, z to
-        the viewer).
+        Metric 3D landmarks as mediapipe gives them: origin between the hips, x right, y down,
+        z away from the camera.
     probability : (H, W) float32 or None
         Person-mask probability in [0, 1] on the image's grid.
     """
@@ -139,7 +139,7 @@ def detect_person(image: np.ndarray, min_confidence: float = 0.5) -> Detection |
     vis = np.clip(np.array([p.visibility for p in lm], np.float64), 0.0, 1.0)
     world = None
     if res.pose_world_landmarks is not None:
-        world = np.array([[p.x, -p.y, -p.z] for p in res.pose_world_landmarks.landmark], np.float64)
+        world = np.array([[p.x, p.y, p.z] for p in res.pose_world_landmarks.landmark], np.float64)
     prob = None if res.segmentation_mask is None else np.clip(np.asarray(res.segmentation_mask, np.float32), 0, 1)
     return Detection(keypoints=kp, visibility=vis, world=world, probability=prob)
 
