@@ -299,3 +299,68 @@ def test_screened_poisson_keeps_its_largest_piece():
     r = screened_poisson(np.vstack([P, far]), np.vstack([N, N[:60]]), depth=6)
     assert surface_report(r.V, r.F, intersections=False)["components"] == 1
     assert np.linalg.norm(r.V, axis=1).max() < 1.5
+
+
+# ----------------------------------------------------------------------------- compiled solve, fast mesh helpers
+def test_factor_kernel_matches_superlu():
+    """The compiled triangular sweeps give SuperLU's own solution (to rounding) for 1, 3 and 5
+    right-hand sides, and for a vector; a wrong shape is an error naming the expected one."""
+    from stages.complete.factor import Factor
+
+    V, F = _bumpy(3)
+    L, M = cotan_laplacian(V, F)
+    A = (L + sp.diags(3.0 * M.diagonal())).tocsc()
+    ref = Factor(A, native=False)
+    fast = Factor(A, native=True)
+    assert fast.native and not ref.native
+    rng = np.random.default_rng(1)
+    for B in (rng.standard_normal(len(V)), rng.standard_normal((len(V), 3)), rng.standard_normal((len(V), 5))):
+        x = fast.solve(B)
+        assert x.shape == B.shape
+        assert np.allclose(x, ref.solve(B), rtol=0, atol=1e-12 * np.abs(x).max())
+        assert np.abs(A @ x - B).max() < 1e-10 * np.abs(B).max()
+    with pytest.raises(ValueError, match=r"B must be \(642,\)"):
+        fast.solve(np.zeros((3, 3)))
+
+
+def test_shift_invert_filter_same_with_and_without_kernel():
+    V, F = _bumpy(3)
+    L, M = cotan_laplacian(V, F)
+    a = H.band_limit_shift_invert(L, M, V, 30, surface_area(V, F), native=True)
+    b = H.band_limit_shift_invert(L, M, V, 30, surface_area(V, F), native=False)
+    assert np.abs(a.X - b.X).max() < 1e-12
+
+
+def _mean_edge_reference(V, F):
+    E = np.unique(np.sort(np.concatenate([F[:, [0, 1]], F[:, [1, 2]], F[:, [2, 0]]]), axis=1), axis=0)
+    return float(np.linalg.norm(V[E[:, 0]] - V[E[:, 1]], axis=1).mean())
+
+
+def test_mean_edge_length_matches_row_unique_reference():
+    V, F = _bumpy(2)
+    assert mean_edge_length(V, F) == _mean_edge_reference(V, F)
+    Fo = F[: len(F) // 2]                                      # open, with unused vertices
+    assert mean_edge_length(V, Fo) == _mean_edge_reference(V, Fo)
+    assert mean_edge_length(V, np.array([[0, 1, 2]])) == pytest.approx(
+        np.mean([np.linalg.norm(V[0] - V[1]), np.linalg.norm(V[1] - V[2]), np.linalg.norm(V[2] - V[0])]))
+
+
+def test_untangle_local_check_equals_whole_mesh_check():
+    """The check restricted to the swept neighbourhood takes the same rounds to the same mesh as
+    the whole-mesh check; the neighbourhood holds every face of every new intersecting pair."""
+    from stages.complete.untangle import swept_neighbourhood, untangle
+    from stages.interpolate.quality import self_intersecting_faces
+
+    V, F = _ico(3)
+    cap = V[:, 2] > 0.6
+    edit = V.copy()
+    edit[cap, 2] -= 2.4 * (V[cap, 2] - 0.6) / 0.4
+    S = swept_neighbourhood(edit, V, F)
+    assert 0 < S.sum() < len(F)                                  # the far side of the cap's path is left out
+    assert S[self_intersecting_faces(edit, F)].all()
+    half = V + 0.5 * (edit - V)
+    assert S[self_intersecting_faces(half, F)].all()
+    a = untangle(edit, V, F, cap, local=True)
+    b = untangle(edit, V, F, cap, local=False)
+    assert np.array_equal(a.V, b.V) and a.stats() == b.stats()
+    assert not swept_neighbourhood(V, V, F).any()

@@ -108,3 +108,18 @@ def test_stage_rejects_bad_inputs(tmp_path):
     inputs, out = _inputs(tmp_path / "c", c, vertex={"interpolated": np.zeros(len(c.V), np.uint8)})
     with pytest.raises(InputError, match="some but not all"):
         run(inputs, CompleteParams(preview=False), out)
+
+
+def test_stage_surface_counts_equal_a_fresh_check(tmp_path):
+    """complete.json's surface report is counted once per mesh (shared topology, the repair's
+    last check): it must equal a whole-mesh check of every written mesh."""
+    from stages.interpolate.quality import surface_report
+
+    c = band_sphere(48, 24, 0.4)
+    inputs, out = _inputs(tmp_path, c)
+    run(inputs, CompleteParams(k=25, poisson_depth=6, preview=False), out)
+    log = json.loads((out / "complete.json").read_text())
+    for name in ("ours", "linear", "direct", "poisson"):
+        m = read_ply(out / name / "complete.ply")
+        assert log["variants"][name]["surface"] == surface_report(m.V, m.F, True), name
+        assert log["variants"][name]["watertight_manifold"] == is_watertight_manifold(m.F, len(m.V))

@@ -44,6 +44,8 @@ import numpy as np
 import scipy.sparse as sp
 import scipy.sparse.linalg as sla
 
+from .factor import Factor
+
 
 @dataclass(frozen=True)
 class Harmonics:
@@ -313,7 +315,8 @@ def band_limit_fast(L, M, X: np.ndarray, k: int, area: float, rel_width: float =
 
 
 def band_limit_shift_invert(L, M, X: np.ndarray, k: int, area: float, rel_width: float = 0.1,
-                            damping: str = "jackson", degree: int | None = None) -> ChebyshevProjection:
+                            damping: str = "jackson", degree: int | None = None,
+                            native: bool | None = None) -> ChebyshevProjection:
     """Fast k-band reconstruction (eq. 6) by a Chebyshev filter of the shift-inverted operator.
 
     ``S = (L + c M)^-1 M`` has the eigenvalues ``mu = 1 / (lambda + c)`` in (0, 1/c] with the same
@@ -326,7 +329,8 @@ def band_limit_shift_invert(L, M, X: np.ndarray, k: int, area: float, rel_width:
         mu    :  1/c ... 1/(2c) ... 1/(c + lambda_max) ~ 0
         keep  :  [=========]
 
-    One sparse factorisation of ``L + c M`` (SPD), then d pairs of triangular solves.
+    One sparse factorisation of ``L + c M`` (SPD), then d pairs of triangular solves, by the
+    compiled kernel of :mod:`.factor` (``native``: None where it builds, False SuperLU's own).
     ``ChebyshevProjection.lambda_max`` holds ``1 / c``, the top of the mu interval.
     """
     L, m = _check_LM(L, M)
@@ -337,8 +341,7 @@ def band_limit_shift_invert(L, M, X: np.ndarray, k: int, area: float, rel_width:
     kappa = 2.0 if damping == "jackson" else 1.0
     d = degree if degree is not None else int(np.ceil(2.0 * kappa * np.pi / rel_width))
     coef = step_coefficients(0.5 / c, 1.0 / c, d, damping, keep="above")
-    lu = sla.splu((L + sp.diags(c * m)).tocsc(), permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0,
-                  options={"SymmetricMode": True})
+    lu = Factor((L + sp.diags(c * m)).tocsc(), native=native)
     X = np.asarray(X, dtype=np.float64)
     X2 = np.ascontiguousarray(X.reshape(L.shape[0], -1))
 

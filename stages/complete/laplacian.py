@@ -80,10 +80,16 @@ def vertex_adjacency(F: np.ndarray, n: int) -> sp.csr_matrix:
 
 
 def mean_edge_length(V: np.ndarray, F: np.ndarray) -> float:
-    """Mean length of the (unique) edges of a triangle mesh."""
+    """Mean length of the (unique) edges of a triangle mesh.
+
+    The edges are found as sorted int64 keys ``a * n + b`` (a < b), the order of
+    ``np.unique(axis=0)`` on the vertex pairs, at a fraction of its cost (which sorts rows)."""
+    F = np.asarray(F, dtype=np.int64)
     E = np.sort(np.concatenate([F[:, [0, 1]], F[:, [1, 2]], F[:, [2, 0]]]), axis=1)
-    E = np.unique(E, axis=0)
-    return float(np.linalg.norm(V[E[:, 0]] - V[E[:, 1]], axis=1).mean())
+    n = int(max(len(V), int(F.max()) + 1 if len(F) else 0))
+    key = np.unique(E[:, 0] * n + E[:, 1])
+    a, b = key // n, key % n
+    return float(np.linalg.norm(V[a] - V[b], axis=1).mean())
 
 
 def surface_area(V: np.ndarray, F: np.ndarray) -> float:
@@ -100,18 +106,20 @@ def is_watertight_manifold(F: np.ndarray, n: int | None = None) -> bool:
     n = int(F.max()) + 1 if n is None else n
     he = F[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2)  # half-edge 3 f + c: F[f, c] -> F[f, c + 1]
     key = he[:, 0] * n + he[:, 1]
-    if len(np.unique(key)) != len(key):  # a directed edge used twice: non-manifold or flipped
+    order = np.argsort(key)                        # one sort serves the three tests below
+    sk = key[order]
+    if np.any(sk[1:] == sk[:-1]):  # a directed edge used twice: non-manifold or flipped
         return False
     rev = he[:, 1] * n + he[:, 0]
-    if not np.all(np.isin(rev, key)):  # a boundary edge
+    pos = np.minimum(np.searchsorted(sk, rev), len(sk) - 1)
+    if not np.all(sk[pos] == rev):  # a boundary edge
         return False
     # vertex-manifold: the corners around each vertex form one fan. Corner h (origin of the
     # half-edge h = 3 f + c) is linked to the corner at the same vertex across the twin edge;
     # the vertex is manifold iff its corners form one connected component.
     from scipy.sparse.csgraph import connected_components
 
-    order = np.argsort(key)
-    twin = order[np.searchsorted(key, rev, sorter=order)]
+    twin = order[pos]
     nxt = 3 * (twin // 3) + (twin % 3 + 1) % 3
     G = sp.csr_matrix((np.ones(len(he)), (np.arange(len(he)), nxt)), shape=(len(he), len(he)))
     ncomp = connected_components(G, directed=False)[0]

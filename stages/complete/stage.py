@@ -44,7 +44,7 @@ import numpy as np
 from pipeline.errors import InputError
 from pipeline.io import read_ply, write_json, write_ply, write_png
 from pipeline.stage import Inputs, stage
-from stages.interpolate.quality import surface_report
+from stages.interpolate.quality import self_intersecting_faces, surface_report
 
 from . import harmonics as H
 from .editing import complete_region
@@ -150,15 +150,17 @@ def band_limit(V, L, M, k: int, mode: str, area: float, band: int = 200, rel_wid
     raise ValueError(f"mode must be 'exact', 'fast' or 'fast_plain', got {mode!r}")
 
 
-def _untangle(Y: np.ndarray, V: np.ndarray, F: np.ndarray, region: np.ndarray, params: CompleteParams):
+def _untangle(Y: np.ndarray, V: np.ndarray, F: np.ndarray, region: np.ndarray, params: CompleteParams,
+              base_clean: bool | None):
     if not params.untangle:
         return Y, None
-    u = untangle(Y, V, F, region)
+    u = untangle(Y, V, F, region, base_clean=base_clean)
     return u.V, dict(u.stats(), max_revert=float(np.linalg.norm((1 - u.share)[:, None] * (Y - V), axis=1).max()))
 
 
 def complete_variants(V: np.ndarray, F: np.ndarray, region: np.ndarray, params: CompleteParams,
-                      holed: tuple[np.ndarray, np.ndarray] | None = None) -> tuple[dict[str, Variant], Spectral | None]:
+                      holed: tuple[np.ndarray, np.ndarray] | None = None,
+                      base_clean: bool | None = None) -> tuple[dict[str, Variant], Spectral | None]:
     """Every requested variant from one interpolated mesh (no I/O).
 
     Parameters
@@ -167,6 +169,8 @@ def complete_variants(V: np.ndarray, F: np.ndarray, region: np.ndarray, params: 
     region : (n,) bool                      the set p
     holed : (V, F) of the front + back surfaces for ``poisson``; None takes the non-p vertices
         of the closed mesh with its normals
+    base_clean : whether (V, F) has no self-intersecting face, when the caller knows (the
+        stage counts them once for ``linear``); None lets the repair check it
     """
     V, F = check_mesh(V, F)
     region = np.asarray(region, dtype=bool)
@@ -186,13 +190,13 @@ def complete_variants(V: np.ndarray, F: np.ndarray, region: np.ndarray, params: 
         elif name == "direct":
             Y = V.copy()
             Y[region] = spec.Xk[region]
-            Y, info = _untangle(Y, V, F, region, params)
+            Y, info = _untangle(Y, V, F, region, params, base_clean)
             out[name] = Variant(Y, F, region, np.zeros(0, np.int64), time.perf_counter() - t0 + spec.seconds, info)
         elif name == "ours":
             h = mean_edge_length(V, F)
             thr = params.bulge_threshold * h if params.bulge_threshold > 0 else None
             r = complete_region(V, F, L, region, spec.Xk, thr, params.rows, params.bulge_fix, params.bulge_cap * h)
-            Y, info = _untangle(r.V, V, F, region, params)
+            Y, info = _untangle(r.V, V, F, region, params, base_clean)
             out[name] = Variant(Y, F, region, r.reset, time.perf_counter() - t0 + spec.seconds, info)
         elif name == "poisson":
             if holed is not None:
@@ -203,6 +207,37 @@ def complete_variants(V: np.ndarray, F: np.ndarray, region: np.ndarray, params: 
                                    scale=params.poisson_scale)
             out[name] = Variant(res.V, res.F, None, np.zeros(0, np.int64), time.perf_counter() - t0)
     return out, spec
+
+
+def _same_faces(var: Variant, mesh) -> bool:
+    return len(var.V) == len(mesh.V) and (var.F is mesh.F or np.array_equal(var.F, mesh.F))
+
+
+def _watertight(var: Variant, mesh) -> bool:
+    """The input passed the test; a variant with its faces passes it too (the test reads only F)."""
+    return True if _same_faces(var, mesh) else bool(is_watertight_manifold(var.F, len(var.V)))
+
+
+def _surface(var: Variant, mesh, shared: dict, base_sel: int | None, params: CompleteParams) -> dict:
+    """complete.json's surface report of one variant, counted once per mesh.
+
+    Watertightness, components, Euler characteristic and genus read only F: those of the input
+    for ``linear``, ``ours`` and ``direct``. Self-intersections: ``linear`` is the input; the
+    repair's last check of ``ours`` / ``direct`` is the count of the mesh it returned (on the
+    faces near what moved, which holds every intersection when the input has none,
+    :mod:`.untangle`); anything else is checked here."""
+    if not _same_faces(var, mesh):
+        return surface_report(var.V, var.F, params.self_intersections)
+    out = dict(shared)
+    if not params.self_intersections:
+        out["self_intersecting_faces"] = None
+    elif var.region is not None and np.array_equal(var.V, mesh.V) and base_sel is not None:
+        out["self_intersecting_faces"] = base_sel
+    elif var.untangled is not None:
+        out["self_intersecting_faces"] = int(var.untangled["self_intersecting_after"])
+    else:
+        out["self_intersecting_faces"] = int(self_intersecting_faces(var.V, var.F).sum())
+    return out
 
 
 def _colors(var: Variant, ref_points: np.ndarray, spacing: float) -> np.ndarray:
@@ -249,7 +284,14 @@ def run(inputs: Inputs, params: CompleteParams, out: Path) -> None:
         edit = region & (np.asarray(mesh.vertex["side"]) != 3)
         if not edit.any():
             edit = region
-    variants, spec = complete_variants(mesh.V, mesh.F, edit, params, holed)
+    # the surface counts every variant needs: the topology of the shared faces once, the
+    # self-intersections of the interpolated mesh once (linear's, and the repair's premise)
+    shared = surface_report(mesh.V, mesh.F, intersections=False)
+    base_sel = None
+    if params.self_intersections or (params.untangle and {"ours", "direct"} & set(params.variants)):
+        base_sel = int(self_intersecting_faces(mesh.V, mesh.F).sum())
+    variants, spec = complete_variants(mesh.V, mesh.F, edit, params, holed,
+                                       base_clean=None if base_sel is None else base_sel == 0)
     spacing = mean_edge_length(mesh.V, mesh.F)
     log = {"k": params.k, "mode": params.mode, "rows": params.rows, "mean_edge": spacing,
            "edited": int(edit.sum()),
@@ -275,8 +317,7 @@ def run(inputs: Inputs, params: CompleteParams, out: Path) -> None:
         write_ply(d / "complete.ply", var.V, var.F, vertex=vert, float64=True)
         entry = {"variant": name, "k": params.k if name in ("ours", "direct") else None,
                  "seconds": var.seconds, "vertices": int(len(var.V)), "faces": int(len(var.F)),
-                 "watertight_manifold": bool(is_watertight_manifold(var.F, len(var.V))),
-                 "surface": surface_report(var.V, var.F, params.self_intersections),
+                 "watertight_manifold": _watertight(var, mesh), "surface": _surface(var, mesh, shared, base_sel, params),
                  "untangled": var.untangled}
         if name == "ours":
             entry.update(threshold=log["bulge_threshold"], reset=int(len(var.reset)), reset_vertices=var.reset.tolist(),

@@ -14,12 +14,26 @@ the growing ring takes the neighbourhood back with it). It ends: if a fold is st
 ``max_rounds``, every point of p goes back (``fallback``), and M_L has none. Vertices outside p
 never move, and a point far from every fold keeps its full edit. What it did (rounds, points
 touched, how far they went back) is returned for complete.json.
+
+Where the check looks. The base mesh is clean, so a face pair can only intersect if one of
+its faces moved; and a blended vertex stays on the segment from its base to its edited place.
+Each round's check therefore runs on the moved faces and the faces whose box overlaps one of
+their swept boxes (:func:`swept_neighbourhood`, computed once; about a third of the mesh on
+the bundled people) instead of the whole mesh, and finds the same faces (``local=False`` checks
+the whole mesh every round: the reference, and what ``local`` falls back to when the base has
+an intersection of its own)::
+
+    moved face  f: box of f's 3 vertices at both ends (edit, base)  = every place f can take
+    near face   g: unmoved, box(g) overlaps a swept box (+ 1e-9 of the mesh size)
+    checked       : f's and g's;  a pair of two far unmoved faces is the base's pair: clean
 """
 from __future__ import annotations
 
 from dataclasses import dataclass
 
 import numpy as np
+
+from scipy.spatial import cKDTree
 
 from stages.interpolate.quality import self_intersecting_faces
 
@@ -51,8 +65,83 @@ class Untangled:
                 "vertices_reverted": int((self.share == 0).sum()), "fallback": self.fallback}
 
 
+def swept_neighbourhood(V_edit: np.ndarray, V_base: np.ndarray, F: np.ndarray) -> np.ndarray:
+    """The faces that can take part in an intersection of any blend of ``V_base`` and ``V_edit``
+    that the base mesh does not have: the moved faces and the unmoved ones near them.
+
+    Parameters
+    ----------
+    V_edit, V_base : (n, 3) float   F : (m, 3) int
+
+    Returns
+    -------
+    (m,) bool; a superset of the faces of every new intersecting pair (module docstring).
+    Candidates come from a k-d tree under the max norm (cubes around the boxes), then the
+    boxes themselves are compared axis by axis (``eps`` = 1e-9 of the mesh size: touching counts).
+    """
+    Ve = np.asarray(V_edit, np.float64)
+    Vb = np.asarray(V_base, np.float64)
+    F = np.asarray(F, np.int64)
+    moved_v = np.any(Ve != Vb, axis=1)
+    moved = moved_v[F].any(axis=1)
+    keep = moved.copy()
+    if not moved.any() or moved.all():
+        return keep if moved.any() else np.zeros(len(F), bool)
+    ends = np.concatenate([Ve[F[moved]], Vb[F[moved]]], axis=1)            # (k, 6, 3)
+    lo, hi = ends.min(axis=1), ends.max(axis=1)
+    mc, mh = 0.5 * (lo + hi), 0.5 * (hi - lo)
+    mr = mh.max(axis=1)
+    still = np.flatnonzero(~moved)
+    T = Vb[F[still]]
+    tlo, thi = T.min(axis=1), T.max(axis=1)
+    tc, th = 0.5 * (tlo + thi), 0.5 * (thi - tlo)
+    tr = th.max(axis=1)
+    eps = 1e-9 * float(np.linalg.norm(Vb.max(axis=0) - Vb.min(axis=0)) + 1.0)
+    # boxes of very different sizes: the few big unmoved ones (long walls) are kept outright,
+    # so the search radius stays that of an ordinary face
+    big = tr > 4.0 * np.median(tr)
+    keep[still[big]] = True
+    small = still[~big]
+    if len(small):
+        tc, th = tc[~big], th[~big]
+        tree = cKDTree(tc)
+        rs = float(th.max()) + eps
+        # candidates by cubes (max norm): most swept boxes are small, one tree-against-tree
+        # search at their common radius (vectorised output); the rest one by one at their own
+        cut = float(np.quantile(mr, 0.9))
+        few = np.flatnonzero(mr > cut)
+        lots = np.flatnonzero(mr <= cut)
+        pairs = cKDTree(mc[lots]).sparse_distance_matrix(tree, cut + rs, p=np.inf, output_type="ndarray")
+        i, j = [lots[pairs["i"]]], [pairs["j"]]
+        for q, h in zip(few, tree.query_ball_point(mc[few], mr[few] + rs, p=np.inf)):
+            i.append(np.full(len(h), q))
+            j.append(np.asarray(h, np.int64))
+        i, j = np.concatenate(i).astype(np.int64), np.concatenate(j).astype(np.int64)
+        # then the boxes themselves, axis by axis
+        ok = np.all(np.abs(mc[i] - tc[j]) <= mh[i] + th[j] + eps, axis=1)
+        near = np.zeros(len(small), bool)
+        near[j[ok]] = True
+        keep[small[near]] = True
+    return keep
+
+
+def _selection(V: np.ndarray, F: np.ndarray, faces: np.ndarray | None) -> np.ndarray:
+    """pymeshlab's intersecting faces of the whole mesh, or of the sub-mesh ``faces`` (m,) bool
+    (vertices renumbered; faces that share an edge still share it), as a (m,) bool of the whole."""
+    if faces is None:
+        return self_intersecting_faces(V, F)
+    out = np.zeros(len(F), bool)
+    sub = np.flatnonzero(faces)
+    if len(sub) < 2:
+        return out
+    Fs = F[sub]
+    used, inv = np.unique(Fs, return_inverse=True)
+    out[sub] = self_intersecting_faces(V[used], inv.reshape(Fs.shape))
+    return out
+
+
 def untangle(V_edit: np.ndarray, V_base: np.ndarray, F: np.ndarray, region: np.ndarray, rings: int = 1,
-             max_rounds: int = 24) -> Untangled:
+             max_rounds: int = 24, local: bool = True, base_clean: bool | None = None) -> Untangled:
     """Blend the edited points of ``region`` back towards ``V_base`` where faces intersect.
 
     Parameters
@@ -65,6 +154,10 @@ def untangle(V_edit: np.ndarray, V_base: np.ndarray, F: np.ndarray, region: np.n
                              (at first; module docstring)
     max_rounds : int         checks at most before the fallback (all of ``region`` back to
                              ``V_base``), so the result is clean whenever ``V_base`` is
+    local : bool             check only the faces near what moved (module docstring); the
+                             same faces as the whole-mesh check when ``V_base`` is clean
+    base_clean : bool or None  ``V_base`` has no intersecting face (None: checked here, once);
+                             False makes every check a whole-mesh one
 
     Returns
     -------
@@ -82,7 +175,12 @@ def untangle(V_edit: np.ndarray, V_base: np.ndarray, F: np.ndarray, region: np.n
     A = vertex_adjacency(F, len(Ve)).astype(bool)
     share = np.ones(len(Ve))
     V = Ve.copy()
-    sel = self_intersecting_faces(V, F)
+    faces = None
+    if local:
+        if base_clean is None:
+            base_clean = not self_intersecting_faces(Vb, F).any()
+        faces = swept_neighbourhood(Ve, Vb, F) if base_clean else None
+    sel = _selection(V, F, faces)
     before = int(sel.sum())
     rounds = 1
     fallback = False
@@ -101,6 +199,6 @@ def untangle(V_edit: np.ndarray, V_base: np.ndarray, F: np.ndarray, region: np.n
         else:
             share[hit] = np.where(share[hit] > 1 / 16, share[hit] / 2, 0.0)
         V = Vb + share[:, None] * (Ve - Vb)
-        sel = self_intersecting_faces(V, F)
+        sel = _selection(V, F, faces)
         rounds += 1
     return Untangled(V=V, share=share, rounds=rounds, before=before, after=int(sel.sum()), fallback=fallback)

@@ -1,0 +1,109 @@
+"""A sparse LU factorisation (SuperLU) whose repeated solves run in a compiled kernel.
+
+The fast k-band filter (:func:`stages.complete.harmonics.band_limit_shift_invert`) applies
+``(L + c M)^-1`` about 126 times to the (n, 3) coordinates. SuperLU's own ``solve`` treats the
+three columns one after the other (85-95 ms on p00_skirt, 116k vertices, 10.7 M factor entries);
+``lu_solve.c`` streams each factor once for all of them::
+
+    Pr A Pc = L U           (splu; L unit lower, U upper, CSC)
+    x = Pc U^-1 L^-1 Pr b   (two column sweeps over the off-diagonal entries, k values per row)
+
+The kernel is built on first use (:mod:`stages.common.native`); without a compiler, or with
+``native=False``, :meth:`Factor.solve` is SuperLU's ``solve`` itself, the reference the tests
+compare the kernel with (same numbers to rounding: the sums are taken in another order).
+"""
+from __future__ import annotations
+
+import ctypes
+from pathlib import Path
+
+import numpy as np
+import scipy.sparse as sp
+import scipy.sparse.linalg as sla
+
+from stages.common.native import load_library
+
+SOURCE = Path(__file__).with_name("lu_solve.c")
+_state: dict = {}
+
+
+def _kernel():
+    """The ctypes function ``lu_solve``, or None (one warning) when it cannot be built."""
+    if "fn" not in _state:
+        lib = load_library(SOURCE, "sparse triangular solve")
+        fn = None
+        if lib is not None:
+            fn = lib.lu_solve
+            fn.argtypes = [ctypes.c_int64, ctypes.c_int64] + [ctypes.c_void_p] * 13
+            fn.restype = ctypes.c_int
+        _state["fn"] = fn
+    return _state["fn"]
+
+
+def _split(T: sp.csc_matrix) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """(indptr int64, indices int32, data float64) of the off-diagonal part of a CSC triangle,
+    and the inverse of its diagonal; ValueError on a zero pivot."""
+    T = sp.csc_matrix(T)
+    T.sort_indices()
+    d = T.diagonal()
+    if not np.all(np.isfinite(d)) or np.any(d == 0):
+        raise ValueError("the factorisation has a zero or non-finite pivot")
+    col = np.repeat(np.arange(T.shape[1]), np.diff(T.indptr))
+    off = T.indices != col
+    ip = np.zeros(T.shape[1] + 1, np.int64)
+    np.cumsum(np.bincount(col[off], minlength=T.shape[1]), out=ip[1:])
+    return ip, np.ascontiguousarray(T.indices[off], np.int32), np.ascontiguousarray(T.data[off], np.float64), 1.0 / d
+
+
+class Factor:
+    """``splu`` of a square sparse matrix with the stage's options, and solves for (n,) or (n, k).
+
+    Parameters
+    ----------
+    A : (n, n) sparse float64, non-singular (the callers pass SPD matrices)
+    symmetric : True: SuperLU's symmetric mode with diagonal pivots and the MMD ordering of
+        ``A^T + A`` (the fill of an SPD matrix; what the stage always used)
+    native : None = the compiled kernel where it builds, False = SuperLU's solve, True = the
+        kernel or RuntimeError
+    """
+
+    def __init__(self, A, symmetric: bool = True, native: bool | None = None):
+        A = sp.csc_matrix(A, dtype=np.float64)
+        if A.ndim != 2 or A.shape[0] != A.shape[1]:
+            raise ValueError(f"A must be square, got {A.shape}")
+        self.n = A.shape[0]
+        opts = dict(permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0, options={"SymmetricMode": True}) \
+            if symmetric else {}
+        self.lu = sla.splu(A, **opts)
+        fn = _kernel() if native is not False else None
+        if native is True and fn is None:
+            raise RuntimeError("the compiled sparse triangular solve is unavailable (see the warning)")
+        self._fn = fn
+        if fn is not None:
+            self._L = _split(self.lu.L)
+            self._U = _split(self.lu.U)
+            self._pr = np.ascontiguousarray(self.lu.perm_r, np.int32)
+            self._pc = np.ascontiguousarray(self.lu.perm_c, np.int32)
+
+    @property
+    def native(self) -> bool:
+        """Whether :meth:`solve` runs the compiled kernel."""
+        return self._fn is not None
+
+    def solve(self, B: np.ndarray) -> np.ndarray:
+        """``A^-1 B`` for B (n,) or (n, k) float; a new array of B's shape."""
+        B = np.asarray(B, dtype=np.float64)
+        if B.shape[:1] != (self.n,) or B.ndim > 2:
+            raise ValueError(f"B must be ({self.n},) or ({self.n}, k), got {B.shape}")
+        if self._fn is None:
+            return self.lu.solve(np.ascontiguousarray(B))
+        B2 = np.ascontiguousarray(B.reshape(self.n, -1))
+        k = B2.shape[1]
+        X = np.empty_like(B2)
+        W = np.empty_like(B2)
+        (Lp, Li, Lx, Ld), (Up, Ui, Ux, Ud) = self._L, self._U
+        arrs = (Lp, Li, Lx, Ld, Up, Ui, Ux, Ud, self._pr, self._pc, B2, X, W)
+        rc = self._fn(self.n, k, *(a.ctypes.data for a in arrs))
+        if rc != 0:
+            raise RuntimeError(f"lu_solve returned {rc}")
+        return X.reshape(B.shape)
