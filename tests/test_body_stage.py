@@ -108,7 +108,7 @@ class _FakeFit:
         y1, y0 = -(rows[0] - (camera.height - 1) / 2) * s, -(rows[-1] - (camera.height - 1) / 2) * s
         box = trimesh.creation.box(bounds=[[x0, y0, -0.1], [x1, y1, 0.1]])
         return SimpleNamespace(V=np.asarray(box.vertices), F=np.asarray(box.faces, np.int64),
-                               joints=np.zeros((19, 3)), info={"fake": True, "loss": 0.0})
+                               joints=np.zeros((19, 3)), info={"fake": True, "loss": 0.0, "warnings": ["fake fit"]})
 
 
 def _fake_detector(monkeypatch, det):
@@ -269,7 +269,9 @@ def test_fitted_sample_writes_keypoints_overlay_mask_and_body(tmp_path, monkeypa
     assert (ov[5, 5] == img[5, 5]).all()                                         # and nothing far from it
     assert np.array_equal(read_mask(out / "mask.png"), _person_mask())
     b = read_ply(out / "body.ply")
-    assert len(b.F) == 12 and read_json(out / "body.json")["body_mask_iou"] > 0.9
+    info = read_json(out / "body.json")
+    assert len(b.F) == 12 and info["body_mask_iou"] > 0.9
+    assert info["warnings"] == ["body fit: fake fit"] and info["fit"]["fake"] is True
 
 
 # --------------------------------------------------------------------------- pure kernels

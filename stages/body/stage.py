@@ -241,6 +241,8 @@ def run(inputs: Inputs, params, out: Path) -> None:
     V, F = np.asarray(fit.V, np.float64), np.asarray(fit.F, np.int64)
     if V.ndim != 2 or V.shape[1] != 3 or not len(F) or not np.isfinite(V).all():
         raise ValueError(f"fit_body must return finite (n, 3) vertices and faces, got V {V.shape}, F {F.shape}")
+    for w in (fit.info.get("warnings") or []) if isinstance(fit.info, dict) else []:
+        _log(f"body fit: {w}", warnings)
     print(f"detected {int(ok.sum())}/33 landmarks seen, mask {mask_from} ({int(mask.sum())} px, "
           f"{fr.height_px} px tall) in {detect_s:.2f} s; body fitted in {fit_s:.1f} s", flush=True)
 
