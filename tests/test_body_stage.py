@@ -274,6 +274,19 @@ def test_fitted_sample_writes_keypoints_overlay_mask_and_body(tmp_path, monkeypa
     assert info["warnings"] == ["body fit: fake fit"] and info["fit"]["fake"] is True
 
 
+def test_the_fit_in_the_camera_frame_is_written_in_the_cameras_world(tmp_path, monkeypatch):
+    kp = _standing()
+    fake = _fake_detector(monkeypatch, _detection(kp, prob=_person_mask().astype(np.float32)))
+    prep = _prep_folder(tmp_path / "prep", np.full((200, 120, 3), 90, np.uint8))
+    cam = Camera.look_from_front(120, 200, np.array([-0.5, -0.3, 0.0]), np.array([0.5, 0.3, 1.8]), up="z",
+                                 front="-y")            # a mesh sample's camera: world = anny's frame
+    write_json(prep / "camera.json", cam.to_json())
+    out = _run_body(prep, tmp_path / "out")
+    V_cam = fake(kp, None, _person_mask(), cam).V      # what the fit gave, in the camera frame
+    assert np.allclose(read_ply(out / "body.ply").V, cam.to_world(V_cam), atol=1e-5)
+    assert read_json(out / "body.json")["body_mask_iou"] > 0.9   # and it projects onto the person
+
+
 # --------------------------------------------------------------------------- pure kernels
 def test_person_mask_prefers_landmarks_over_size():
     prob = np.zeros((50, 80), np.float32)

@@ -11,7 +11,9 @@
           region that holds the landmarks (several people: the others are dropped, and said)
     framing checks (detect.framing): too small / too little visible -> an error naming why;
           parts cut off by the frame -> warnings
-    stages.body.fit.fit_body(keypoints, visibility, mask, camera, world) --> body.ply (camera's world frame)
+    stages.body.fit.fit_body(keypoints, visibility, mask, camera, world) --> camera frame
+          --Camera.to_world--> body.ply, in the frame of a given body (the same for an images: sample,
+          whose camera is the identity)
 
 Outputs: ``body.ply``, ``body.json`` (source, where the mask came from, warnings, times and the
 fit's info), ``keypoints.json`` (the 33 landmarks, pixel and metric), ``mask.png`` (only when
@@ -58,14 +60,14 @@ class DetectParams:
     """The detection part of the ``body:`` section (the fit's parameters follow, flat)."""
 
     min_height_px: int = 64        # a shorter person is refused (detect.framing explains the 64)
-    min_visibility: float = 0.5    # a landmark is seen at mediapipe's own drawing threshold
+    seen_visibility: float = 0.5   # a landmark counts as seen (framing checks, overlay) at mediapipe's drawing threshold
     mask_threshold: float = 0.5    # person where the mask probability is above even odds
     detect_confidence: float = 0.5  # mediapipe's min_detection_confidence, its default
 
     def __post_init__(self) -> None:
         if isinstance(self.min_height_px, bool) or not isinstance(self.min_height_px, int) or self.min_height_px < 1:
             raise ValueError(f"body.min_height_px must be a positive integer, got {self.min_height_px!r}")
-        for name in ("min_visibility", "mask_threshold", "detect_confidence"):
+        for name in ("seen_visibility", "mask_threshold", "detect_confidence"):
             v = getattr(self, name)
             if not 0.0 <= v <= 1.0:
                 raise ValueError(f"body.{name} must be in [0, 1], got {v!r}")
@@ -99,11 +101,13 @@ def _combine(own: type, fit: type | None) -> type:
         part_detect(self)
         part_fit(self)
 
-    return dataclasses.make_dataclass(
-        "BodyParams", fields, frozen=True, module=__name__,
+    cls = dataclasses.make_dataclass(
+        "BodyParams", fields, frozen=True,
         namespace={"__post_init__": post_init, "detect": property(part_detect), "fit": property(part_fit),
                    "__doc__": "The ``body:`` section of params.yaml: detection (DetectParams) and fit "
                               "(stages.body.fit.BodyFitParams) fields, flat."})
+    cls.__module__ = __name__
+    return cls
 
 
 BodyParams = _combine(DetectParams, BodyFitParams)
@@ -211,7 +215,7 @@ def run(inputs: Inputs, params, out: Path) -> None:
         raise InputError(source_image, f"no person found: mediapipe's pose model sees no one in this {W}x{H} image "
                                        f"(expected one person, whole or mostly in the frame, at least "
                                        f"{dp.min_height_px} px tall)")
-    ok = seen(det.keypoints, det.visibility, (H, W), dp.min_visibility)
+    ok = seen(det.keypoints, det.visibility, (H, W), dp.seen_visibility)
     if given is not None:
         mask, mask_from = given, "given"
     else:
@@ -228,7 +232,7 @@ def run(inputs: Inputs, params, out: Path) -> None:
                  f"the landmarks ({int(mask.sum())} px), dropped {choice.dropped_px} px; mediapipe's pose model "
                  f"follows one person", warnings)
     fr = framing(det.keypoints, det.visibility, mask, min_height_px=dp.min_height_px,
-                 min_visibility=dp.min_visibility)
+                 min_visibility=dp.seen_visibility)
     if fr.error:
         raise InputError(source_image, fr.error)
     for w in fr.warnings:
@@ -241,13 +245,14 @@ def run(inputs: Inputs, params, out: Path) -> None:
     V, F = np.asarray(fit.V, np.float64), np.asarray(fit.F, np.int64)
     if V.ndim != 2 or V.shape[1] != 3 or not len(F) or not np.isfinite(V).all():
         raise ValueError(f"fit_body must return finite (n, 3) vertices and faces, got V {V.shape}, F {F.shape}")
+    V = cam.to_world(V)   # the fit is in the camera frame; body.ply, like gt.ply, in the camera's world
     for w in (fit.info.get("warnings") or []) if isinstance(fit.info, dict) else []:
         _log(f"body fit: {w}", warnings)
     print(f"detected {int(ok.sum())}/33 landmarks seen, mask {mask_from} ({int(mask.sum())} px, "
           f"{fr.height_px} px tall) in {detect_s:.2f} s; body fitted in {fit_s:.1f} s", flush=True)
 
     write_ply(out / "body.ply", V, F)
-    write_json(out / "keypoints.json", _keypoints_json(det, ok, (H, W), dp.min_visibility))
+    write_json(out / "keypoints.json", _keypoints_json(det, ok, (H, W), dp.seen_visibility))
     if given is None:
         write_mask(out / "mask.png", mask)
     from stages.common.render import Renderer
