@@ -353,18 +353,39 @@ def test_predict_normals_loses_nothing_on_a_view_at_the_network_size(pair, tmp_p
     """The stage's path (crop, resample, paste) gives the network's own output on a view framed
     as in training at its own size: the ~2 degrees the first version lost came from resampling."""
     from stages.normals.dataset import NormalDataset
-    from stages.normals.infer import predict_normals, run_network
+    from stages.normals.infer import predict_normals, run_network, run_network_mirrored
 
     torch.manual_seed(3)
     p = ckpt.save_checkpoint(tmp_path / "c.pt", GlobalGenerator(TINY), meta={"size": 32})
     net = ckpt.load_checkpoint(p).build("cpu")
     for v in NormalDataset([pair], 32).fixed_views((0.0, 90.0)):
         m = v["mask"][0] > 0
-        f, b = run_network(net, v["input"][None])
         bf, bb = (np.ascontiguousarray(v["input"][c:c + 3].transpose(1, 2, 0)) for c in (3, 6))
-        pf, pb = predict_normals(v["image"], m, bf, bb, str(p))
         gf = v["target_front"].transpose(1, 2, 0)
-        assert abs(angular_error_deg(pf, gf, m) - angular_error_deg(f[0], gf, m)) < 0.3
+        for mirror, run in ((False, run_network), (True, run_network_mirrored)):
+            f, b = run(net, v["input"][None])
+            pf, pb = predict_normals(v["image"], m, bf, bb, str(p), mirror=mirror)
+            assert abs(angular_error_deg(pf, gf, m) - angular_error_deg(f[0], gf, m)) < 0.3
+
+
+def test_mirrored_inference_is_exactly_mirror_equivariant():
+    """Averaging with the mirrored picture's prediction makes the estimator equivariant: the
+    prediction of a mirrored input is the mirrored prediction (n_x negated, columns reversed),
+    which a random network alone is not."""
+    from stages.normals.infer import mirror_input, mirror_normals, run_network, run_network_mirrored
+
+    torch.manual_seed(0)
+    net = GlobalGenerator(TINY).eval()
+    x = np.random.default_rng(0).normal(size=(2, 9, 32, 32)).astype(np.float32)
+    f, b = run_network_mirrored(net, x)
+    fm, bm = run_network_mirrored(net, mirror_input(x))
+    np.testing.assert_allclose(fm, mirror_normals(f), atol=1e-5)
+    np.testing.assert_allclose(bm, mirror_normals(b), atol=1e-5)
+    np.testing.assert_allclose(np.linalg.norm(f, axis=-1), 1.0, atol=1e-5)
+    f0, _ = run_network(net, x)
+    f0m, _ = run_network(net, mirror_input(x))
+    assert np.abs(f0m - mirror_normals(f0)).max() > 1e-2
+    np.testing.assert_array_equal(mirror_input(mirror_input(x)), x)
 
 
 def test_checkpoint_of_another_resolution_or_without_size_is_named(pair, tmp_path):
