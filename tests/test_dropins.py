@@ -7,7 +7,7 @@ The test writes the files itself, in exactly their formats, from a bundled perso
   anti-aliased rim made by rendering at 4x and averaging 4 x 4 blocks over a black (or grey)
   background;
 - the SMPL fit as ECON (``NAME_smpl_00.obj``) and ICON (``NAME_smpl.obj``, also in the mirrored
-  frame of ICON's first releases) save it: the render frame of their crop, built here from their
+  frame of earlier ICON versions) save it: the render frame of their crop, built here from their
   documented camera (PyTorch3D orthographic camera at (0, 0, 100), NDC = (x, y)) by projecting
   known points to known pixels, not from the code under test.
 """
@@ -239,7 +239,47 @@ def test_interior_pixels_without_a_normal_are_counted_and_named(tmp_path, person
     write_png(folder / "me_normal_front.png", png)
     with pytest.raises(InputError, match=r"3 pixels more than 2 px inside the mask hold no normal") as e:
         _prepare(folder)
-    assert e.value.path.endswith("me_normal_front.png") and "|n| < 0.5" in str(e.value)
+    assert e.value.path.endswith("me_normal_front.png") and "|n| < 0.1" in str(e.value)
+
+
+def _roof(fold_col: int = 80, h: int = 20, w: int = 160) -> tuple[np.ndarray, np.ndarray]:
+    """A ridge seen from the front at 4x then averaged, in ICON's PNG form: planes facing
+    (-0.9, 0, 0.44) and (+0.9, 0, 0.44) meeting inside pixel column ``fold_col``, so that
+    column averages to ~(0, 0, 0.44): a fold. Returns (png (h, w, 4) uint8, the true normals)."""
+    u = (np.arange(w * SS) + 0.5) / SS
+    a, b = np.array([-0.9, 0.0, 0.44]), np.array([0.9, 0.0, 0.44])
+    row = np.where((u < fold_col + 0.5)[:, None], a / np.linalg.norm(a), b / np.linalg.norm(b))
+    n4 = np.broadcast_to(row, (h * SS, w * SS, 3))
+    n = n4.reshape(h, SS, w, SS, 3).mean(axis=(1, 3))
+    png = np.dstack([np.round((n + 1) / 2 * 255), np.full((h, w), 255.0)]).astype(np.uint8)
+    png[:, [0, -1], 3] = 0  # a frame outside the mask, so there is an edge
+    png[[0, -1], :, 3] = 0
+    return png, n
+
+
+def test_fold_pixels_are_renormalised_not_refused():
+    from stages.prepare.checks import clean_normal_map
+
+    png, n_true = _roof()
+    n = png[..., :3] / 255 * 2 - 1
+    mask = png[..., 3] > 0
+    L = np.linalg.norm(n, axis=2)
+    assert 0.1 < L[10, 80] < 0.5 and mask[10, 80]  # a fold pixel, 9 px inside
+    cm = clean_normal_map(n, mask, mask, "png", coverage=png[..., 3] / 255)
+    assert cm.folds > 0 and cm.folds + cm.filled == int((mask & (L < 0.5)).sum())  # near the edge: filled
+    assert _angle(cm.normals[10, 80], np.array([0.0, 0.0, 1.0])) < 3.0  # the mean normal of the pixel
+    with pytest.raises(Exception, match="hold no normal"):  # an EXR holds unit normals: no folds
+        clean_normal_map(np.where(mask[..., None], n, 0), None, mask, "exr")
+
+
+def test_a_map_of_weak_vectors_is_no_normal_map():
+    from stages.prepare.checks import NormalMapError, clean_normal_map
+
+    png, _ = _roof()
+    n = (png[..., :3] / 255 * 2 - 1) * 0.4  # |n| 0.4 everywhere: not (n + 1) / 2
+    mask = png[..., 3] > 0
+    with pytest.raises(NormalMapError, match=r"is the map \(n \+ 1\) / 2 throughout"):
+        clean_normal_map(n, mask, mask, "png", coverage=png[..., 3] / 255)
 
 
 def test_back_map_facing_forward_is_named(tmp_path, person):
@@ -338,7 +378,7 @@ def test_to_camera_frame_undoes_the_mirror():
     V = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [0, 0, 1]], float)
     F = np.array([[0, 2, 1], [0, 1, 3], [0, 3, 2], [1, 2, 3]])
     assert signed_volume(V, F) > 0
-    Vm, Fm = V * [1, -1, 1], F  # as ICON's first releases saved it
+    Vm, Fm = V * [1, -1, 1], F  # as earlier ICON versions saved it
     Vc, Fc = icon_body.to_camera_frame(Vm, Fm, "crop_y_down")
     assert np.allclose(Vc, V) and signed_volume(Vc, Fc) > 0
     Vi, Fi = icon_body.to_camera_frame(V, F, "crop")

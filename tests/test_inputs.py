@@ -316,7 +316,7 @@ def test_png_pixel_that_cannot_be_a_normal_inside_is_an_error(tmp_path):
     png = _icon_png(nf, mask.astype(float))
     png[H // 2, W // 2, :3] = 128  # decodes to ~0: no direction
     s = _image_folder(tmp_path, front=png, back=nb, mask=mask)
-    with pytest.raises(InputError, match=r"\|n\| < 0.5") as e:
+    with pytest.raises(InputError, match=r"\|n\| < 0.1") as e:
         _prepare(s, tmp_path / "o")
     assert e.value.path.endswith("me_normal_front.png") and f"row {H // 2}, column {W // 2}" in str(e.value)
 

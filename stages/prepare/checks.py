@@ -31,9 +31,13 @@ rim pixels, those that are blends rather than normals:
 
 On a person rendered at 4x and averaged (ICON's rim), the median error of the rim pixels
 against the mean normal of their covered area is 0.3 degrees unblended, 19 filled, 26 kept
-as blended with black (tests/test_dropins.py). A pixel that cannot be a normal (|n| < 0.5 or
-alpha 0) further inside is an error that gives the count and the first one. An EXR holds n
-itself, so it must be unit length within ``UNIT_TOL`` wherever it is not zero.
+as blended with black (tests/test_dropins.py). Further inside a fully covered pixel may still
+have |n| < 0.5 where it straddles a fold (its averaged normals nearly cancel: 8-13 pixels on
+each bundled person rendered at 4x and averaged to 512 x 512); down to |n| = 0.1 it keeps a
+direction and is renormalised, as long as such pixels stay rare (1 % of the mask). A pixel that
+cannot be a normal (|n| < 0.1, alpha 0) further inside is an error that gives the count and
+the first one. An EXR holds n itself, so it must be unit length within ``UNIT_TOL`` wherever
+it is not zero.
 """
 from __future__ import annotations
 
@@ -45,6 +49,9 @@ import numpy as np
 MIN_HEIGHT_M, MAX_HEIGHT_M = 0.3, 3.0
 UNIT_TOL = 1e-2      # EXR: |n| within 1 +- UNIT_TOL
 MIN_NORM = 0.5       # below this a decoded vector is no normal (a blend with the background)
+MIN_DIRECTION = 0.1  # ... except inside, across a fold, down to this: 8-bit rounding (+-1/255 a channel)
+                     # moves such a vector by <= 4 degrees; below it there is no direction (grey 128 is ~0)
+MAX_FOLD_SHARE = 0.01  # folds are rare: 8-13 pixels of ~60k on each bundled person at 512 x 512 (0.02 %)
 RIM_PX = 2.0         # anti-aliasing reaches this far (pixels) into the mask
 BG_RING_PX = 2       # the background is read this far (pixels) outside the alpha
 BG_TOL = 3 / 127.5   # ... and must be one colour within 3 of 255 levels (8-bit rounding is 1)
@@ -151,12 +158,17 @@ class CleanMap:
     filled : int
         Rim pixels left without a normal (a blend that could not be undone, or no normal near
         the edge), filled from their nearest good pixel.
+    folds : int
+        Fully covered inner pixels with ``MIN_DIRECTION`` <= |n| < ``MIN_NORM`` (PNG): pixels
+        across a fold, whose averaged normals nearly cancel; renormalised (counted in
+        ``renormalised`` too).
     """
 
     normals: np.ndarray
     renormalised: int
     filled: int
     unblended: int = 0
+    folds: int = 0
 
 
 def background_of(n: np.ndarray, has_data: np.ndarray) -> np.ndarray | None:
@@ -218,7 +230,8 @@ def clean_normal_map(n: np.ndarray, has_data: np.ndarray | None, mask: np.ndarra
     ------
     NormalMapError
         NaN / inf inside the mask; an EXR pixel off unit length; a fully covered pixel that
-        cannot be a normal (|n| < 0.5 or alpha 0) more than ``RIM_PX`` inside the mask's edge;
+        cannot be a normal (|n| < 0.5 for an EXR, < 0.1 for a PNG, or alpha 0) more than
+        ``RIM_PX`` inside the mask's edge; more than ``MAX_FOLD_SHARE`` of the mask in folds;
         no good pixel.
     """
     from scipy.ndimage import distance_transform_edt
@@ -269,15 +282,30 @@ def clean_normal_map(n: np.ndarray, has_data: np.ndarray | None, mask: np.ndarra
                                  f"{length[good].max():.3g}){hint}")
     else:
         renorm = int((good & (np.abs(length - 1.0) > UNIT_TOL)).sum())
-    if not good.any():
-        raise NormalMapError(f"no pixel inside the mask holds a normal (|n| >= {MIN_NORM}"
-                             + ("" if has_data is None else " and alpha > 0") + f"); got {int(mask.sum())} mask pixels")
     missing = mask & ~good
     depth = distance_transform_edt(np.pad(mask, 1))[1:-1, 1:-1]  # 1 on the outermost pixels, frame included
     deep = missing & ~soft & (depth > RIM_PX)
+    folds = np.zeros_like(mask)
+    floor = MIN_NORM
+    if encoding == "png":
+        folds = deep & data & (length >= MIN_DIRECTION)
+        if folds.sum() > MAX_FOLD_SHARE * mask.sum():
+            v, u = np.argwhere(folds)[0]
+            raise NormalMapError(f"{int(folds.sum())} of {int(mask.sum())} pixels inside the mask have "
+                                 f"{MIN_DIRECTION:g} <= |n| < {MIN_NORM} (first at row {v}, column {u}); expected "
+                                 f"at most {MAX_FOLD_SHARE:.0%} (the folds of the surface, where a pixel averages "
+                                 f"normals facing apart): is the map (n + 1) / 2 throughout?")
+        deep &= ~folds
+        good |= folds
+        missing &= ~folds
+        renorm += int(folds.sum())
+        floor = MIN_DIRECTION
+    if not good.any():
+        raise NormalMapError(f"no pixel inside the mask holds a normal (|n| >= {MIN_NORM}"
+                             + ("" if has_data is None else " and alpha > 0") + f"); got {int(mask.sum())} mask pixels")
     if deep.any():
         v, u = np.argwhere(deep)[0]
-        why = (f"|n| < {MIN_NORM}" if has_data is None else f"|n| < {MIN_NORM} or alpha 0")
+        why = (f"|n| < {floor:g}" if has_data is None else f"|n| < {floor:g} or alpha 0")
         raise NormalMapError(f"{int(deep.sum())} pixels more than {RIM_PX:g} px inside the mask hold no normal "
                              f"({why}), first at row {v}, column {u}; expected a normal at every mask pixel "
                              f"(only the anti-aliased rim may lack one)")
@@ -286,7 +314,7 @@ def clean_normal_map(n: np.ndarray, has_data: np.ndarray | None, mask: np.ndarra
     if missing.any():
         _, (iv, iu) = distance_transform_edt(~good, return_indices=True)
         out[missing] = out[iv[missing], iu[missing]]
-    return CleanMap(out, renorm, int(missing.sum()), unblended)
+    return CleanMap(out, renorm, int(missing.sum()), unblended, int(folds.sum()))
 
 
 def mean_nz(n: np.ndarray, mask: np.ndarray) -> float:

@@ -6,8 +6,9 @@ What they save (read from ICON's ``apps/infer.py`` and ``lib/common/render.py``,
     fit      P = (SMPL(-X)(pose, shape) + trans) * scale       the HPS frame: y down, z away
     render   R = P * (1, -1, -1)                               what their renderer draws
     saved    ECON  <name>_smpl_00.obj (one per person, 00, 01, ...) = R
-             ICON  <name>_smpl.obj = R, except ICON's first releases: R * (1, -1, 1)
-                   (y negated once more, R's faces kept: a mirror image, inside out)
+             ICON  <name>_smpl.obj = R in its later infer.py; in earlier ones (e.g. commit
+                   f757b98) R * (1, -1, 1): y negated once more, R's faces kept, so a
+                   mirror image, inside out
 
 Their renderer (``Render.load_simple_mesh`` + ``get_camera``): a PyTorch3D
 ``FoVOrthographicCameras`` at (0, 0, 100) looking at the origin with y up, bounds +-100 and
@@ -23,7 +24,7 @@ look-at from +z turns it), y up, z towards the camera, and pixel (v, u) has its 
             -1 ------- + ------- +1  x         z towards the viewer
                        |
 
-So a body saved as R needs no change; a body from ICON's first releases needs y negated (its
+So a body saved as R needs no change; a body from an earlier ICON needs y negated (its
 faces are R's, so the file is inside out until then). The image it matches is the crop they fed
 the network (ECON saves it as the left third of ``png/<name>_crop.png``, beside its two normal
 maps; ICON does not save it alone), not the photo.
@@ -41,7 +42,7 @@ import numpy as np
 #: saved frame -> the diagonal that takes it to the camera frame (see the module docstring)
 FRAMES: dict[str, tuple[float, float, float]] = {
     "crop": (1.0, 1.0, 1.0),          # ECON, ICON: the render frame R itself
-    "crop_y_down": (1.0, -1.0, 1.0),  # ICON's first releases: R * (1, -1, 1)
+    "crop_y_down": (1.0, -1.0, 1.0),  # earlier ICON infer.py: R * (1, -1, 1)
 }
 DEFAULT_FRAME = "crop"
 # The mirrored frame replaces the documented one only when its silhouette fits the mask this

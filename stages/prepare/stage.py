@@ -32,7 +32,8 @@ Image samples (``Sample.files["image"]``, dataset ``images:``), kept at their ow
                                 the ``body`` stage segments the person
     sample.json                 {"mask": "given" | "image_alpha" | "normal_alpha" | "none",
                                  "image": "econ_crop_left_third" (only then),
-                                 "normal_maps": {role: {"file", "renormalised", "unblended", "filled"}},
+                                 "normal_maps": {role: {"file", "renormalised", "folds", "unblended",
+                                                        "filled"}},
                                  "body": {"file", "frame", "checked", "iou", "inside", "cover"}}
     camera.json: orthographic, identity world_to_camera, pixel size 2 / H, so the image is
                  2.0 units high and centred on the camera axis (x right, y up, z to the viewer)
@@ -42,13 +43,14 @@ Image samples (``Sample.files["image"]``, dataset ``images:``), kept at their ow
                  NaN inside the mask; a PNG ((n + 1) / 2, ICON / ECON, as they are) renormalised,
                  its anti-aliased rim (0 < alpha < 255) unblended from the file's background
                  or, failing that, filled from inner pixels like a rim pixel (2 px) with no
-                 normal; a pixel with |n| < 0.5 further in an error; an EXR
+                 normal; further in, a pixel with |n| < 0.1 an error, 0.1-0.5 a fold
+                 (renormalised; more than 1 % of the mask an error); an EXR
                  unit within 1e-2; mean n_z > 0 on the front and < 0 on the back (swapped maps
                  are named as such)
     NAME_body.* or ICON's NAME_smpl.obj / ECON's NAME_smpl_00.obj
                                 --> body.ply in the camera frame above, which is ICON's and
                  ECON's frame on the 512x512 crop they processed (that crop is the image);
-                 ICON's first releases' mirrored frame is told by the mask
+                 an earlier ICON's mirrored frame is told by the mask
                  (:mod:`stages.prepare.icon_body`); a body that does not lie on the mask is an
                  error
 """
@@ -406,7 +408,7 @@ def image_body(path: Path, cam: Camera, mask: np.ndarray | None) -> tuple[np.nda
 
     ``NAME_body.*`` and ICON's / ECON's ``*_smpl*.obj`` are read alike: their frame
     (:mod:`stages.prepare.icon_body`) is the image camera frame on their crop, except the
-    mirrored one of ICON's first releases, which :func:`icon_body.choose_frame` tells by the
+    mirrored one of earlier ICON versions, which :func:`icon_body.choose_frame` tells by the
     mask. Without a mask the body is taken as saved (the documented frame).
 
     Raises
@@ -475,12 +477,13 @@ def _prepare_image(sample, out: Path) -> None:
         except NormalMapError as exc:
             raise InputError(p, str(exc)) from None
         if cm.renormalised or cm.filled or cm.unblended:
-            print(f"{p.name}: {cm.renormalised} pixels renormalised, {cm.unblended} anti-aliased rim pixels "
-                  f"unblended from the background, {cm.filled} rim pixels without a normal filled from their "
-                  f"neighbours", flush=True)
+            print(f"{p.name}: {cm.renormalised} pixels renormalised ({cm.folds} across folds, |n| < 0.5), "
+                  f"{cm.unblended} anti-aliased rim pixels unblended from the background, {cm.filled} rim pixels "
+                  f"without a normal filled from their neighbours", flush=True)
         maps[role], z[role], cleaned[role] = p, mean_nz(cm.normals, mask), cm.normals
         record.setdefault("normal_maps", {})[role] = {"file": p.name, "renormalised": cm.renormalised,
-                                                      "unblended": cm.unblended, "filled": cm.filled}
+                                                      "folds": cm.folds, "unblended": cm.unblended,
+                                                      "filled": cm.filled}
     problem = facing_problem(z.get("normal_front"), z.get("normal_back"))
     if problem is not None:
         raise _facing_error(problem, maps, z)
