@@ -79,15 +79,27 @@ def vertex_adjacency(F: np.ndarray, n: int) -> sp.csr_matrix:
     return A
 
 
+def sorted_unique(a: np.ndarray) -> np.ndarray:
+    """``np.unique`` of a 1-D array (sorted distinct values) by one sort and a mask."""
+    s = np.sort(np.asarray(a).ravel())
+    if len(s) == 0:
+        return s
+    keep = np.empty(len(s), bool)
+    keep[0] = True
+    np.not_equal(s[1:], s[:-1], out=keep[1:])
+    return s[keep]
+
+
 def mean_edge_length(V: np.ndarray, F: np.ndarray) -> float:
     """Mean length of the (unique) edges of a triangle mesh.
 
     The edges are found as sorted int64 keys ``a * n + b`` (a < b), the order of
-    ``np.unique(axis=0)`` on the vertex pairs, at a fraction of its cost (which sorts rows)."""
+    ``np.unique(axis=0)`` on the vertex pairs, by one sort of the keys (np.unique takes 40x
+    longer on 700 k keys with numpy 2.4's hashing path)."""
     F = np.asarray(F, dtype=np.int64)
     E = np.sort(np.concatenate([F[:, [0, 1]], F[:, [1, 2]], F[:, [2, 0]]]), axis=1)
     n = int(max(len(V), int(F.max()) + 1 if len(F) else 0))
-    key = np.unique(E[:, 0] * n + E[:, 1])
+    key = sorted_unique(E[:, 0] * n + E[:, 1])
     a, b = key // n, key % n
     return float(np.linalg.norm(V[a] - V[b], axis=1).mean())
 
@@ -123,4 +135,4 @@ def is_watertight_manifold(F: np.ndarray, n: int | None = None) -> bool:
     nxt = 3 * (twin // 3) + (twin % 3 + 1) % 3
     G = sp.csr_matrix((np.ones(len(he)), (np.arange(len(he)), nxt)), shape=(len(he), len(he)))
     ncomp = connected_components(G, directed=False)[0]
-    return ncomp == len(np.unique(F))
+    return ncomp == int(np.count_nonzero(np.bincount(F.ravel())))

@@ -29,6 +29,11 @@ distance was 0.19-0.31 edge lengths for every k, the integrated front/back surfa
 99.9th percentile 0.50, so the test only fires on real spikes;
 ``mode`` = "fast" with ``fast_rel_width`` = 0.1 -- on p00_skirt 0.009 / 0.002 / 0.002 cm
 Chamfer from "exact" at k = 200 / 500 / 1000 in 12-17 s, where exact takes 126 / 356 / 598 s;
+``poisson_depth`` = 9 -- octree cells of ~5 mm at the 512^2 people's 1.8 m, about the input's
+4.2 mm vertex spacing: 111 k vertices on p00_skirt for 116 k input points (depth 10 made 212 k,
+twice the screened-Poisson time and twice the cost of every check, preview and evaluation of
+the baseline after it); its Chamfer to the scan 0.248 cm at depth 9 against 0.241 at depth 10
+(10 000 samples: 0.260 / 0.257), the baseline's own resolution limit, not a change of method;
 ``rows`` = "p" -- the square system; the paper's over-determined "ring" rows keep the linear
 crease of the anchors' delta coordinates and were worse than ``linear`` on the band-cut sphere.
 """
@@ -96,7 +101,7 @@ class CompleteParams:
     bulge_threshold: float = 0.5
     bulge_fix: Literal["plane", "average"] = "plane"
     bulge_cap: float = 1.0
-    poisson_depth: int = 10
+    poisson_depth: int = 9
     poisson_trim: float = 0.0
     poisson_scale: float = 1.5
     edit_tears: bool = False

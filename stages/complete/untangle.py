@@ -135,8 +135,10 @@ def _selection(V: np.ndarray, F: np.ndarray, faces: np.ndarray | None) -> np.nda
     if len(sub) < 2:
         return out
     Fs = F[sub]
-    used, inv = np.unique(Fs, return_inverse=True)
-    out[sub] = self_intersecting_faces(V[used], inv.reshape(Fs.shape))
+    used = np.zeros(len(V), bool)
+    used[Fs.ravel()] = True
+    remap = np.cumsum(used) - 1                   # vertex order kept: the same as np.unique's
+    out[sub] = self_intersecting_faces(V[used], remap[Fs])
     return out
 
 
