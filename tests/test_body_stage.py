@@ -100,7 +100,7 @@ class _FakeFit:
     def __init__(self):
         self.calls = []
 
-    def __call__(self, keypoints, visibility, mask, camera, world=None, params=None):
+    def __call__(self, keypoints, visibility, mask, camera, world=None, params=None, source=""):
         self.calls.append(dict(keypoints=keypoints, visibility=visibility, mask=mask, world=world))
         rows, cols = np.flatnonzero(mask.any(1)), np.flatnonzero(mask.any(0))
         s = camera.pixel_size

@@ -240,7 +240,8 @@ def run(inputs: Inputs, params, out: Path) -> None:
     if fit_body is None:
         raise InputError(Path(__file__).with_name("fit.py"), "the body fit (stages/body/fit.py) is not in this tree")
     t1 = time.perf_counter()
-    fit = fit_body(det.keypoints, det.visibility, mask, cam, world=det.world, params=getattr(params, "fit", None))
+    fit = fit_body(det.keypoints, det.visibility, mask, cam, world=det.world, params=getattr(params, "fit", None),
+                   source=str(source_image))
     fit_s = time.perf_counter() - t1
     V, F = np.asarray(fit.V, np.float64), np.asarray(fit.F, np.int64)
     if V.ndim != 2 or V.shape[1] != 3 or not len(F) or not np.isfinite(V).all():
