@@ -145,6 +145,8 @@ def test_given_body_is_passed_through(tmp_path, monkeypatch):
     assert (out / "body.ply").read_bytes() == (prep / "body.ply").read_bytes()
     assert read_json(out / "body.json")["source"] == "given"
     assert not (out / "mask.png").exists() and not (out / "keypoints.json").exists()
+    ov = read_png(out / "overlay.png")      # a photo with its body: the body drawn over it
+    assert ov.shape == img.shape and (ov[32, 24] != img[32, 24]).any() and (ov[3, 3] == img[3, 3]).all()
 
 
 # --------------------------------------------------------------------------- mediapipe missing
@@ -444,12 +446,14 @@ def test_a_folder_of_plain_photos_reconstructs_with_one_command(tmp_path):
     pytest.importorskip("stages.body.fit")
     photos = tmp_path / "photos"
     photos.mkdir()
-    plain_photo(photos / "person.png", size=256)
-    write_png(photos / "empty.jpg", np.full((256, 256, 3), 200, np.uint8))
+    plain_photo(photos / "person.png", size=192)
+    write_png(photos / "empty.jpg", np.full((192, 192, 3), 200, np.uint8))
     env = {k: v for k, v in os.environ.items() if k != "SPECTRAL_STAGES"}
     env.update(SPECTRAL_CACHE=str(tmp_path / "cache"), SPECTRAL_REPORTS=str(tmp_path / "reports"))
-    quick = ["--set", "normals.resolution=256", "--set", "complete.variants=ours", "--set", "evaluate.variants=ours",
-             "--set", "complete.preview=false", "--set", "evaluate.pictures=false"]
+    # small and short: this test checks the chain, bench/body.py the fit's quality
+    quick = ["--set", "normals.resolution=192", "--set", "complete.variants=ours", "--set", "evaluate.variants=ours",
+             "--set", "complete.preview=false", "--set", "evaluate.pictures=false", "--set", "body.iters_global=20",
+             "--set", "body.iters_pose=30", "--set", "body.iters_shape=0"]
     r = subprocess.run([sys.executable, "-m", "pipeline", "run", f"images:{photos}", *quick], cwd=ROOT, env=env,
                        capture_output=True, text=True, timeout=900)
     assert r.returncode == 1, r.stdout + r.stderr            # the empty photo failed, the other went on

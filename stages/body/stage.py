@@ -3,6 +3,7 @@
 ::
 
     prepare/body.ply given  --copy-->  body.ply, body.json {"source": "given"}
+                            (+ overlay.png for a photo: the given body drawn over it)
 
     otherwise:
     prepare/image.png --detect_person (mediapipe)--> 33 landmarks, world landmarks, mask probability
@@ -41,7 +42,7 @@ import numpy as np
 
 from pipeline.camera import Camera
 from pipeline.errors import InputError
-from pipeline.io import read_json, read_mask, read_png, write_json, write_mask, write_png, write_ply
+from pipeline.io import read_json, read_mask, read_ply, read_png, write_json, write_mask, write_png, write_ply
 from pipeline.stage import Inputs, stage
 
 from .detect import (INSTALL_COMMAND, LANDMARK_NAMES, SKELETON, DetectorMissing, detect_person, framing,
@@ -124,8 +125,8 @@ def draw_overlay(image: np.ndarray, person: np.ndarray | None, body: np.ndarray 
     person : (H, W) bool or None      the person mask: its outline in green
     body : (H, W) bool or None        pixels the fitted body covers: blended in blue
     body_shade : (H, W) float or None  shading in [0, 1] of those pixels (e.g. n_z)
-    keypoints : (33, 2) float, pixel (u, v)
-    visible : (33,) bool               seen landmarks are filled dots, the others hollow
+    keypoints : (33, 2) float, pixel (u, v), or None (a given body: no skeleton)
+    visible : (33,) bool or None       seen landmarks are filled dots, the others hollow
 
     Returns
     -------
@@ -145,6 +146,8 @@ def draw_overlay(image: np.ndarray, person: np.ndarray | None, body: np.ndarray 
     if person is not None and person.any():
         cs, _ = cv2.findContours(person.astype(np.uint8), cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
         cv2.drawContours(out, cs, -1, (40, 220, 60), scale)
+    if keypoints is None:
+        return out
     kp = np.asarray(keypoints, float)
     vis = np.asarray(visible, bool)
     for a, b in SKELETON:
@@ -184,6 +187,18 @@ def _keypoints_json(det, ok: np.ndarray, shape: tuple[int, int], min_visibility:
                                                                       ok))]}
 
 
+def _given_overlay(prep: Path, out: Path) -> None:
+    """overlay.png of an image sample that came with its body (an ICON / ECON fit): body over photo."""
+    from stages.common.render import Renderer
+
+    image = read_png(prep / "image.png")[..., :3]
+    cam = Camera.load(prep / "camera.json")
+    body = read_ply(out / "body.ply")
+    r = Renderer(body.V, body.F).render(cam)
+    write_png(out / "overlay.png", draw_overlay(image, read_mask(prep / "mask.png"), r.mask, r.normal_front[..., 2],
+                                                None, None))
+
+
 @stage(name="body", after=("prepare",), params=BodyParams,
        outputs=("body.json", "body.ply?", "keypoints.json?", "mask.png?", "overlay.png?"))
 def run(inputs: Inputs, params, out: Path) -> None:
@@ -192,6 +207,8 @@ def run(inputs: Inputs, params, out: Path) -> None:
     if (prep / "body.ply").is_file():
         shutil.copyfile(prep / "body.ply", out / "body.ply")
         write_json(out / "body.json", {"source": "given", "warnings": []})
+        if not (prep / "gt.ply").is_file() and (prep / "mask.png").is_file():   # a photo: show how it lies
+            _given_overlay(prep, out)
         return
     dp = params.detect if hasattr(params, "detect") else params
     source_image = Path(inputs.sample.files.get("image", prep / "image.png"))
