@@ -2,8 +2,8 @@
 
 The fast k-band filter (:func:`stages.complete.harmonics.band_limit_shift_invert`) applies
 ``(L + c M)^-1`` about 126 times to the (n, 3) coordinates. SuperLU's own ``solve`` treats the
-three columns one after the other (85-95 ms on p00_skirt, 116k vertices, 10.7 M factor entries);
-``lu_solve.c`` streams each factor once for all of them::
+three columns one after the other (43-50 ms of CPU on p00_skirt: 116 k vertices, 10.7 M factor
+entries); ``lu_solve.c`` streams each factor once for all of them (26 ms)::
 
     Pr A Pc = L U           (splu; L unit lower, U upper, CSC)
     x = Pc U^-1 L^-1 Pr b   (two column sweeps over the off-diagonal entries, k values per row)
@@ -28,31 +28,32 @@ _state: dict = {}
 
 
 def _kernel():
-    """The ctypes function ``lu_solve``, or None (one warning) when it cannot be built."""
+    """The ctypes functions (``lu_split``, ``lu_solve``), or None (one warning) when they cannot be built."""
     if "fn" not in _state:
         lib = load_library(SOURCE, "sparse triangular solve")
         fn = None
         if lib is not None:
-            fn = lib.lu_solve
-            fn.argtypes = [ctypes.c_int64, ctypes.c_int64] + [ctypes.c_void_p] * 13
-            fn.restype = ctypes.c_int
+            split, solve = lib.lu_split, lib.lu_solve
+            split.argtypes = [ctypes.c_int64] + [ctypes.c_void_p] * 7
+            solve.argtypes = [ctypes.c_int64, ctypes.c_int64] + [ctypes.c_void_p] * 13
+            split.restype = solve.restype = ctypes.c_int64
+            fn = (split, solve)
         _state["fn"] = fn
     return _state["fn"]
 
 
-def _split(T: sp.csc_matrix) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """(indptr int64, indices int32, data float64) of the off-diagonal part of a CSC triangle,
-    and the inverse of its diagonal; ValueError on a zero pivot."""
-    T = sp.csc_matrix(T)
-    T.sort_indices()
-    d = T.diagonal()
-    if not np.all(np.isfinite(d)) or np.any(d == 0):
-        raise ValueError("the factorisation has a zero or non-finite pivot")
-    col = np.repeat(np.arange(T.shape[1]), np.diff(T.indptr))
-    off = T.indices != col
-    ip = np.zeros(T.shape[1] + 1, np.int64)
-    np.cumsum(np.bincount(col[off], minlength=T.shape[1]), out=ip[1:])
-    return ip, np.ascontiguousarray(T.indices[off], np.int32), np.ascontiguousarray(T.data[off], np.float64), 1.0 / d
+def _split(split, T) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """(indptr int64, indices int32, data float64) of the off-diagonal part of a CSC triangle
+    and the inverse of its diagonal (the kernel's ``lu_split``); ValueError on a zero pivot."""
+    n = T.shape[1]
+    P = np.ascontiguousarray(T.indptr, np.int64)
+    I = np.ascontiguousarray(T.indices, np.int32)
+    X = np.ascontiguousarray(T.data, np.float64)
+    Po, Io, Xo, D = np.empty(n + 1, np.int64), np.empty(len(I), np.int32), np.empty(len(X)), np.empty(n)
+    rc = split(n, *(a.ctypes.data for a in (P, I, X, Po, Io, Xo, D)))
+    if rc != 0:
+        raise ValueError(f"the factorisation has a zero pivot in column {-2 - rc}")
+    return Po, Io[: Po[-1]], Xo[: Po[-1]], D
 
 
 class Factor:
@@ -80,8 +81,8 @@ class Factor:
             raise RuntimeError("the compiled sparse triangular solve is unavailable (see the warning)")
         self._fn = fn
         if fn is not None:
-            self._L = _split(self.lu.L)
-            self._U = _split(self.lu.U)
+            self._L = _split(fn[0], self.lu.L)
+            self._U = _split(fn[0], self.lu.U)
             self._pr = np.ascontiguousarray(self.lu.perm_r, np.int32)
             self._pc = np.ascontiguousarray(self.lu.perm_c, np.int32)
 
@@ -101,9 +102,8 @@ class Factor:
         k = B2.shape[1]
         X = np.empty_like(B2)
         W = np.empty_like(B2)
-        (Lp, Li, Lx, Ld), (Up, Ui, Ux, Ud) = self._L, self._U
-        arrs = (Lp, Li, Lx, Ld, Up, Ui, Ux, Ud, self._pr, self._pc, B2, X, W)
-        rc = self._fn(self.n, k, *(a.ctypes.data for a in arrs))
+        arrs = (*self._L, *self._U, self._pr, self._pc, B2, X, W)
+        rc = self._fn[1](self.n, k, *(a.ctypes.data for a in arrs))
         if rc != 0:
             raise RuntimeError(f"lu_solve returned {rc}")
         return X.reshape(B.shape)

@@ -1,8 +1,9 @@
 /* Solves with the factors of a SuperLU factorisation, for several right-hand sides at once.
  *
- * scipy's splu gives Pr A Pc = L U with L unit lower and U upper triangular, both CSC. Here the
- * diagonals are passed apart, as their inverses (Ld, Ud), and the column arrays (Lp, Li, Lx),
- * (Up, Ui, Ux) hold the off-diagonal entries only. For b (n, k), row-major:
+ * scipy's splu gives Pr A Pc = L U with L unit lower and U upper triangular, both CSC with
+ * the diagonal among each column's entries. lu_split() moves each diagonal out once, as its
+ * inverse (D), and leaves the off-diagonal entries (P, I, X: column pointers, row indices,
+ * values). Then for b (n, k), row-major, lu_solve() does
  *
  *     w[perm_r[i]] = b[i]          (Pr b)
  *     w <- L^-1 w                  columns left to right:  w_j *= Ld_j;  w_i -= L_ij w_j (i > j)
@@ -11,10 +12,35 @@
  *
  * Each sweep reads every factor entry once and updates the k values of one row, so the k
  * columns of b cost little more than one (SuperLU's own solve takes them one by one).
- * Returns 0, or -1 for k < 1.
  */
 #include <stdint.h>
 #include <string.h>
+
+/* Off-diagonal part of a CSC matrix (n columns) into (Po, Io, Xo) and 1 / diagonal into D.
+ * Returns 0, or -2 - j for a column j without a non-zero diagonal entry. */
+int64_t lu_split(int64_t n, const int64_t *P, const int32_t *I, const double *X,
+                 int64_t *Po, int32_t *Io, double *Xo, double *D)
+{
+    int64_t q = 0;
+    Po[0] = 0;
+    for (int64_t j = 0; j < n; ++j) {
+        double d = 0.0;
+        for (int64_t p = P[j]; p < P[j + 1]; ++p) {
+            if ((int64_t)I[p] == j) {
+                d = X[p];
+            } else {
+                Io[q] = I[p];
+                Xo[q] = X[p];
+                ++q;
+            }
+        }
+        if (d == 0.0)
+            return -2 - j;
+        D[j] = 1.0 / d;
+        Po[j + 1] = q;
+    }
+    return 0;
+}
 
 static void sweep3(int64_t n, int forward, const int64_t *P, const int32_t *I, const double *X,
                    const double *D, double *w)
@@ -53,11 +79,12 @@ static void sweep(int64_t n, int64_t k, int forward, const int64_t *P, const int
     }
 }
 
-int lu_solve(int64_t n, int64_t k,
-             const int64_t *Lp, const int32_t *Li, const double *Lx, const double *Ld,
-             const int64_t *Up, const int32_t *Ui, const double *Ux, const double *Ud,
-             const int32_t *perm_r, const int32_t *perm_c,
-             const double *b, double *x, double *w)
+/* Returns 0, or -1 for k < 1. */
+int64_t lu_solve(int64_t n, int64_t k,
+                 const int64_t *Lp, const int32_t *Li, const double *Lx, const double *Ld,
+                 const int64_t *Up, const int32_t *Ui, const double *Ux, const double *Ud,
+                 const int32_t *perm_r, const int32_t *perm_c,
+                 const double *b, double *x, double *w)
 {
     if (k < 1)
         return -1;
