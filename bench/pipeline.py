@@ -13,7 +13,8 @@ Three parts, each optional:
 ``person``   one person (``--person``, default p00_skirt) from image to completed mesh at 512^2,
              ``ours`` only, no evaluation, no previews (``--until complete`` with
              ``complete.variants=ours``, previews off), fresh cache: the wall time of the
-             command, base and new alternating.
+             command, base and new alternating; and how far the new ``ours`` mesh is from the
+             base's (``chamfer_vs_base_cm``: symmetric vertex-to-surface Chamfer, ``max_move_cm``).
 ``memory``   the peak memory (``meta.json`` ``peak_mb``: the task process's peak resident size)
              of every stage of that person at 256^2, 512^2 and 1024^2 (``prepare.resolution``
              and ``normals.resolution``), new code only, with the growth fitted as
@@ -183,11 +184,15 @@ def part_person(trees: dict[str, Path], person: str, repeat: int, tmp: Path, tim
     rec = []
     best: dict[str, float] = {}
     loads = {}
+    meshes: dict[str, np.ndarray] = {}
     for r in range(repeat):
         for side, tree in trees.items():
             d = tmp / f"person_{side}_{r}"
             res = pipeline(tree, args, d / "cache", d / "reports", timeout)
-            times = stage_times(artifacts(d / "cache"))
+            arts = artifacts(d / "cache")
+            times = stage_times(arts)
+            if side not in meshes:
+                meshes[side] = _ours_mesh(arts)
             print(f"person {side} round {r}: {res['wall_s']:.1f} s rc={res['rc']} "
                   + " ".join(f"{k}={v['mean_wall_s']:.2f}" for k, v in times.items()), flush=True)
             if res["rc"] != 0:
@@ -199,13 +204,42 @@ def part_person(trees: dict[str, Path], person: str, repeat: int, tmp: Path, tim
                 best[side + "_stages"] = rec_side["stages"]
             shutil.rmtree(d, ignore_errors=True)
     if "base" in best and "new" in best:
+        acc = mesh_difference(meshes.get("base"), meshes.get("new"))
         rec.append({"case": f"person {person} 512^2 image -> ours", "stage": "wall", "base_s": best["base"],
-                    "new_s": best["new"], "ratio": best["base"] / best["new"], "load": loads})
+                    "new_s": best["new"], "ratio": best["base"] / best["new"], "load": loads, **acc})
         for st in STAGES[:-1]:
             b, n = best["base_stages"].get(st), best["new_stages"].get(st)
             if b is not None and n is not None:
-                rec.append({"case": f"person {person}", "stage": st, "base_s": b, "new_s": n, "ratio": b / max(n, 1e-9)})
+                rec.append({"case": f"person {person}", "stage": st, "base_s": b, "new_s": n, "ratio": b / max(n, 1e-9),
+                            **(acc if st == "complete" else {})})
     return rec
+
+
+def _ours_mesh(arts: dict):
+    """(V, F) of the ``ours`` completed mesh in a cache, or None."""
+    from pipeline.io import read_ply
+
+    m = [a for (s, _), a in arts.items() if s == "complete"]
+    path = Path(m[0]["_dir"]) / "ours" / "complete.ply" if m else None
+    if path is None or not path.is_file():
+        return None
+    mesh = read_ply(path)
+    return np.asarray(mesh.V, np.float64), np.asarray(mesh.F, np.int64)
+
+
+def mesh_difference(a, b) -> dict:
+    """How far the new ``ours`` mesh is from the base one: symmetric vertex-to-surface Chamfer
+    (0.5 (mean_i d(a_i, B) + mean_j d(b_j, A)), exact point-to-triangle distances) and the
+    largest vertex move where the connectivity is the same, in cm."""
+    if a is None or b is None:
+        return {"chamfer_vs_base_cm": None, "max_move_cm": None}
+    from stages.evaluate.distance import point_mesh_distance
+
+    (Va, Fa), (Vb, Fb) = a, b
+    ch = 0.5 * (point_mesh_distance(Va, Vb, Fb).distance.mean() + point_mesh_distance(Vb, Va, Fa).distance.mean())
+    same = Va.shape == Vb.shape and np.array_equal(Fa, Fb)
+    return {"chamfer_vs_base_cm": 100 * float(ch),
+            "max_move_cm": 100 * float(np.linalg.norm(Va - Vb, axis=1).max()) if same else None}
 
 
 def part_memory(tree: Path, person: str, sizes: list[int], tmp: Path, timeout: float) -> tuple[list, dict]:
@@ -279,7 +313,7 @@ def main() -> None:
         if "person" in parts:
             r = part_person(trees, args.person, args.person_repeat, tmp, args.timeout)
             rec += r
-            print_table(r, ("case", "stage", "base_s", "new_s", "ratio"),
+            print_table(r, ("case", "stage", "base_s", "new_s", "ratio", "chamfer_vs_base_cm", "max_move_cm"),
                         title=f"one person, image -> completed mesh (ours only, no evaluation, no previews), 512^2, "
                               f"best of {args.person_repeat}")
         if "memory" in parts:
