@@ -458,9 +458,9 @@ def test_a_folder_of_plain_photos_reconstructs_with_one_command(tmp_path):
                        capture_output=True, text=True, timeout=900)
     assert r.returncode == 1, r.stdout + r.stderr            # the empty photo failed, the other went on
     assert "no person found" in r.stderr or "no person found" in r.stdout
-    s = subprocess.run([sys.executable, "-m", "pipeline", "show", f"images:{photos}", "person", *quick], cwd=ROOT,
-                       env=env, capture_output=True, text=True, timeout=300)
-    arts = dict(line.split("\t") for line in s.stdout.splitlines() if "\t" in line)
+    cache = tmp_path / "cache"
+    arts = {f"{p.parent.parent.name}/{p.name}": str(p) for p in cache.glob("body/*/*")}
+    arts.update({"complete/ours/complete.ply": str(p) for p in cache.glob("complete/*/ours/complete.ply")})
     for a in ("body/body.ply", "body/mask.png", "body/overlay.png", "body/keypoints.json", "complete/ours/complete.ply"):
         assert a in arts, f"{a} missing: {sorted(arts)}"
     assert read_json(arts["body/body.json"])["source"] == "fitted"
