@@ -246,6 +246,45 @@ def test_several_people_keep_the_one_with_the_landmarks(tmp_path, monkeypatch):
     assert "2 separate regions (several people?)" in text and f"dropped {60 * 190 + 4} px" in text
 
 
+def _blob_detector(image, min_confidence=0.5):
+    """A fake pose model: the first connected white (255) region of the image is 'the person'."""
+    import cv2
+
+    white = (image == 255).all(axis=2)
+    n, labels = cv2.connectedComponents(white.astype(np.uint8))
+    if n < 2:
+        return None
+    person = labels == 1
+    rows, cols = np.flatnonzero(person.any(1)), np.flatnonzero(person.any(0))
+    kp = _standing(H=image.shape[0], W=2 * int(cols.mean()), top=rows[0], bottom=rows[-1])
+    return _detection(kp, prob=person.astype(np.float32))
+
+
+def test_several_people_fit_the_largest_and_say_so(tmp_path, monkeypatch):
+    img = np.full((200, 300, 3), 90, np.uint8)
+    img[60:181, 30:70] = 255                     # a smaller person at the left
+    img[20:181, 180:240] = 255                   # the larger one
+    fake = _FakeFit()
+    monkeypatch.setattr(B, "detect_person", _blob_detector)
+    monkeypatch.setattr(B, "fit_body", fake)
+    found = D.detect_people(img, detector=_blob_detector)
+    assert sorted(int(c.mask.sum()) for _, c in found) == [121 * 40, 161 * 60]   # both, one per pass
+    prep = _prep_folder(tmp_path / "prep", img)
+    out = _run_body(prep, tmp_path / "out")
+    m = read_mask(out / "mask.png")
+    assert m[100, 200] and not m[100, 50] and np.array_equal(fake.calls[0]["mask"], m)
+    assert f"2 people found (mask areas {161 * 60}, {121 * 40} px): fitted the largest" in \
+        " ".join(read_json(out / "body.json")["warnings"])
+
+
+def test_paint_out_fills_the_grown_mask_with_the_background():
+    img = np.full((20, 20, 3), 10, np.uint8)
+    img[5:10, 5:10] = 250
+    m = (img == 250).all(axis=2)
+    out, grown = D.paint_out(img, m, pad_px=1)
+    assert grown.sum() == 7 * 7 and (out[grown] == 10).all() and (out[~grown] == img[~grown]).all()
+
+
 def test_a_given_mask_wins_over_the_detector(tmp_path, monkeypatch):
     kp = _standing()
     given = _person_mask()
@@ -400,6 +439,19 @@ def test_mediapipe_finds_the_rendered_person(tmp_path):
     assert det.world[23:25, 1].mean() - det.world[0, 1] > 0.3
     # and nothing in an empty picture
     assert D.detect_person(np.full((128, 128, 3), 200, np.uint8)) is None
+
+
+def test_mediapipe_finds_both_of_two_people(tmp_path):
+    pytest.importorskip("mediapipe")
+    a, sa = plain_photo(tmp_path / "a.png", size=256)
+    b, sb = plain_photo(tmp_path / "b.png", size=256, person=PERSON.with_name("p05_walk_skirt.ply"))
+    img, z = np.concatenate([a, b], axis=1), np.zeros_like(sa)
+    found = D.detect_people(img)
+    assert len(found) == 2
+    sils = [np.concatenate([sa, z], axis=1), np.concatenate([z, sb], axis=1)]
+    for _, c in found:   # each pass found one of them, whole
+        assert max((c.mask & s).sum() / (c.mask | s).sum() for s in sils) > 0.85
+    assert D.detect_people(a) and len(D.detect_people(a)) == 1
 
 
 # --------------------------------------------------------------------------- the report

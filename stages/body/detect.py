@@ -14,6 +14,9 @@ Everything after the detector is a pure function of arrays, tested without media
 
 - :func:`person_mask`: the thresholded probability, cut to the connected region that holds
   the landmarks (the pose model sees one person; its mask may also cover a second one);
+- :func:`detect_people`: the pose model follows one person per call, so each person found is
+  painted out (:func:`paint_out`) and the model asked again, until it finds no one new; the
+  stage fits the largest;
 - :func:`framing`: what the frame and the visibilities say about the person (too small, cut
   off by the frame, too little of the torso visible to fit a body).
 
@@ -144,7 +147,85 @@ def detect_person(image: np.ndarray, min_confidence: float = 0.5) -> Detection |
     return Detection(keypoints=kp, visibility=vis, world=world, probability=prob)
 
 
+def detect_people(image: np.ndarray, max_people: int = 3, min_confidence: float = 0.5, threshold: float = 0.5,
+                  min_visibility: float = 0.5, detector: Any = None) -> list[tuple[Detection, "MaskChoice"]]:
+    """Every person the pose model finds, one per pass, each painted out before the next pass.
+
+    A pass whose person lies mostly (over half its mask) where earlier ones were painted out is
+    the remnant of one of them and ends the search, as does a pass that finds no one.
+
+    Parameters
+    ----------
+    image : (H, W, 3) uint8 RGB
+    max_people : int
+        Passes at most; 3: each costs a detection (~0.1-0.4 s), and a photo for this pipeline
+        holds one person, the extra passes only tell whether others are there.
+    min_confidence, threshold, min_visibility : float
+        As in :func:`detect_person`, :func:`person_mask` and :func:`seen`.
+    detector : callable or None
+        ``detector(image, min_confidence) -> Detection | None``; default :func:`detect_person`
+        (a test passes a fake).
+
+    Returns
+    -------
+    list of (Detection, MaskChoice), in the order found (empty: no person); a detection
+    without a segmentation mask ends the list after itself, with an empty MaskChoice.
+    """
+    detector = detector or detect_person
+    work = np.array(image, np.uint8, copy=True)
+    H, W = work.shape[:2]
+    painted = np.zeros((H, W), bool)
+    found: list[tuple[Detection, MaskChoice]] = []
+    for _ in range(max(1, int(max_people))):
+        det = detector(work, min_confidence=min_confidence)
+        if det is None:
+            break
+        if det.probability is None:
+            found.append((det, MaskChoice(mask=np.zeros((H, W), bool), regions=0, dropped_px=0)))
+            break
+        ok = seen(det.keypoints, det.visibility, (H, W), min_visibility)
+        choice = person_mask(det.probability, det.keypoints, ok, threshold=threshold)
+        area = int(choice.mask.sum())
+        if found and (area == 0 or (choice.mask & painted).sum() > 0.5 * area):
+            break
+        found.append((det, choice))
+        if area == 0:
+            break
+        work, grown = paint_out(work, choice.mask, pad_px=max(3, int(round(0.015 * H))), keep=~painted)
+        painted |= grown
+    return found
+
+
 # --------------------------------------------------------------------------- pure kernels
+def paint_out(image: np.ndarray, mask: np.ndarray, pad_px: int, keep: np.ndarray | None = None
+              ) -> tuple[np.ndarray, np.ndarray]:
+    """``image`` with ``mask`` grown by ``pad_px`` filled with the median colour of the rest.
+
+    Parameters
+    ----------
+    image : (H, W, 3) uint8
+    mask : (H, W) bool
+    pad_px : int
+        Growth (a square of side 2 pad + 1): the mask's anti-aliased rim goes too, so no outline
+        of the person is left for the detector to find.
+    keep : (H, W) bool or None
+        Where the background colour is taken from (default: everything outside the grown mask).
+
+    Returns
+    -------
+    painted : (H, W, 3) uint8, a new array
+    grown : (H, W) bool, the pixels filled
+    """
+    import cv2
+
+    k = 2 * int(pad_px) + 1
+    grown = cv2.dilate(np.asarray(mask, np.uint8), np.ones((k, k), np.uint8)) > 0
+    src = ~grown if keep is None else (~grown & keep)
+    colour = np.median(image[src], axis=0) if src.any() else np.full(3, 128.0)
+    out = np.array(image, np.uint8, copy=True)
+    out[grown] = np.round(colour).astype(np.uint8)
+    return out, grown
+
 def seen(keypoints: np.ndarray, visibility: np.ndarray, shape: tuple[int, int], min_visibility: float) -> np.ndarray:
     """(33,) bool: landmark inside the image (pixel centres -0.5..W-0.5) with visibility >= ``min_visibility``."""
     H, W = shape

@@ -9,7 +9,8 @@
     prepare/image.png --detect_person (mediapipe)--> 33 landmarks, world landmarks, mask probability
     mask: prepare/mask.png when the sample came with one (NAME_mask.png, an alpha channel, a
           normal map's alpha: a given mask always wins), else the detector's mask cut to the
-          region that holds the landmarks (several people: the others are dropped, and said)
+          region that holds the landmarks; several people (detect.detect_people: one per pass,
+          each painted out before the next): the largest is fitted, and the log says so
     framing checks (detect.framing): too small / too little visible -> an error naming why;
           parts cut off by the frame -> warnings
     stages.body.fit.fit_body(keypoints, visibility, mask, camera, world) --> camera frame
@@ -45,8 +46,8 @@ from pipeline.errors import InputError
 from pipeline.io import read_json, read_mask, read_ply, read_png, write_json, write_mask, write_png, write_ply
 from pipeline.stage import Inputs, stage
 
-from .detect import (INSTALL_COMMAND, LANDMARK_NAMES, SKELETON, DetectorMissing, detect_person, framing,
-                     person_mask, seen)
+from .detect import (INSTALL_COMMAND, LANDMARK_NAMES, SKELETON, DetectorMissing, detect_people, detect_person,
+                     framing, seen)
 
 try:  # engineer A's fit; the stage still loads (and says so when it must fit) while it is missing
     from .fit import BodyFitParams, fit_body
@@ -64,10 +65,13 @@ class DetectParams:
     seen_visibility: float = 0.5   # a landmark counts as seen (framing checks, overlay) at mediapipe's drawing threshold
     mask_threshold: float = 0.5    # person where the mask probability is above even odds
     detect_confidence: float = 0.5  # mediapipe's min_detection_confidence, its default
+    max_people: int = 3            # detection passes (detect.detect_people): enough to tell one person from several
 
     def __post_init__(self) -> None:
-        if isinstance(self.min_height_px, bool) or not isinstance(self.min_height_px, int) or self.min_height_px < 1:
-            raise ValueError(f"body.min_height_px must be a positive integer, got {self.min_height_px!r}")
+        for name in ("min_height_px", "max_people"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int) or v < 1:
+                raise ValueError(f"body.{name} must be a positive integer, got {v!r}")
         for name in ("seen_visibility", "mask_threshold", "detect_confidence"):
             v = getattr(self, name)
             if not 0.0 <= v <= 1.0:
@@ -219,7 +223,15 @@ def run(inputs: Inputs, params, out: Path) -> None:
     warnings: list[str] = []
     t0 = time.perf_counter()
     try:
-        det = detect_person(image, min_confidence=dp.detect_confidence)
+        if given is not None:   # the given mask says who the person is: one pass
+            det = detect_person(image, min_confidence=dp.detect_confidence)
+            people = []
+        else:
+            people = detect_people(image, max_people=dp.max_people, min_confidence=dp.detect_confidence,
+                                   threshold=dp.mask_threshold, min_visibility=dp.seen_visibility,
+                                   detector=detect_person)
+            people.sort(key=lambda p: -int(p[1].mask.sum()))          # the largest first
+            det = people[0][0] if people else None
     except DetectorMissing as exc:
         if given is None:
             raise InputError(source_image, f"a plain photo (no mask, no body) needs person detection: {exc}") from None
@@ -239,7 +251,7 @@ def run(inputs: Inputs, params, out: Path) -> None:
         if det.probability is None:
             raise InputError(source_image, "mediapipe returned no segmentation mask (expected one with "
                                            "enable_segmentation=True)")
-        choice = person_mask(det.probability, det.keypoints, ok, threshold=dp.mask_threshold)
+        choice = people[0][1]
         mask, mask_from = choice.mask, "detected"
         if not mask.any():
             raise InputError(source_image, f"the person mask is empty: no pixel has a probability above "
@@ -248,6 +260,10 @@ def run(inputs: Inputs, params, out: Path) -> None:
             _log(f"the person mask has {choice.regions} separate regions (several people?): kept the one with "
                  f"the landmarks ({int(mask.sum())} px), dropped {choice.dropped_px} px; mediapipe's pose model "
                  f"follows one person", warnings)
+        if len(people) > 1:
+            areas = ", ".join(str(int(c.mask.sum())) for _, c in people)
+            _log(f"{len(people)} people found (mask areas {areas} px): fitted the largest; the others are left "
+                 f"out of the mask and the reconstruction", warnings)
     fr = framing(det.keypoints, det.visibility, mask, min_height_px=dp.min_height_px,
                  min_visibility=dp.seen_visibility)
     if fr.error:
