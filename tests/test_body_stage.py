@@ -522,3 +522,13 @@ def test_a_folder_of_plain_photos_reconstructs_with_one_command(tmp_path):
     page = (report / "index.html").read_text()
     assert "samples/person/overlay.png" in page and "samples/person/image.png" in page and "/mesh-" in page
     assert "no person found" in page
+
+
+def test_mediapipe_on_a_photo_cut_at_the_thighs_names_the_missing_parts(tmp_path):
+    pytest.importorskip("mediapipe")
+    img, _ = plain_photo(tmp_path / "p.png", size=256)
+    top = np.ascontiguousarray(img[:150])                 # the legs below mid-thigh are out of the frame
+    (det, choice), = D.detect_people(top)
+    f = D.framing(det.keypoints, det.visibility, choice.mask)
+    assert f.error is None and f.edges == ["bottom"]
+    assert set(f.missing) == {"knees", "ankles"} and any("cut off by the frame" in w for w in f.warnings)

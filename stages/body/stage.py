@@ -183,7 +183,7 @@ def _keypoints_json(det, ok: np.ndarray, shape: tuple[int, int], min_visibility:
     return {"format": "mediapipe BlazePose 33 landmarks", "image_size": [W, H],
             "pixel_convention": "u right, v down, pixel centres at integers",
             "world_convention": "mediapipe's: metres, origin between the hips, x right, y down, z away from the camera",
-            "min_visibility": min_visibility,
+            "seen_visibility": min_visibility,
             "landmarks": [{"name": n, "u": round(float(u), 3), "v": round(float(v), 3),
                            "visibility": round(float(vis), 4), "seen": bool(s),
                            **({"world": [round(float(x), 5) for x in det.world[i]]} if det.world is not None else {})}
