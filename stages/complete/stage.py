@@ -34,6 +34,12 @@ Chamfer from "exact" at k = 200 / 500 / 1000 in 12-17 s, where exact takes 126 /
 twice the screened-Poisson time and twice the cost of every check, preview and evaluation of
 the baseline after it); its Chamfer to the scan 0.248 cm at depth 9 against 0.241 at depth 10
 (10 000 samples: 0.260 / 0.257), the baseline's own resolution limit, not a change of method;
+``fast_damping`` = "lanczos" -- the same transition width at half the degree (63 shift-invert
+solves instead of Jackson's 126; ~1 % overshoot next to the cutoff). On p00_skirt (issue 15,
+116 k vertices) ``ours`` is 0.0014 cm Chamfer from exact k = 1000 (over the interpolated
+vertices 0.0075), against 0.0012 (0.0065) with Jackson at 126 and 0.0017 (0.0094) with Jackson
+at 63 (``fast_rel_width`` 0.2); Lanczos at 32 terms 0.0020 (0.0108); the filter's CPU time
+5.2 s -> 3.1 s;
 ``rows`` = "p" -- the square system; the paper's over-determined "ring" rows keep the linear
 crease of the anchors' delta coordinates and were worse than ``linear`` on the band-cut sphere.
 """
@@ -96,7 +102,7 @@ class CompleteParams:
     mode: Literal["exact", "fast", "fast_plain"] = "fast"
     band: int = 200
     fast_rel_width: float = 0.1
-    fast_damping: Literal["jackson", "lanczos"] = "jackson"
+    fast_damping: Literal["jackson", "lanczos"] = "lanczos"
     rows: Literal["p", "ring"] = "p"
     bulge_threshold: float = 0.5
     bulge_fix: Literal["plane", "average"] = "plane"
