@@ -345,9 +345,19 @@ def test_cut_false_handles_only_through_torn_triangles():
     vv, uu = np.divmod(T, 20)
     v, u = vv.mean(axis=1), uu.mean(axis=1)           # triangle centroids, pixel rows and columns
     radial = (np.abs(v - 9.5) < 1.0) & (u > 11)       # a band of torn triangles from hole to outside
-    keep, st = cut_false_handles(T, radial)
+    keep, st, _ = cut_false_handles(T, radial)
     assert st["holes"] == 1 and st["cut"] == 1 and st["kept"] == 0
     assert 0 < (~keep).sum() <= radial.sum() and not (~keep & ~radial).any()
     ring = (np.abs(v - 9.5) > 5.5) | (np.abs(u - 9.5) > 5.5)   # torn triangles only near the outside
-    keep, st = cut_false_handles(T, ring & ~((np.abs(v - 9.5) > 6.5) | (np.abs(u - 9.5) > 6.5)))
+    keep, st, _ = cut_false_handles(T, ring & ~((np.abs(v - 9.5) > 6.5) | (np.abs(u - 9.5) > 6.5)))
     assert st == {"holes": 1, "cut": 0, "kept": 1, "removed_faces": 0} and keep.all()
+
+
+def test_closed_manifold_report_counts_open_and_repeated_edges():
+    tet = np.array([[0, 1, 2], [0, 3, 1], [1, 3, 2], [0, 2, 3]])
+    assert closed_manifold_report(tet) == {"unpaired": 0, "repeated": 0}
+    assert closed_manifold_report(tet[:3]) == {"unpaired": 3, "repeated": 0}
+    flipped = tet.copy()
+    flipped[0] = flipped[0, ::-1]
+    rep = closed_manifold_report(flipped)
+    assert rep["unpaired"] == 6 and rep["repeated"] == 3

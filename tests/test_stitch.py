@@ -258,3 +258,21 @@ def test_anchor_to_body_recovers_the_free_offset_per_piece():
     # no prior overlap: nothing moves, and it says so
     hf3, _, st3 = anchor_to_body(hf, hb, np.full((H, W), np.nan), np.full((H, W), np.nan))
     assert np.array_equal(hf3[ok], hf[ok]) and st3["pieces"] == []
+
+
+# --------------------------------------------------------------------------- key sets (issue 15)
+def test_keysets_match_numpy():
+    from stages.stitch.keysets import member, unique_inverse, unique_keys
+
+    rng = np.random.default_rng(3)
+    for n, hi in ((0, 5), (1, 5), (1000, 50), (5000, 10 ** 12)):
+        a = rng.integers(0, hi, n)
+        b = rng.integers(0, hi, max(n // 2, 1))
+        assert np.array_equal(unique_keys(a), np.unique(a))
+        u, inv = unique_inverse(a)
+        u0, inv0 = np.unique(a, return_inverse=True)
+        assert np.array_equal(u, u0) and np.array_equal(inv, inv0.ravel())
+        assert np.array_equal(member(a, b), np.isin(a, b))
+    a2 = rng.integers(0, 30, (40, 3))
+    assert np.array_equal(member(a2, [1, 2, 3]), np.isin(a2, [1, 2, 3]))
+    assert not member(a2, []).any()

@@ -52,6 +52,7 @@ import numpy as np
 
 from stages.stitch.grid_mesh import grid_faces, small_component_faces
 
+from stages.stitch.keysets import member, unique_inverse, unique_keys
 from .handles import cut_false_handles, fill_small_holes
 from .strip import build_strip
 
@@ -123,7 +124,7 @@ def harmonic_fill(height: np.ndarray, known: np.ndarray, T: np.ndarray, fallback
     out = np.asarray(height, np.float64).copy()
     flat = out.ravel()
     kn = known.ravel()
-    region = np.unique(T)
+    region = unique_keys(T)
     unk = region[~kn[region]]
     if len(unk) == 0:
         return out
@@ -202,9 +203,13 @@ def closed_manifold_report(F: np.ndarray) -> dict:
     src, dst = _face_edges(F)
     n = int(F.max()) + 1
     key = src * n + dst
-    uk, cnt = np.unique(key, return_counts=True)
+    sk = np.sort(key)
+    dup = sk[1:] == sk[:-1]
+    repeated = int((dup & np.r_[True, ~dup[:-1]]).sum()) if len(sk) > 1 else 0   # keys seen twice or more
     rk = dst * n + src
-    return {"unpaired": int((~np.isin(rk, uk)).sum()), "repeated": int((cnt > 1).sum())}
+    if not repeated and np.array_equal(sk, np.sort(rk)):
+        return {"unpaired": 0, "repeated": 0}      # the reversed edges are the same set: all paired
+    return {"unpaired": int((~member(rk, sk)).sum()), "repeated": repeated}
 
 
 def _subdivide(face, pts, tears_pos, new_vertex, lift: float = 0.0):
@@ -226,8 +231,9 @@ def _subdivide(face, pts, tears_pos, new_vertex, lift: float = 0.0):
     pa, pb, pc = tears_pos(a), tears_pos(b), tears_pos(c)
     g = (pa + pb + pc) / 3.0
     if lift:
-        n = np.cross(pb - pa, pc - pa)
-        nn = float(np.linalg.norm(n))
+        (ux, uy, uz), (vx, vy, vz) = (pb - pa).tolist(), (pc - pa).tolist()
+        n = np.array([uy * vz - uz * vy, uz * vx - ux * vz, ux * vy - uy * vx])   # np.cross, without its overhead
+        nn = float(np.sqrt(n @ n))
         if nn > 0:
             g = g + lift * n / nn
     gi = new_vertex(g)
@@ -350,11 +356,13 @@ def close_holed(height_front: np.ndarray, height_back: np.ndarray, faces_front: 
     if len(T) == 0:
         raise ValueError(f"no piece of the silhouette has {min_faces} grid triangles or more "
                          f"({int((pf | pb).sum())} pixels)")
-    kf = np.isin(_tri_keys(T, W), _tri_keys(np.asarray(faces_front, np.int64), W))
-    kb = np.isin(_tri_keys(T, W), _tri_keys(np.asarray(faces_back, np.int64), W))
+    tk = _tri_keys(T, W)
+    kf = member(tk, _tri_keys(np.asarray(faces_front, np.int64), W))
+    kb = member(tk, _tri_keys(np.asarray(faces_back, np.int64), W))
     handle_stats = {"holes": None, "cut": 0, "kept": None, "removed_faces": 0}
+    split = None
     if cut_handles:
-        keep, handle_stats = cut_false_handles(T, ~(kf & kb))
+        keep, handle_stats, split = cut_false_handles(T, ~(kf & kb))
         T, kf, kb = T[keep], kf[keep], kb[keep]
     handle_stats["filled_hole_pixels"] = n_hole_fill
     region = np.zeros(H * W, bool)
@@ -382,7 +390,7 @@ def close_holed(height_front: np.ndarray, height_back: np.ndarray, faces_front: 
     thickened = int((region & (gap2 - gap > 1e-3 * g_min)).sum())
     hf2, hb2 = np.where(region, mid + gap2 / 2, hf2), np.where(region, mid - gap2 / 2, hb2)
 
-    Tc, copy_pix = split_pinches(T)
+    Tc, copy_pix = split if split is not None else split_pinches(T)
     nc = len(copy_pix)
     Vf = separate_pinches(points(hf2)[copy_pix], Tc, copy_pix, pinch_shift)
     Vb = separate_pinches(points(hb2)[copy_pix], Tc, copy_pix, pinch_shift)
@@ -390,13 +398,13 @@ def close_holed(height_front: np.ndarray, height_back: np.ndarray, faces_front: 
     # boundary of T (directed as in the front triangles) and the strip over it
     src, dst = _face_edges(Tc)
     key = src * nc + dst
-    bnd = ~np.isin(dst * nc + src, key)
+    bnd = ~member(dst * nc + src, key)
     bs, bd = src[bnd], dst[bnd]
     pixel = (np.full(nc, float(camera.pixel_size)) if camera.projection == "orthographic"
              else np.abs(Vf[:, 2]) / float(camera.Kmat[0, 0]))
     base = 2 * nc
     st = build_strip(Vf, Vb, bs, bd, pixel, h, ratio, max_rows, rim, base, nc)
-    bcopies = np.unique(bs)
+    bcopies = unique_keys(bs)
     nb = len(bcopies)
     dist = np.linalg.norm(Vf[bcopies] - Vb[bcopies], axis=1)
     dmax = float(dist.max())
@@ -416,7 +424,7 @@ def close_holed(height_front: np.ndarray, height_back: np.ndarray, faces_front: 
     tear_stats = {}
     for sd, (Pside, kept, given, off) in enumerate(((Vf, kf, faces_front, 0), (Vb, kb, faces_back, nc))):
         gs, gd = _face_edges(np.asarray(given, np.int64).reshape(-1, 3))
-        present = set(np.unique(_edge_keys(gs, gd, W)).tolist())
+        present = set(unique_keys(_edge_keys(gs, gd, W)).tolist())
         gap_faces = np.nonzero(~kept)[0]
         edge_pts: dict = {}
         out = [Tc[kept]]
@@ -484,7 +492,7 @@ def close_holed(height_front: np.ndarray, height_back: np.ndarray, faces_front: 
     loops = _count_loops(bs, bd, nc)
     stats = {"rows": rows, "rows_mean": float(st.rows.mean()), "rows_capped": int((st.rows >= max_rows).sum()),
              "dmax": dmax, "edge_length": h, "boundary_loops": loops, "boundary_vertices": int(nb),
-             "grid_faces": int(len(T)), "pinch_copies": int(nc - len(np.unique(T))),
+             "grid_faces": int(len(T)), "pinch_copies": int(nc - len(unique_keys(T))),
              "filled_front": int(filled_f.sum()), "filled_back": int(filled_b.sum()),
              "min_gap": g_min, "thickened_pixels": thickened, "rim_bulge_mean": float(st.bulge.mean()),
              "strip_vertices": int(len(st.V)), "tear_vertices": int(n_tear),
@@ -497,7 +505,7 @@ def _count_loops(bs: np.ndarray, bd: np.ndarray, n: int) -> int:
     from scipy.sparse import coo_matrix
     from scipy.sparse.csgraph import connected_components
 
-    verts, inv = np.unique(np.concatenate([bs, bd]), return_inverse=True)
+    verts, inv = unique_inverse(np.concatenate([bs, bd]))
     k = len(bs)
     g = coo_matrix((np.ones(k), (inv[:k], inv[k:])), shape=(len(verts), len(verts)))
     return int(connected_components(g, directed=False)[0])

@@ -34,6 +34,8 @@ from collections import deque
 
 import numpy as np
 
+from stages.stitch.keysets import member, unique_inverse, unique_keys
+
 
 def fill_small_holes(mask: np.ndarray, max_pixels: int) -> tuple[np.ndarray, int]:
     """Fill the 4-connected background pieces of ``mask`` that touch no image border and have
@@ -90,7 +92,7 @@ def boundary_loops(Tc: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray, np.n
     Tc = np.asarray(Tc, np.int64)
     src, dst = Tc.ravel(), Tc[:, [1, 2, 0]].ravel()
     key = src * n + dst
-    bnd = ~np.isin(dst * n + src, key)
+    bnd = ~member(dst * n + src, key)
     bs, bd = src[bnd], dst[bnd]
     g = coo_matrix((np.ones(len(bs)), (bs, bd)), shape=(n, n))
     _, lab = connected_components(g, directed=False)
@@ -98,7 +100,7 @@ def boundary_loops(Tc: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray, np.n
     on[bs] = True
     on[bd] = True
     loop = np.full(n, -1, np.int64)
-    ids, inv = np.unique(lab[on], return_inverse=True)
+    ids, inv = unique_inverse(lab[on])
     loop[on] = inv
     gp = coo_matrix((np.ones(len(src)), (src, dst)), shape=(n, n))
     _, piece = connected_components(gp, directed=False)
@@ -150,7 +152,7 @@ def _shortest_chain(Tc: np.ndarray, torn: np.ndarray, loop: np.ndarray, hole: in
     return None
 
 
-def cut_false_handles(T: np.ndarray, torn: np.ndarray, max_cuts: int = 64) -> tuple[np.ndarray, dict]:
+def cut_false_handles(T: np.ndarray, torn: np.ndarray, max_cuts: int = 64):
     """Remove, for each hole of ``T`` reachable through torn triangles, the shortest chain of
     them that joins it to another boundary loop (module docstring).
 
@@ -166,6 +168,8 @@ def cut_false_handles(T: np.ndarray, torn: np.ndarray, max_cuts: int = 64) -> tu
     keep : (m,) bool      the triangles left
     stats : dict          ``holes`` before, ``cut`` (holes removed), ``kept`` (holes left),
                           ``removed_faces``
+    split : (Tc, copy_of)  :func:`stages.interpolate.bridge.split_pinches` of ``T[keep]``
+                          (computed here anyway; the caller needs it next)
     """
     from .bridge import split_pinches
 
@@ -175,22 +179,23 @@ def cut_false_handles(T: np.ndarray, torn: np.ndarray, max_cuts: int = 64) -> tu
         raise ValueError(f"torn must be ({len(T)},) bool like T's rows, got {torn.shape}")
     keep = np.ones(len(T), bool)
     if len(T) == 0:
-        return keep, {"holes": 0, "cut": 0, "kept": 0, "removed_faces": 0}
-    refused: set = set()
-    holes0 = None
-    cuts = 0
-    removed = 0
-    while cuts < max_cuts:
-        idx = np.nonzero(keep)[0]
-        Tc, copy_of = split_pinches(T[idx])
+        return keep, {"holes": 0, "cut": 0, "kept": 0, "removed_faces": 0}, split_pinches(T)
+
+    def state(k):
+        Tc, copy_of = split_pinches(T[k])
         loop, is_hole, piece = boundary_loops(Tc, len(copy_of))
-        if holes0 is None:
-            holes0 = int(is_hole.sum())
-        npieces = len(np.unique(piece[Tc[:, 0]]))
+        return Tc, copy_of, loop, is_hole, len(unique_keys(piece[Tc[:, 0]]))
+
+    cur = state(keep)
+    holes0 = int(cur[3].sum())
+    refused: set = set()
+    cuts = removed = 0
+    while cuts < max_cuts:
+        Tc, copy_of, loop, is_hole, npieces = cur
+        idx = np.nonzero(keep)[0]
         found = None
         for h in np.nonzero(is_hole)[0]:
-            # a hole is named by its lowest pixel, stable while other holes are cut
-            name = int(copy_of[loop == h].min())
+            name = int(copy_of[loop == h].min())     # a hole's lowest pixel: stable while others are cut
             if name in refused:
                 continue
             chain = _shortest_chain(Tc, torn[idx], loop, int(h))
@@ -204,21 +209,12 @@ def cut_false_handles(T: np.ndarray, torn: np.ndarray, max_cuts: int = 64) -> tu
         name, faces = found
         trial = keep.copy()
         trial[faces] = False
-        Tt, _ = split_pinches(T[trial])
-        from scipy.sparse import coo_matrix
-        from scipy.sparse.csgraph import connected_components
-
-        nt = int(Tt.max()) + 1
-        g = coo_matrix((np.ones(3 * len(Tt)), (Tt.ravel(), Tt[:, [1, 2, 0]].ravel())), shape=(nt, nt))
-        _, lab = connected_components(g, directed=False)
-        if len(np.unique(lab[Tt[:, 0]])) > npieces:
+        nxt = state(trial)
+        if nxt[4] > npieces:                          # through a pinch after all: undo
             refused.add(name)
             continue
-        keep = trial
+        keep, cur = trial, nxt
         removed += len(faces)
         cuts += 1
-    idx = np.nonzero(keep)[0]
-    Tc, copy_of = split_pinches(T[idx])
-    _, is_hole, _ = boundary_loops(Tc, len(copy_of))
-    left = int(is_hole.sum())
-    return keep, {"holes": int(holes0 or 0), "cut": int((holes0 or 0) - left), "kept": left, "removed_faces": removed}
+    left = int(cur[3].sum())
+    return keep, {"holes": holes0, "cut": holes0 - left, "kept": left, "removed_faces": removed}, cur[:2]

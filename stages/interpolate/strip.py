@@ -44,6 +44,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from stages.stitch.keysets import unique_keys
+
 
 @dataclass(frozen=True)
 class Strip:
@@ -211,7 +213,7 @@ def build_strip(Vf: np.ndarray, Vb: np.ndarray, bs: np.ndarray, bd: np.ndarray, 
     """
     bs = np.asarray(bs, np.int64)
     bd = np.asarray(bd, np.int64)
-    copies = np.unique(bs)
+    copies = unique_keys(bs)
     b = len(copies)
     loc = np.full(len(Vf), -1, np.int64)
     loc[copies] = np.arange(b)

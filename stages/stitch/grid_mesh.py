@@ -29,6 +29,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from .keysets import unique_inverse
+
 # cell corner offsets (dv, du): a, b, c, d
 _A, _B, _C, _D = 0, 1, 2, 3
 
@@ -207,7 +209,7 @@ def small_component_faces(F: np.ndarray, min_faces: int) -> np.ndarray:
     F = np.asarray(F, np.int64)
     if len(F) == 0:
         return np.zeros(0, bool)
-    verts, inv = np.unique(F, return_inverse=True)
+    verts, inv = unique_inverse(F)
     Fl = inv.reshape(F.shape)
     n = len(verts)
     r = np.concatenate([Fl[:, 0], Fl[:, 1]])
@@ -228,5 +230,5 @@ def compact(F: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     Fv : (m, 3) int64  the triangles indexing ``pix``
     """
     F = np.asarray(F, np.int64)
-    pix, inv = np.unique(F, return_inverse=True)
+    pix, inv = unique_inverse(F)
     return pix, inv.reshape(F.shape).astype(np.int64)
