@@ -7,14 +7,19 @@ Settings (``--settings``, any of):
 * ``network``  the same with the shipped normal network (``normals.source=network``);
 * ``noprior``  the bundled scans without their ``_body`` files (a ``meshes:`` folder of links
                made here), ground-truth normals: every offset from the silhouette, the region
-               contacts and the camera alone.
+               contacts and the camera alone;
+* ``side``     the bundled people (with their bodies) turned 90 degrees (``--yaw``) about the up
+               axis before the front view (a ``meshes:`` folder of links with a ``dataset.json``
+               ``{"yaw_deg": 90}``), ground-truth normals: the legs and an arm overlap the body,
+               the space between them hidden from both maps. Scored in the same frame as the
+               frontal runs (the scan's), so the tables compare directly.
 
 For each setting the pipeline runs once (``python -m pipeline run``; every variant for
 ``render``, ``ours`` and ``linear`` for the others, unless ``--variants`` says; no previews or
 pictures) into its own report folder;
-the scores come from that report's ``summary.csv`` (the evaluation protocol, DESIGN §4) and
-the surface checks from each sample's ``interpolate.json`` and ``complete.json`` (pymeshlab's
-self-intersecting faces, watertightness, components, genus), found with ``pipeline show``.
+the scores come from each sample's ``evaluate/metrics.json`` (the evaluation protocol, DESIGN
+§4) and the surface checks from its ``interpolate.json`` and ``complete.json`` (pymeshlab's
+self-intersecting faces, watertightness, components, genus), all found with ``pipeline show``.
 
     .venv/bin/python -m bench.fidelity [--settings render network noprior] [-j 2] [--cache DIR]
 
@@ -25,7 +30,6 @@ people ``ours`` beats ``linear`` on, the largest self-intersection count), and w
 from __future__ import annotations
 
 import argparse
-import csv
 import json
 import os
 import subprocess
@@ -44,7 +48,20 @@ SETTINGS = {
     "render": {"dataset": "synthetic", "set": ["normals.source=render"], "variants": "ours,linear,direct,poisson"},
     "network": {"dataset": "synthetic", "set": ["normals.source=network"], "variants": "ours,linear"},
     "noprior": {"dataset": None, "set": ["normals.source=render"], "variants": "ours,linear"},
+    "side": {"dataset": None, "set": ["normals.source=render"], "variants": "ours,linear,poisson"},
 }
+
+
+def scans_turned(folder: Path, yaw_deg: float) -> Path:
+    """A folder of links to the bundled scans and their bodies, with a ``dataset.json`` that turns
+    every person by ``yaw_deg`` about the up axis before the front view (data/adapters.py)."""
+    folder.mkdir(parents=True, exist_ok=True)
+    src = ROOT / "data" / "synthetic" / "meshes"
+    for p in sorted(src.glob("*.ply")):
+        if not (folder / p.name).exists():
+            os.symlink(p.resolve(), folder / p.name)
+    (folder / "dataset.json").write_text(json.dumps({"yaw_deg": float(yaw_deg)}))
+    return folder
 
 
 def scans_without_prior(folder: Path) -> Path:
@@ -57,39 +74,58 @@ def scans_without_prior(folder: Path) -> Path:
     return folder
 
 
-def pipeline_args(dataset: str, sets: list[str], variants: str, jobs: int, cache: str | None) -> list[str]:
+def pipeline_args(dataset: str, sets: list[str], variants: str, jobs: int, cache: str | None,
+                  only: list[str] | None = None) -> list[str]:
     args = [dataset, "--set", f"complete.variants={variants}", "--set", f"evaluate.variants={variants}",
             "--set", "complete.preview=false", "--set", "evaluate.pictures=false"]
     for s in sets:
         args += ["--set", s]
     if cache:
         args += ["--cache", cache]
+    if only:
+        args += ["--only", *only]
     return args
 
 
+def listed_samples(stdout: str) -> list[str]:
+    """The sample names of ``pipeline run``'s closing listing (``  NAME<TAB>PATH`` lines after
+    ``outputs (...)``)."""
+    if "\noutputs (" not in "\n" + stdout:
+        return []
+    listed = ("\n" + stdout).split("\noutputs (", 1)[1].splitlines()[1:]
+    return [ln.strip().split("\t", 1)[0] for ln in listed if ln.startswith("  ") and "\t" in ln]
+
+
 def run_setting(dataset: str, sets: list[str], variants: str, jobs: int, reports: Path,
-                cache: str | None) -> tuple[dict, dict, float]:
+                cache: str | None, only: list[str] | None = None) -> tuple[dict, dict, float]:
     """One pipeline run; -> ({variant: {sample: metrics}}, {sample: surface checks}, seconds)."""
-    base = pipeline_args(dataset, sets, variants, jobs, cache)
+    base = pipeline_args(dataset, sets, variants, jobs, cache, only)
     cmd = [sys.executable, "-m", "pipeline", "run", *base, "-j", str(jobs), "--reports", str(reports)]
     t = time.perf_counter()
     proc = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True)
     seconds = time.perf_counter() - t
     if proc.returncode != 0:
         raise SystemExit(f"pipeline run failed (exit {proc.returncode}):\n{proc.stdout[-3000:]}\n{proc.stderr[-3000:]}")
-    found = sorted(reports.glob("*/summary.csv"))
-    if len(found) != 1:
-        raise SystemExit(f"expected one report under {reports}, found {[str(f) for f in found]}")
-    summary = found[0]
+    # the samples from the run's own listing ("  NAME<TAB>PATH" under "outputs (...)"); their scores
+    # from each evaluate/metrics.json (the report's summary.csv is not written for an --only run)
+    samples = listed_samples(proc.stdout)
+    if not samples:
+        raise SystemExit(f"no samples listed by the pipeline run:\n{proc.stdout[-2000:]}")
     scores: dict = {}
-    with open(summary, newline="") as fh:
-        for row in csv.DictReader(fh):
-            scores.setdefault(row["variant"], {})[row["sample"]] = {m: float(row[m]) for m in METRICS}
-    surfaces = {}
-    for sample in sorted(next(iter(scores.values()))):
-        show = subprocess.run([sys.executable, "-m", "pipeline", "show", base[0], sample, *base[1:]], cwd=ROOT,
+    shown = {}
+    for sample in samples:
+        opts = base[1:base.index("--only")] if "--only" in base else base[1:]
+        show = subprocess.run([sys.executable, "-m", "pipeline", "show", base[0], sample, *opts], cwd=ROOT,
                               capture_output=True, text=True)
-        paths = dict(line.split("\t", 1) for line in show.stdout.splitlines() if "\t" in line)
+        shown[sample] = dict(line.split("\t", 1) for line in show.stdout.splitlines() if "\t" in line)
+        mpath = shown[sample].get("evaluate/metrics.json")
+        if mpath is None:
+            raise SystemExit(f"{sample}: no evaluate/metrics.json in `pipeline show`:\n{show.stdout[-2000:]}")
+        for v, e in json.loads(Path(mpath).read_text())["variants"].items():
+            scores.setdefault(v, {})[sample] = {m: float(e[m]) for m in METRICS}
+    surfaces = {}
+    for sample in samples:
+        paths = shown[sample]
         entry = {}
         if "interpolate/interpolate.json" in paths:
             js = json.loads(Path(paths["interpolate/interpolate.json"]).read_text())
@@ -136,15 +172,22 @@ def main() -> None:
     ap.add_argument("--cache", default=None, help="cache folder (default: the pipeline's)")
     ap.add_argument("--set", action="append", default=[], help="extra STAGE.KEY=VALUE for every setting")
     ap.add_argument("--name", default="fidelity")
+    ap.add_argument("--yaw", type=float, default=90.0, help="turn of the side setting, degrees")
+    ap.add_argument("--only", nargs="+", default=None, help="only these people (while developing)")
     args = ap.parse_args()
     records, per_person = [], []
     with tempfile.TemporaryDirectory(prefix="fidelity_") as tmp:
         for setting in args.settings:
             spec = SETTINGS[setting]
-            dataset = spec["dataset"] or f"meshes:{scans_without_prior(Path(tmp) / 'scans')}"
+            if spec["dataset"]:
+                dataset = spec["dataset"]
+            elif setting == "side":
+                dataset = f"meshes:{scans_turned(Path(tmp) / 'side', args.yaw)}"
+            else:
+                dataset = f"meshes:{scans_without_prior(Path(tmp) / 'scans')}"
             variants = args.variants or spec["variants"]
             scores, surfaces, seconds = run_setting(dataset, spec["set"] + args.set, variants, args.jobs,
-                                                    Path(tmp) / f"reports_{setting}", args.cache)
+                                                    Path(tmp) / f"reports_{setting}", args.cache, args.only)
             print(f"{setting}: {seconds:.0f} s", flush=True)
             rows = summarise(setting, scores, surfaces)
             for r in rows:
@@ -157,16 +200,43 @@ def main() -> None:
                 for v in ("interpolated", *scores):
                     row[f"{v}_si"] = (surfaces[s].get(v) or {}).get("self_intersecting_faces")
                 row["strip"] = (surfaces[s].get("interpolated") or {}).get("strip_fraction")
+                row["genus"] = (surfaces[s].get("interpolated") or {}).get("genus")
                 per_person.append(row)
     variants = sorted({v for r in records for v in [r["method"]]}, key=["ours", "linear", "direct", "poisson"].index)
     cols = ["case", "sample"] + [f"{v}_{m}" for v in variants for m in METRICS] + \
-           ["interpolated_si"] + [f"{v}_si" for v in variants] + ["strip"]
+           ["interpolated_si"] + [f"{v}_si" for v in variants] + ["strip", "genus"]
     print_table(per_person, cols, title="per person (cm, cm, normal error; self-intersecting faces)")
     print_table(records, ["case", "method", "chamfer_cm_mean", "chamfer_cm_median", "p2s_cm_mean", "p2s_cm_median",
                           "normal_mean", "normal_median", "beats_linear_chamfer_cm", "beats_linear_p2s_cm",
                           "self_intersections_max", "seconds"], title="summary")
+    views = frontal_and_side(per_person)
+    if views:
+        print_table(views, ["sample", "view"] + [c for c in views[0] if c not in ("sample", "view")],
+                    title="frontal (render) and side (yaw) views, ground-truth normals: Chamfer cm")
     write_results(args.name, records, extra={"per_person": per_person, "settings": args.settings,
-                                            "variants": variants, "set": args.set})
+                                            "variants": variants, "set": args.set, "yaw_deg": args.yaw,
+                                            "only": args.only, "views": views})
+
+
+def frontal_and_side(per_person: list[dict]) -> list[dict]:
+    """Per person (and their mean) the Chamfer of each variant seen from the front (``render``)
+    and from the side (``side``), one row per view, where both settings ran."""
+    by = {(r["case"], r["sample"]): r for r in per_person}
+    people = sorted({s for c, s in by if c == "side"} & {s for c, s in by if c == "render"})
+    if not people:
+        return []
+    variants = [v for v in ("ours", "linear", "direct", "poisson")
+                if all(f"{v}_chamfer_cm" in by[("side", s)] and f"{v}_chamfer_cm" in by[("render", s)]
+                       for s in people)]
+    rows = []
+    for view, case in (("front", "render"), ("side", "side")):
+        for s in people:
+            rows.append({"sample": s, "view": view, **{v: by[(case, s)][f"{v}_chamfer_cm"] for v in variants},
+                         "genus": by[(case, s)].get("genus")})
+        rows.append({"sample": "mean", "view": view,
+                     **{v: float(np.mean([by[(case, s)][f"{v}_chamfer_cm"] for s in people])) for v in variants},
+                     "genus": None})
+    return rows
 
 
 if __name__ == "__main__":

@@ -253,3 +253,18 @@ def test_perspective_sphere_stays_where_it_is_and_closes_cleanly():
     cl = close_holed(mp.height_front, mp.height_back, mp.faces_front, mp.faces_back, cam)
     assert surface_report(cl.V, cl.F)["self_intersecting_faces"] == 0
     assert np.abs(np.linalg.norm(cl.V - [0.0, 0.0, -3.0], axis=1) - 0.8).max() < 0.03 * 0.8
+
+
+# --------------------------------------------------------------------------- the benchmark's tables
+def test_fidelity_bench_reads_the_run_listing_and_pairs_front_and_side():
+    from bench.fidelity import frontal_and_side, listed_samples
+
+    out = "ran 3 task(s)\n\noutputs (evaluate of each sample; ...):\n  p00\t/c/evaluate/a\n  p 01\t/c/evaluate/b\n"
+    assert listed_samples(out) == ["p00", "p 01"] and listed_samples("nothing ran") == []
+    rows = [{"case": c, "sample": s, "ours_chamfer_cm": v, "poisson_chamfer_cm": v + d, "genus": 0}
+            for c, s, v, d in (("render", "a", 1.0, 0.5), ("render", "b", 2.0, 0.5), ("side", "a", 3.0, -1.0),
+                               ("side", "b", 5.0, 1.0), ("noprior", "a", 9.0, 0.0))]
+    t = frontal_and_side(rows)
+    mean = {r["view"]: r for r in t if r["sample"] == "mean"}
+    assert mean["front"]["ours"] == 1.5 and mean["side"]["ours"] == 4.0 and mean["side"]["poisson"] == 4.0
+    assert len(t) == 6 and frontal_and_side([r for r in rows if r["case"] != "side"]) == []
