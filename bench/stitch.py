@@ -13,14 +13,23 @@
    in millimetres and pixels. ``floor_mm`` is the same error for the best constant offset per
    component: what is left of it is BiNI's drift, which no offset rule removes.
 2. Speed: both stages (kernels, no I/O) at 512² on the oracle maps, with vertex counts.
+3. ``--against REV`` (issue 15): stitch + interpolate of this tree against another commit's code
+   (a ``git worktree`` of REV), each with its own default parameters, on the same inputs (the
+   renderer's 512² maps with small offsets, the body prior's depth as the stitch prior), in
+   fresh processes that alternate (REV, this tree, REV, ...), best of ``--repeats`` per person;
+   the ratio per person and over the sum. ``--speed-only`` skips parts 1 and 2.
 
-Run: ``.venv/bin/python -m bench.stitch [--bini-res 256] [--no-bini]``
+Run: ``.venv/bin/python -m bench.stitch [--bini-res 256] [--no-bini] [--against 658ee29 [--speed-only]]``
 """
 from __future__ import annotations
 
 import argparse
 import glob
+import json
 import os
+import subprocess
+import sys
+import tempfile
 
 import numpy as np
 
@@ -42,12 +51,108 @@ def offset_error(hf_in, hb_in, hf_gt, hb_gt, offset, labels):
     return float(np.median(np.abs(offset[ok] - true[ok]))), float(np.median(np.abs(best[ok] - true[ok])))
 
 
+def time_kernels(people: list[str], repeats: int, res: int = 512) -> dict:
+    """Best-of-``repeats`` seconds of ``stitch`` and ``close_holed`` per person, with the default
+    parameters of whichever tree's ``stages`` is imported (only calls that exist at 658ee29)."""
+    import time
+
+    from pipeline.io import load_mesh
+    from stages.common.render import Renderer
+    from stages.interpolate.bridge import close_holed
+    from stages.interpolate.stage import holed_to_maps
+    from stages.stitch.stage import StitchParams, stitch
+
+    out = {}
+    for name in people:
+        base = os.path.join(ROOT, "data", "synthetic", "meshes", name)
+        m, b = load_mesh(base + ".ply"), load_mesh(base + "_body.ply")
+        cam = Camera.look_from_front(res, res, m.V.min(0), m.V.max(0))
+        r, rb = Renderer(m.V, m.F).render(cam), Renderer(b.V, b.F).render(cam)
+        hf, hb = r.depth_front.astype(np.float64) + 0.01, r.depth_back.astype(np.float64) - 0.02
+        pf = np.where(rb.mask, rb.depth_front, np.nan).astype(np.float64)
+        pb = np.where(rb.mask, rb.depth_back, np.nan).astype(np.float64)
+        best = None
+        for _ in range(repeats):
+            t0 = time.perf_counter()
+            h = stitch(hf, hb, cam, StitchParams(), prior_front=pf, prior_back=pb)
+            t1 = time.perf_counter()
+            mp = holed_to_maps(h.V, h.F, h.side, h.pix // cam.width, h.pix % cam.width, (cam.height, cam.width))
+            t2 = time.perf_counter()
+            c = close_holed(mp.height_front, mp.height_back, mp.faces_front, mp.faces_back, cam)
+            t3 = time.perf_counter()
+            cur = (t1 - t0, t3 - t1, t2 - t1)
+            best = cur if best is None or sum(cur[:2]) < sum(best[:2]) else best
+        out[name] = {"stitch_s": best[0], "interpolate_s": best[1], "closed_V": int(len(c.V))}
+    return out
+
+
+def _timed_in(tree: str, people: list[str], repeats: int) -> dict:
+    """:func:`time_kernels` in a fresh process whose ``stages`` / ``pipeline`` come from ``tree``."""
+    code = ("import sys, json, importlib.util as u; sys.path.insert(0, sys.argv[1]); "
+            "s = u.spec_from_file_location('bench_stitch_timing', sys.argv[2]); m = u.module_from_spec(s); "
+            "s.loader.exec_module(m); print(json.dumps(m.time_kernels(sys.argv[4:], int(sys.argv[3]))))")
+    env = dict(os.environ, PYTHONPATH=tree)
+    proc = subprocess.run([sys.executable, "-c", code, tree, os.path.abspath(__file__), str(repeats), *people],
+                          cwd=tree, env=env, capture_output=True, text=True)
+    if proc.returncode != 0:
+        raise SystemExit(f"timing in {tree} failed:\n{proc.stderr[-3000:]}")
+    return json.loads(proc.stdout.strip().splitlines()[-1])
+
+
+def against(rev: str, people: list[str], rounds: int, repeats: int) -> list[dict]:
+    """Part 3 of the module docstring: rows per person and a total, this tree against ``rev``."""
+    here = os.path.abspath(ROOT)
+    with tempfile.TemporaryDirectory(prefix="bench_stitch_") as tmp:
+        old = os.path.join(tmp, "rev")
+        subprocess.run(["git", "-C", here, "worktree", "add", "--detach", "-q", old, rev], check=True)
+        try:
+            best = {"rev": {}, "here": {}}
+            for _ in range(rounds):
+                for which, tree in (("rev", old), ("here", here)):
+                    for p, t in _timed_in(tree, people, repeats).items():
+                        cur = best[which].get(p)
+                        if cur is None or t["stitch_s"] + t["interpolate_s"] < cur["stitch_s"] + cur["interpolate_s"]:
+                            best[which][p] = t
+        finally:
+            subprocess.run(["git", "-C", here, "worktree", "remove", "--force", old], check=False)
+    rows = []
+    for p in people + ["sum"]:
+        if p == "sum":
+            a = {k: sum(best["rev"][q][k] for q in people) for k in ("stitch_s", "interpolate_s")}
+            b = {k: sum(best["here"][q][k] for q in people) for k in ("stitch_s", "interpolate_s")}
+            va = vb = None
+        else:
+            a, b = best["rev"][p], best["here"][p]
+            va, vb = a["closed_V"], b["closed_V"]
+        ta, tb = a["stitch_s"] + a["interpolate_s"], b["stitch_s"] + b["interpolate_s"]
+        rows.append({"case": p, "rev": rev, "rev_stitch_s": a["stitch_s"], "rev_interpolate_s": a["interpolate_s"],
+                     "rev_s": ta, "stitch_s": b["stitch_s"], "interpolate_s": b["interpolate_s"], "seconds": tb,
+                     "speedup": ta / tb, "rev_closed_V": va, "closed_V": vb})
+    return rows
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--res", type=int, default=512)
     ap.add_argument("--bini-res", type=int, default=256)
     ap.add_argument("--no-bini", action="store_true")
+    ap.add_argument("--against", default=None, help="a commit to time stitch + interpolate against (part 3)")
+    ap.add_argument("--speed-only", action="store_true", help="only part 3")
+    ap.add_argument("--people", nargs="+", default=None, help="part 3: these people (default: all 8)")
+    ap.add_argument("--rounds", type=int, default=2, help="part 3: alternating rounds of fresh processes")
+    ap.add_argument("--repeats", type=int, default=2, help="part 3: runs per person in each process")
     args = ap.parse_args()
+    if args.against:
+        people = args.people or sorted(os.path.basename(p)[:-4] for p in glob.glob(
+            os.path.join(ROOT, "data", "synthetic", "meshes", "*.ply")) if not p.endswith("_body.ply"))
+        rows = against(args.against, people, args.rounds, args.repeats)
+        print_table(rows, ["case", "rev", "rev_stitch_s", "rev_interpolate_s", "rev_s", "stitch_s", "interpolate_s",
+                           "seconds", "speedup", "rev_closed_V", "closed_V"],
+                    f"stitch + interpolate at {args.res}^2: this tree against {args.against} (each its defaults)")
+        write_results("stitch_speed", rows, extra={"against": args.against, "rounds": args.rounds,
+                                                   "repeats": args.repeats, "load_after": os.getloadavg()})
+        if args.speed_only:
+            return
 
     from pipeline.io import load_mesh
     from stages.common.render import Renderer
