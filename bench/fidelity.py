@@ -166,7 +166,7 @@ def summarise(setting: str, scores: dict, surfaces: dict) -> list[dict]:
 
 def main() -> None:
     ap = argparse.ArgumentParser()
-    ap.add_argument("--settings", nargs="+", default=["render", "network", "noprior"], choices=sorted(SETTINGS))
+    ap.add_argument("--settings", nargs="+", default=["render", "side", "network", "noprior"], choices=sorted(SETTINGS))
     ap.add_argument("--variants", default=None, help="comma-separated; default: per setting")
     ap.add_argument("-j", "--jobs", type=int, default=2)
     ap.add_argument("--cache", default=None, help="cache folder (default: the pipeline's)")
@@ -202,20 +202,31 @@ def main() -> None:
                 row["strip"] = (surfaces[s].get("interpolated") or {}).get("strip_fraction")
                 row["genus"] = (surfaces[s].get("interpolated") or {}).get("genus")
                 per_person.append(row)
-    variants = sorted({v for r in records for v in [r["method"]]}, key=["ours", "linear", "direct", "poisson"].index)
+            # tables and JSON after every setting, so that a long run that is cut off keeps its results
+            report(records, per_person, args, final=setting == args.settings[-1])
+
+
+def report(records: list[dict], per_person: list[dict], args, final: bool) -> None:
+    """Print the tables of the settings run so far and write ``bench/results/<name>.json``."""
+    done = sorted({r["case"] for r in records}, key=args.settings.index)
+    variants = sorted({r["method"] for r in records}, key=["ours", "linear", "direct", "poisson"].index)
     cols = ["case", "sample"] + [f"{v}_{m}" for v in variants for m in METRICS] + \
            ["interpolated_si"] + [f"{v}_si" for v in variants] + ["strip", "genus"]
-    print_table(per_person, cols, title="per person (cm, cm, normal error; self-intersecting faces)")
+    if final:
+        print_table(per_person, cols, title="per person (cm, cm, normal error; self-intersecting faces)")
+    else:
+        print_table([r for r in per_person if r["case"] == done[-1]], [c for c in cols if c in per_person[-1]],
+                    title=f"per person, {done[-1]} (cm, cm, normal error; self-intersecting faces)")
     print_table(records, ["case", "method", "chamfer_cm_mean", "chamfer_cm_median", "p2s_cm_mean", "p2s_cm_median",
                           "normal_mean", "normal_median", "beats_linear_chamfer_cm", "beats_linear_p2s_cm",
-                          "self_intersections_max", "seconds"], title="summary")
+                          "self_intersections_max", "seconds"], title=f"summary ({', '.join(done)})")
     views = frontal_and_side(per_person)
     if views:
         print_table(views, ["sample", "view"] + [c for c in views[0] if c not in ("sample", "view")],
                     title="frontal (render) and side (yaw) views, ground-truth normals: Chamfer cm")
     write_results(args.name, records, extra={"per_person": per_person, "settings": args.settings,
-                                            "variants": variants, "set": args.set, "yaw_deg": args.yaw,
-                                            "only": args.only, "views": views})
+                                            "settings_done": done, "variants": variants, "set": args.set,
+                                            "yaw_deg": args.yaw, "only": args.only, "views": views})
 
 
 def frontal_and_side(per_person: list[dict]) -> list[dict]:
