@@ -27,6 +27,7 @@ the hips, x right, y down, z away from the camera (smaller is nearer).
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from functools import lru_cache
 from typing import Any
 
 import numpy as np
@@ -103,6 +104,17 @@ def import_mediapipe() -> Any:
     return pose
 
 
+@lru_cache(maxsize=2)
+def _pose_model(min_confidence: float) -> Any:
+    """One mediapipe Pose graph per process and confidence, kept: building it costs more than a
+    detection (0.37 s for the first image against 0.11 s for the next ones, 512^2)."""
+    pose = import_mediapipe()
+    # static_image_mode: every image is detected afresh (no tracking from the previous one);
+    # model_complexity=1: the full landmark model, the one the 0.10.21 wheel ships
+    return pose.Pose(static_image_mode=True, model_complexity=1, enable_segmentation=True,
+                     min_detection_confidence=min_confidence)
+
+
 def detect_person(image: np.ndarray, min_confidence: float = 0.5) -> Detection | None:
     """Run mediapipe's pose model on one RGB image.
 
@@ -129,11 +141,8 @@ def detect_person(image: np.ndarray, min_confidence: float = 0.5) -> Detection |
     image = np.asarray(image)
     if image.ndim != 3 or image.shape[2] != 3 or image.dtype != np.uint8:
         raise ValueError(f"image must be (H, W, 3) uint8 RGB, got {image.shape} {image.dtype}")
-    pose = import_mediapipe()
-    # model_complexity=1: the full landmark model, the one the 0.10.21 wheel ships
-    with pose.Pose(static_image_mode=True, model_complexity=1, enable_segmentation=True,
-                   min_detection_confidence=min_confidence) as model:
-        res = model.process(np.ascontiguousarray(image))
+    import_mediapipe()   # says how to install it, also when a model was built before it went away
+    res = _pose_model(float(min_confidence)).process(np.ascontiguousarray(image))
     if res.pose_landmarks is None:
         return None
     H, W = image.shape[:2]
