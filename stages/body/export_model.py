@@ -39,6 +39,7 @@ OUT = Path(__file__).resolve().parent / "weights"
 N_SAMPLES = 400      # phenotype samples for the PCA; the error curve is flat beyond ~300
 N_SHAPE = 10         # shape coefficients; 10 keep the PCA residual near 1 mm (see the card)
 SEED = 16
+N_REGRESS = 24    # vertices per keypoint after sparsifying the COCO regressor (fit speed)
 
 COCO_TO_BLAZEPOSE = {"nose": "nose", "left_eye": "left_eye", "right_eye": "right_eye", "left_ear": "left_ear",
                      "right_ear": "right_ear", "left_shoulder": "left_shoulder", "right_shoulder": "right_shoulder",
@@ -192,6 +193,26 @@ def main() -> None:
             r[np.argmin(np.linalg.norm(template - p, axis=1))] = 1.0
         reg[BLAZEPOSE.index(b)] = r / r.sum()
         valid[BLAZEPOSE.index(b)] = True
+    # sparsify: a few COCO rows spread over thousands of vertices (the ears over 4097), which
+    # would make the fit pose most of the mesh; keep each row's largest weights, refit them by
+    # least squares on the sampled shapes, and report the error
+    X_v = Vs[:n_train]
+    sparse_err = {}
+    for r_i in np.flatnonzero(valid):
+        row = reg[r_i]
+        if np.count_nonzero(row) <= N_REGRESS:
+            continue
+        sup = np.argsort(-np.abs(row))[:N_REGRESS]
+        target = np.einsum("v,svd->sd", row, X_v)                                 # (S, 3) dense keypoints
+        A_ = np.concatenate([X_v[:, sup].transpose(0, 2, 1).reshape(-1, N_REGRESS), 10 * np.ones((1, N_REGRESS))])
+        b_ = np.concatenate([target.ravel(), [10.0]])                              # weights sum to ~1
+        wls = np.linalg.lstsq(A_, b_, rcond=None)[0]
+        new = np.zeros(n)
+        new[sup] = wls / wls.sum()
+        test_t = np.einsum("v,svd->sd", row, Vs[n_train:])
+        sparse_err[BLAZEPOSE[r_i]] = float(np.linalg.norm(np.einsum("v,svd->sd", new, Vs[n_train:]) - test_t,
+                                                          axis=1).max() * 1e3)
+        reg[r_i] = new
     mean_out = run_anny(m, {k: 0.5 for k in plabels}, None)
     picks = {}
     rest_heads = mean_out["rest_bone_poses"][0, :, :3, 3]
@@ -245,6 +266,7 @@ def main() -> None:
     size = (OUT / "body_model.npz").stat().st_size
     report = {"vertices": n, "faces": len(F), "bones": len(BONES), "anny_vertices": nall, "pca": pca,
               "verification": rows, "file_bytes": size, "keypoint_mass_on_dropped_pieces": lost,
+              "sparse_regressor_max_error_mm": sparse_err,
               "seconds": time.time() - t0}
     print(json.dumps(report, indent=1))
     write_card(report)
@@ -283,6 +305,9 @@ def write_card(r: dict) -> None:
         "(nose, eyes, ears, shoulders, elbows, wrists, hips, knees, ankles, heels; big toe -> foot_index), "
         "finger tips (thumb, index, pinky) as the vertex nearest an extrapolated finger-tip point, eye corners "
         "and mouth corners as vertex picks near the eye and nose keypoints (approximate: weigh them low)",
+        f"- the COCO rows are sparsified to at most {N_REGRESS} vertices each (largest weights, refitted by "
+        "least squares on the sampled shapes); held-out max keypoint error vs the dense rows in mm: "
+        + ", ".join(f"{k} {v:.1f}" for k, v in r["sparse_regressor_max_error_mm"].items()),
         f"- file size {r['file_bytes'] / 1e6:.2f} MB",
         "",
         "## Accuracy of the linear approximation",

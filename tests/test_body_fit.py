@@ -1,0 +1,174 @@
+"""The compact body model (stages.body.model) and the fit (stages.body.fit): no anny, no mediapipe."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from pipeline.camera import Camera
+from pipeline.errors import InputError
+from stages.body.fit import ANNY_TO_CAMERA, BodyFitParams, fit_body
+from stages.body.model import BLAZEPOSE, BONES, TorchBody, load_model, pose, pose_reference, rotation_matrix
+
+torch = pytest.importorskip("torch")
+
+FAST = BodyFitParams(iters_global=40, iters_pose=80, iters_shape=30, silhouette_vertices=600)
+
+
+@pytest.fixture(scope="module")
+def model():
+    return load_model()
+
+
+def _pose(model, beta, bend):
+    R = np.tile(np.eye(3), (len(BONES), 1, 1))
+    R[0] = rotation_matrix(ANNY_TO_CAMERA)
+    for b, aa in bend.items():
+        R[BONES.index(b)] = rotation_matrix(np.asarray(aa, float))
+    return pose_reference(model, beta, R)
+
+
+BEND = {"upperarm.L": [0.2, 0.5, 0.0], "lowerarm.L": [-0.4, 0.0, 0.0], "upperleg.R": [-0.35, 0.0, 0.0],
+        "lowerleg.R": [0.45, 0.0, 0.0]}
+
+
+@pytest.fixture(scope="module")
+def view(model):
+    """A posed compact body seen by an orthographic camera: its keypoints, mask and camera."""
+    from stages.common.render import Renderer
+
+    beta = np.zeros(model.n_shape)
+    beta[:3] = [0.5, -0.5, 0.3]
+    V, kp, _ = _pose(model, beta, BEND)
+    cam = Camera.look_from_front(160, 160, V.min(0), V.max(0), up="y", front="z")
+    Vc, kpc = cam.to_camera(V), cam.to_camera(kp)
+    s = cam.pixel_size
+    uv = np.stack([(kpc[:, 0] - cam.center[0]) / s + 79.5, -(kpc[:, 1] - cam.center[1]) / s + 79.5], 1)
+    uv[~model.kp_valid] = 0.0
+    vis = model.kp_valid.astype(float)
+    mask = Renderer(V, model.faces).render(cam).mask     # the renderer takes world points
+    return uv, vis, mask, cam, kpc, Vc
+
+
+# --------------------------------------------------------------------------- model
+def test_model_loads_and_is_consistent(model):
+    n = len(model.template)
+    assert model.weights.shape == (n, len(BONES))
+    assert np.allclose(model.weights.sum(1), 1, atol=1e-3)
+    assert model.kp_valid.sum() == 33
+    assert np.allclose(model.regressor.sum(1), 1, atol=1e-3)
+
+
+def test_rest_height_is_a_person(model):
+    h = model.template[:, 2].max() - model.template[:, 2].min()
+    assert 1.4 < h < 1.9                                    # anny's mean over uniform phenotypes
+    kp = model.regressor @ model.template
+    nose, ankle = kp[BLAZEPOSE.index("nose"), 2], kp[BLAZEPOSE.index("left_ankle"), 2]
+    assert nose > kp[BLAZEPOSE.index("left_hip"), 2] > kp[BLAZEPOSE.index("left_knee"), 2] > ankle
+    assert kp[BLAZEPOSE.index("left_shoulder"), 0] > 0 > kp[BLAZEPOSE.index("right_shoulder"), 0]   # left at +X
+
+
+def test_torch_lbs_equals_numpy_reference(model):
+    rng = np.random.default_rng(3)
+    beta = rng.normal(size=model.n_shape)
+    aa = rng.normal(scale=0.4, size=(len(BONES), 3))
+    V0, kp0, J0 = pose_reference(model, beta, rotation_matrix(aa), transl=(0.1, -0.2, 0.3), scale=1.3)
+    body = TorchBody(model, None, dtype=torch.float64)
+    V, kp, J = pose(body, torch.tensor(beta[None]), torch.tensor(aa[None]), torch.tensor([[0.1, -0.2, 0.3]], dtype=torch.float64),
+                    torch.tensor([1.3], dtype=torch.float64))
+    assert np.abs(V[0].numpy() - V0).max() < 1e-9
+    assert np.abs(J[0].numpy() - J0).max() < 1e-9
+    ok = model.kp_valid
+    assert np.abs(kp[0].numpy()[ok] - kp0[ok]).max() < 1e-9
+    sub = TorchBody(model, np.arange(0, len(model.template), 7), dtype=torch.float64)   # subset keeps keypoints
+    _, kps, _ = pose(sub, torch.tensor(beta[None]), torch.tensor(aa[None]), torch.tensor([[0.1, -0.2, 0.3]], dtype=torch.float64),
+                     torch.tensor([1.3], dtype=torch.float64))
+    assert np.abs(kps[0].numpy()[ok] - kp0[ok]).max() < 1e-9
+
+
+def test_rotation_changes_only_the_subtree(model):
+    V0, _, _ = _pose(model, np.zeros(model.n_shape), {})
+    V1, _, _ = _pose(model, np.zeros(model.n_shape), {"lowerleg.L": [0.8, 0, 0]})
+    moved = np.linalg.norm(V1 - V0, axis=1) > 1e-6
+    leg = model.weights[:, [BONES.index("lowerleg.L"), BONES.index("foot.L")]].sum(1) > 0
+    assert moved.any() and not (moved & ~leg).any()
+
+
+def test_bad_model_file(tmp_path):
+    with pytest.raises(InputError, match="missing"):
+        load_model(tmp_path / "none.npz")
+    bad = tmp_path / "bad.npz"
+    bad.write_bytes(b"not a zip")
+    with pytest.raises(InputError, match="bad.npz"):
+        load_model(bad)
+    np.savez(tmp_path / "part.npz", template=np.zeros((3, 3)))
+    with pytest.raises(InputError, match="lacks"):
+        load_model(tmp_path / "part.npz")
+
+
+# --------------------------------------------------------------------------- fit
+def _aligned_error(A, B):
+    """Mean distance after a similarity (Procrustes) alignment of A onto B."""
+    a, b = A - A.mean(0), B - B.mean(0)
+    U, S, Vt = np.linalg.svd(a.T @ b)
+    d = np.sign(np.linalg.det(U @ Vt))
+    D = np.diag([1, 1, d])
+    R = U @ D @ Vt
+    s = (S * np.diag(D)).sum() / (a ** 2).sum()
+    return np.linalg.norm(s * a @ R - b, axis=1).mean()
+
+
+def test_fit_recovers_joints(model, view):
+    uv, vis, mask, cam, kpc, _ = view
+    hip = 0.5 * (kpc[BLAZEPOSE.index("left_hip")] + kpc[BLAZEPOSE.index("right_hip")])
+    world = np.where(model.kp_valid[:, None], (kpc - hip) * [1.0, -1.0, -1.0], np.nan)  # mediapipe's axes
+    f = fit_body(uv, vis, mask, cam, world=world, params=FAST, model=model)
+    ok = model.kp_valid
+    height = kpc[:, 1].max() - kpc[:, 1].min()
+    err = _aligned_error(f.joints[ok], kpc[ok]) / height
+    rest = _pose(model, np.zeros(model.n_shape), {})[1]
+    err_rest = _aligned_error(rest[ok], kpc[ok]) / height
+    assert err < 0.02 and err < 0.5 * err_rest              # ~3 cm on a 1.6 m person
+    assert f.info["keypoint_reprojection_px"] < 3.0
+    assert f.V.shape == (len(model.template), 3) and f.F.shape == model.faces.shape
+    assert abs(0.5 * (f.V[:, 2].min() + f.V[:, 2].max())) < 1e-9     # depth: centred on z = 0
+    assert np.isnan(f.joints[~ok]).all()
+
+
+def _outside_fraction(V, cam, mask, tol=1.0):
+    """Fraction of the vertices projected more than ``tol`` px outside ``mask``."""
+    from scipy.ndimage import distance_transform_edt
+    s = cam.pixel_size
+    u = np.clip(np.round((V[:, 0] - cam.center[0]) / s + (cam.width - 1) / 2).astype(int), 0, cam.width - 1)
+    v = np.clip(np.round(-(V[:, 1] - cam.center[1]) / s + (cam.height - 1) / 2).astype(int), 0, cam.height - 1)
+    return float((distance_transform_edt(~mask)[v, u] > tol).mean())
+
+
+def test_inside_term_keeps_body_in_mask(model, view):
+    uv, vis, mask, cam, _, Vc = view
+    # the mask of a thinner person (eroded by 2 px): the keypoints alone would let the body
+    # spill over it; the inside term must pull the vertices in
+    from scipy.ndimage import binary_erosion
+    thin = binary_erosion(mask, iterations=2)
+    with_term = fit_body(uv, vis, thin, cam, params=FAST, model=model)
+    without = fit_body(uv, vis, thin, cam, model=model,
+                       params=BodyFitParams(**{**FAST.__dict__, "w_inside": 0.0}))
+    out_with, out_without = _outside_fraction(with_term.V, cam, thin), _outside_fraction(without.V, cam, thin)
+    assert out_with < 0.85 * out_without
+
+
+def test_bad_inputs(model, view):
+    uv, vis, mask, cam, _, _ = view
+    with pytest.raises(InputError, match=r"\(33, 2\)"):
+        fit_body(uv[:17], vis, mask, cam, model=model, source="kp.json")
+    with pytest.raises(InputError, match="visibility"):
+        fit_body(uv, vis[:5], mask, cam, model=model)
+    with pytest.raises(InputError, match="empty"):
+        fit_body(uv, vis, np.zeros_like(mask), cam, model=model)
+    with pytest.raises(InputError, match="mask must be"):
+        fit_body(uv, vis, mask[:10], cam, model=model)
+    with pytest.raises(InputError, match="visible enough"):
+        fit_body(uv, np.zeros(33), mask, cam, model=model)
+    with pytest.raises(InputError, match="kp.json"):
+        fit_body(uv[:, :1], vis, mask, cam, model=model, source="kp.json")
+    with pytest.raises(ValueError, match="iters_pose"):
+        BodyFitParams(iters_pose=-1)
