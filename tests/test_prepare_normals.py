@@ -258,8 +258,8 @@ def test_normals_network_gets_body_normals(mesh_prep, tmp_path, monkeypatch):
     _, prep, _, _ = mesh_prep
     seen = {}
 
-    def predict_normals(image, mask, body_front, body_back, checkpoint, expect_size=0):
-        seen.update(image=image, mask=mask, bf=body_front, bb=body_back, ck=checkpoint)
+    def predict_normals(image, mask, body_front, body_back, checkpoint, expect_size=0, mirror=False):
+        seen.update(image=image, mask=mask, bf=body_front, bb=body_back, ck=checkpoint, mirror=mirror)
         return body_front * 2.0, body_back  # not unit: the stage renormalises
 
     fake = types.ModuleType("stages.normals.infer")
@@ -272,6 +272,7 @@ def test_normals_network_gets_body_normals(mesh_prep, tmp_path, monkeypatch):
     assert prov["source"] == "network" and prov["checkpoint"] == "w.pt" and "w.pt 000000000000" in prov["label"]
     assert seen["image"].shape == (48, 48, 3) and seen["image"].dtype == np.uint8
     assert seen["mask"].shape == (48, 48) and seen["mask"].dtype == bool and seen["ck"] == "w.pt"
+    assert seen["mirror"] is True and prov["mirror"] is True and "mirror-averaged" in prov["label"]
     assert seen["bf"].shape == (48, 48, 3) and seen["bf"].dtype == np.float32
     body = read_ply(prep / "body.ply")
     ref = render(body.V, body.F, Camera.load(out / "camera.json"))

@@ -66,6 +66,9 @@ class NormalsParams:
     checkpoint: str = ""           # network weights (source=network); '' = the shipped checkpoint
     network_size: int = 0          # > 0: the checkpoint must be trained at this size (0 = its own)
     smooth_normals: bool = True    # interpolated vertex normals (else face normals) when rendering
+    # source=network: average with the mirrored picture's prediction (infer.run_network_mirrored):
+    # ~0.5 degrees less held-out error for a second network pass (~0.1 s)
+    mirror: bool = True
 
     def __post_init__(self) -> None:
         if self.source not in SOURCES:
@@ -86,8 +89,9 @@ def provenance(params: NormalsParams) -> dict:
 
     info = checkpoint_info(params.checkpoint, params.network_size)
     return {"source": "network",
-            "label": f"network normals from the image ({info['checkpoint']} {info['checkpoint_sha256'][:12]})",
-            **info}
+            "label": f"network normals from the image ({info['checkpoint']} {info['checkpoint_sha256'][:12]}"
+                     f"{', mirror-averaged' if params.mirror else ''})",
+            **info, "mirror": params.mirror}
 
 
 def rescale_camera(cam: Camera, height: int) -> Camera:
@@ -213,7 +217,7 @@ def _from_network(prep: Path, body_dir: Path, cam: Camera, params: NormalsParams
     mask = cv2.resize(read_mask(sample_mask_path(prep, body_dir)).astype(np.uint8), (W, H),
                       interpolation=cv2.INTER_NEAREST) > 0
     nf, nb = predict_normals(image, mask, rb.normal_front, rb.normal_back, params.checkpoint,
-                             expect_size=params.network_size)
+                             expect_size=params.network_size, mirror=params.mirror)
     out = []
     for name, n in (("front", nf), ("back", nb)):
         n = np.asarray(n, np.float32)
