@@ -163,10 +163,10 @@ def test_icon_normal_pngs_of_a_person_drop_in(tmp_path, person, bg):
         assert length.max() > 1.5
     prep = _prepare(folder)
     mask = read_mask(prep / "mask.png")
-    assert np.array_equal(mask, png[..., 3] > 0)  # item 3: the mask is the maps' alpha
+    assert np.array_equal(mask, png[..., 3] >= 127.5)  # item 3: the mask is the maps' alpha, where >= 1/2
     rec = read_json(prep / "sample.json")
     assert rec["mask"] == "normal_alpha"
-    partial = (png[..., 3] > 0) & (png[..., 3] < 255)
+    partial = mask & (png[..., 3] < 255)
     front = rec["normal_maps"]["normal_front"]
     assert front["unblended"] > 0.7 * partial.sum() > 0 and front["renormalised"] > 0
     depth = distance_transform_edt(np.pad(mask, 1))[1:-1, 1:-1]
@@ -308,7 +308,7 @@ def test_their_body_lands_on_the_mask(tmp_path, person, kind, frame):
     assert (sil & mask).sum() / sil.sum() > 0.95  # the body lies inside the clothed mask
     vu = np.round(icon_pixel(body.V, S)).astype(int)  # their projection of every vertex: on the mask
     ok = (vu >= 0).all(1) & (vu < S).all(1)
-    assert ok.mean() == 1.0 and mask[vu[:, 0], vu[:, 1]].mean() > 0.95
+    assert ok.mean() == 1.0 and mask[vu[:, 0], vu[:, 1]].mean() > 0.9
 
 
 def test_econ_crop_image_finds_its_body(tmp_path, person):

@@ -26,6 +26,7 @@ Image samples (``Sample.files["image"]``, dataset ``images:``), kept at their ow
     mask.png, the first of      1. NAME_mask.png            (an explicit mask always wins)
                                 2. the image's alpha        (unless fully opaque: no silhouette)
                                 3. the front map's alpha, 4. the back map's alpha
+                                (an alpha channel outlines where it is >= 1/2: ALPHA_INSIDE)
                                 an empty mask is an error; it is the silhouette of the image
                                 and of both maps (a map's own alpha only says where it holds data)
                                 none of them and no normal maps (a plain photo): NO mask.png,
@@ -290,21 +291,34 @@ def view_yaw(cam: Camera, up: str, front: str) -> float:
 
 
 # --------------------------------------------------------------------------- image samples
+# An alpha channel outlines the person where it is at least half: the silhouette of an
+# anti-aliased edge passes through the pixels it half covers. Taking every pixel with alpha > 0
+# widens it by ~half a pixel all round, and that rim of blends costs the reconstruction: a bundled
+# person from ICON-format maps at 256^2, Chamfer 1.66 cm with alpha > 0, 0.64 with alpha >= 1/2
+# (0.61 from exact float maps).
+ALPHA_INSIDE = 0.5
+
+
+def alpha_mask(alpha: np.ndarray) -> np.ndarray:
+    """(H, W) bool of an integer alpha channel: alpha >= :data:`ALPHA_INSIDE` of full scale."""
+    return np.asarray(alpha) >= ALPHA_INSIDE * np.iinfo(np.asarray(alpha).dtype).max
+
+
 def load_image_rgb(path: Path) -> tuple[np.ndarray, np.ndarray | None]:
-    """(H, W, 3) uint8 RGB image and its alpha channel as a mask (or None)."""
+    """(H, W, 3) uint8 RGB image and its alpha channel as a mask (:func:`alpha_mask`, or None)."""
     img = read_png(path)
+    alpha = None
+    if img.ndim == 3 and img.shape[2] in (2, 4):
+        alpha = alpha_mask(img[..., -1])
     if img.dtype == np.uint16:
         img = (img >> 8).astype(np.uint8)
     if img.dtype != np.uint8:
         raise InputError(path, f"image must be 8 or 16 bit, got {img.dtype}")
-    alpha = None
     if img.ndim == 2:
         img = np.repeat(img[..., None], 3, axis=2)
     elif img.shape[2] == 4:
-        alpha = img[..., 3] > 0
         img = img[..., :3]
     elif img.shape[2] == 2:  # grey + alpha
-        alpha = img[..., 1] > 0
         img = np.repeat(img[..., :1], 3, axis=2)
     if img.shape[0] < 2 or img.shape[1] < 2:
         raise InputError(path, f"image must be at least 2x2 pixels, got {img.shape[:2]}")
@@ -466,7 +480,8 @@ def _prepare_image(sample, out: Path) -> None:
         if files.get(role):
             p = Path(files[role])
             raw[role] = (p, *read_given_normals(p, (H, W), image))
-    mask, _, _, source = choose_mask(files, image, (H, W), alpha, {r: (p, a) for r, (p, _, a, _) in raw.items()})
+    map_alpha = {r: (p, a if c is None else c >= ALPHA_INSIDE) for r, (p, _, a, c) in raw.items()}
+    mask, _, _, source = choose_mask(files, image, (H, W), alpha, map_alpha)
     maps: dict[str, Path] = {}
     z: dict[str, float] = {}
     cleaned: dict[str, np.ndarray] = {}
