@@ -19,10 +19,9 @@ not depend on the resolution)::
     coverage    truncated squared distance from the mask's outline pixels to the nearest
                 projected vertex, weighted low: it pulls the body's outline onto the tight parts
                 (arms, legs in trousers) while the outline of loose clothing, farther than the
-                truncation, pulls nothing. Off by default (``w_coverage = 0``): on an exact
-                synthetic view it lowered the IoU from 0.84 to 0.56 at weight 0.1 (each outline
-                pixel tugs its nearest subsampled vertex, and Adam turns those tugs into full
-                steps on every bone); a soft rasteriser would be the proper form
+                truncation, pulls nothing
+    upright     the body's up axis does not lean towards or away from the camera (a front
+                view cannot see that lean; the world landmarks' depth is unreliable)
     pose prior  small rotations (stronger on the spine, neck, clavicles, hands and feet),
                 knees bend one way about their hinge, elbows bend less than ~150 degrees and
                 do not twist about the forearm
@@ -43,7 +42,7 @@ import numpy as np
 from pipeline.camera import Camera
 from pipeline.errors import InputError
 
-from .model import BLAZEPOSE, BONES, BodyModel, TorchBody, load_model, pose, rotation_matrix
+from .model import BLAZEPOSE, BONES, BodyModel, TorchBody, load_model, pose, rodrigues, rotation_matrix
 
 # The turn that takes anny's frame (Z up, facing -Y) to a camera frame with the person facing the
 # viewer (y up, z towards the viewer): a rotation of -90 degrees about x.
@@ -82,10 +81,11 @@ class BodyFitParams:
     w_keypoints: float = 1.0
     w_world: float = 0.5          # 3D bone directions: the only depth cue of an orthographic view
     w_inside: float = 1.0
-    w_coverage: float = 0.0       # off: the nearest-vertex form dragged the body (see the module docstring)
+    w_coverage: float = 0.0       # off by default: see bench/results/body.json for its effect
     w_pose_prior: float = 0.05
     w_joint_limits: float = 5.0
     w_shape_prior: float = 0.02   # ~N(0, 1) coefficients; weak so the silhouette can move them
+    w_upright: float = 1.0        # lean towards / away from the camera: invisible in a front view
     robust_sigma: float = 0.01    # pseudo-Huber scale, fraction of the person's height (~1.7 cm)
     coverage_trunc: float = 0.03  # mask pixels farther than this from the body pull nothing
     min_visibility: float = 0.3   # landmarks below this are ignored (mediapipe guesses them)
@@ -339,6 +339,8 @@ def _fit(keypoints, visibility, mask, camera, world, params, model, source, seed
     fore_dir = torch.as_tensor(fore / np.linalg.norm(fore, axis=1, keepdims=True), dtype=dt)
     sig = params.robust_sigma
 
+    cache = {"step": 0, "near": None}
+
     def losses(stage: str) -> dict:
         R = rot if stage != "global" else torch.cat([rot[:, :1], rot[:, 1:].detach()], 1)
         transl = transl_0 + unit * dtransl * tmask
@@ -358,12 +360,20 @@ def _fit(keypoints, visibility, mask, camera, world, params, model, source, seed
                                                    align_corners=True)[0, 0, 0]
             out["inside"] = params.w_inside * _pseudo_huber(dist, sig).mean() / sig
             if params.w_coverage > 0:
-                d2 = ((cov_px[:, None] - uvs[None]) ** 2).sum(-1).min(1).values
+                if cache["step"] % 10 == 0:                      # nearest vertex of each outline pixel,
+                    with torch.no_grad():                        # refreshed every 10 steps (it moves slowly)
+                        cache["near"] = torch.cdist(cov_px, uvs).argmin(1)
+                cache["step"] += 1
+                near = cache["near"]
+                d2 = ((cov_px - uvs[near]) ** 2).sum(-1)             # gradient through those vertices only
                 dmin = torch.sqrt(d2 + 1e-6) / h_px                 # eps: no NaN gradient at 0
                 c = params.coverage_trunc
                 out["coverage"] = params.w_coverage * (dmin.clamp(max=c) ** 2).mean() / (c * c)
             aa = rot[0]
             out["pose_prior"] = params.w_pose_prior * (prior_w * (aa ** 2).sum(-1)).sum()
+            if params.w_upright > 0:     # the body's up axis (model +Z) should not tilt in camera z
+                up = rodrigues(aa[:1])[0, :, 2]
+                out["upright"] = params.w_upright * up[2] ** 2
             kx = aa[knees]
             lim = torch.relu(-kx[:, 0]) ** 2 + kx[:, 1] ** 2 + kx[:, 2] ** 2
             ea = aa[elbows]
