@@ -16,6 +16,8 @@ so in the table and the JSON), the render's mask, then the fit. Scores:
 * ``coverage``: fraction of the true body's front silhouette that the fitted body covers
   (the "visible skin" of issue 16), and ``inside``: fraction of the fitted silhouette inside the
   clothed mask;
+* ``detector_px``: mean distance in pixels between the given keypoints and the true body's
+  landmarks projected (the 21 joints; 0 with ``--keypoints truth``): the detector's share;
 * ``fit_s``: wall seconds of ``fit_body`` (load shown in the header).
 
 The baseline in the same run is the fit's initialisation (zero iterations: the rest pose
@@ -140,6 +142,8 @@ def main() -> None:
             continue
         kp, vis, world = got
         true_kp = model.regressor @ Vb_cam
+        true_uv = truth_landmarks(model, Vb_cam, cam)[0]
+        detector_px = float(np.linalg.norm(kp[joints] - true_uv[joints], axis=1).mean())
         own = dataclasses.replace(cam, world_to_camera=EYE)
         for setting, params in (("init", BodyFitParams(iters_global=0, iters_pose=0, iters_shape=0)),
                                 ("fit", fit_params)):
@@ -161,12 +165,13 @@ def main() -> None:
                    "coverage": float((front & truth_front).sum() / max(truth_front.sum(), 1)),
                    "inside": float((front & mask).sum() / max(front.sum(), 1)),
                    "reproj_px": f.info["keypoint_reprojection_px"], "fit_s": secs,
-                   "mean_visibility": float(vis.mean())}
+                   "mean_visibility": float(vis.mean()), "detector_px": detector_px,
+                   "person_px": float(np.ptp(np.nonzero(mask)[0]) + 1)}
             records.append(rec)
             print(f"{name} {setting}: joint {rec['joint_cm']:.2f} cm, front IoU {rec['front_iou']:.3f}, side IoU "
                   f"{rec['side_iou']:.3f} (raw {rec['side_iou_raw']:.3f}), {secs:.2f} s", flush=True)
     cols = ["person", "setting", "joint_cm", "front_iou", "side_iou", "side_iou_raw", "coverage", "inside",
-            "reproj_px", "fit_s"]
+            "reproj_px", "detector_px", "fit_s"]
     ok = [r for r in records if "error" not in r]
     summary = []
     for setting in ("init", "fit"):

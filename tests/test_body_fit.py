@@ -172,3 +172,20 @@ def test_bad_inputs(model, view):
         fit_body(uv[:, :1], vis, mask, cam, model=model, source="kp.json")
     with pytest.raises(ValueError, match="iters_pose"):
         BodyFitParams(iters_pose=-1)
+
+
+def test_perspective_fit_finds_depth(model):
+    """A pinhole camera: scale fixed at 1, the depth of the body comes from its size in pixels."""
+    from stages.common.render import Renderer
+    from stages.prepare.stage import perspective_from_front
+
+    V, kp, _ = pose_reference(model, np.zeros(model.n_shape), np.tile(np.eye(3), (len(BONES), 1, 1)))
+    cam = perspective_from_front(120, 120, V.min(0), V.max(0), up="z", front="-y")
+    kc, K = cam.to_camera(kp), cam.Kmat
+    uv = np.stack([K[0, 2] + K[0, 0] * kc[:, 0] / -kc[:, 2], K[1, 2] - K[1, 1] * kc[:, 1] / -kc[:, 2]], 1)
+    mask = Renderer(V, model.faces).render(cam).mask
+    f = fit_body(uv, np.ones(33), mask, cam, model=model,
+                 params=BodyFitParams(iters_global=30, iters_pose=40, iters_shape=10, silhouette_vertices=400))
+    true_z = cam.to_camera(V)[:, 2].mean()
+    assert abs(f.V[:, 2].mean() - true_z) < 0.05 * abs(true_z)
+    assert f.info["keypoint_reprojection_px"] < 2.0
