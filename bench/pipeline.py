@@ -200,8 +200,10 @@ def part_person(trees: dict[str, Path], person: str, repeat: int, tmp: Path, tim
             if res["rc"] == 0 and res["wall_s"] < best.get(side, np.inf):
                 best[side] = res["wall_s"]
                 loads[side] = res["load"]
-                rec_side = {"stages": {k: v["mean_wall_s"] for k, v in times.items()}}
-                best[side + "_stages"] = rec_side["stages"]
+            if res["rc"] == 0:                 # best of the rounds per stage, as in the whole run
+                keep = best.setdefault(side + "_stages", {})
+                for k, v in times.items():
+                    keep[k] = min(keep.get(k, np.inf), v["mean_wall_s"])
             shutil.rmtree(d, ignore_errors=True)
     if "base" in best and "new" in best:
         acc = mesh_difference(meshes.get("base"), meshes.get("new"))
