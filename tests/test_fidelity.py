@@ -268,3 +268,17 @@ def test_fidelity_bench_reads_the_run_listing_and_pairs_front_and_side():
     mean = {r["view"]: r for r in t if r["sample"] == "mean"}
     assert mean["front"]["ours"] == 1.5 and mean["side"]["ours"] == 4.0 and mean["side"]["poisson"] == 4.0
     assert len(t) == 6 and frontal_and_side([r for r in rows if r["case"] != "side"]) == []
+
+
+def test_pair_normal_equations_match_the_sparse_reference():
+    from stages.stitch.offsets import pair_normal_equations, pair_normal_equations_reference
+
+    rng = np.random.default_rng(5)
+    n, m = 7, 500
+    c1, c2 = rng.integers(0, n, m), rng.integers(0, n, m)
+    c2[:20] = c1[:20]                                  # both terms on one unknown
+    v1, v2, b, w = rng.normal(size=m), rng.normal(size=m), rng.normal(size=m), rng.uniform(0.1, 2, m)
+    N, y = pair_normal_equations(c1, c2, v1, v2, b, w, n)
+    N0, y0 = pair_normal_equations_reference(c1, c2, v1, v2, b, w, n)
+    assert np.allclose(N, N0, rtol=1e-12, atol=1e-12) and np.allclose(y, y0, rtol=1e-12, atol=1e-12)
+    assert np.allclose(N, N.T)

@@ -75,6 +75,42 @@ def region_contacts(labels: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return P[:, 0].astype(np.int64), P[:, 1].astype(np.int64)
 
 
+def pair_normal_equations(c1: np.ndarray, c2: np.ndarray, v1: np.ndarray, v2: np.ndarray, b: np.ndarray,
+                          w: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray]:
+    """Weighted normal equations ``(A^T W A, A^T W b)`` of residuals with two terms each,
+    ``r_i = v1_i x[c1_i] + v2_i x[c2_i] - b_i``, by accumulation (no sparse matrix products:
+    :func:`fit_offsets` forms them once per IRLS iteration over ~10^5 residuals).
+
+    Parameters
+    ----------
+    c1, c2 : (m,) int in [0, n)      the two unknowns of each residual (may coincide)
+    v1, v2 : (m,) float              their coefficients
+    b, w : (m,) float                right-hand side and weight of each residual
+    n : int                          number of unknowns
+
+    Returns
+    -------
+    N : (n, n) float64, y : (n,) float64
+    """
+    c1, c2 = np.asarray(c1, np.int64), np.asarray(c2, np.int64)
+    wv1, wv2 = w * v1, w * v2
+    N = (np.bincount(c1 * n + c1, wv1 * v1, n * n) + np.bincount(c2 * n + c2, wv2 * v2, n * n)
+         + np.bincount(c1 * n + c2, wv1 * v2, n * n) + np.bincount(c2 * n + c1, wv2 * v1, n * n)).reshape(n, n)
+    y = np.bincount(c1, wv1 * b, n) + np.bincount(c2, wv2 * b, n)
+    return N, y
+
+
+def pair_normal_equations_reference(c1, c2, v1, v2, b, w, n):
+    """:func:`pair_normal_equations` through a scipy sparse matrix (the slow, obvious way)."""
+    import scipy.sparse as sp
+
+    m = len(b)
+    rows = np.concatenate([np.arange(m), np.arange(m)])
+    A = sp.csr_matrix((np.concatenate([v1, v2]), (rows, np.concatenate([c1, c2]))), shape=(m, n))
+    AtW = A.T.multiply(w)
+    return (AtW @ A).toarray(), np.asarray(AtW @ b).ravel()
+
+
 def fit_offsets(height_front: np.ndarray, height_back: np.ndarray, labels_front: np.ndarray,
                 labels_back: np.ndarray, rim_pixels: np.ndarray, rim_front: np.ndarray, rim_back: np.ndarray,
                 pixel: float, prior_front: np.ndarray | None = None, prior_back: np.ndarray | None = None,
@@ -99,7 +135,6 @@ def fit_offsets(height_front: np.ndarray, height_back: np.ndarray, labels_front:
     -------
     OffsetFit
     """
-    import scipy.sparse as sp
 
     hf = _check("height_front", height_front, np.shape(height_front), "float").astype(np.float64)
     shape = hf.shape
@@ -146,9 +181,10 @@ def fit_offsets(height_front: np.ndarray, height_back: np.ndarray, labels_front:
         add("contact", [(off + a, 1.0), (off + b, -1.0)], np.zeros(len(a)), w_contact)
     if not rhs:
         return OffsetFit(np.zeros(nf), np.zeros(nb), 0, {})
-    m = sum(len(x) for x in rhs)
-    A = sp.csr_matrix((np.concatenate(vals), (np.concatenate(rows_i), np.concatenate(rows_j))), shape=(m, n))
+    # every residual has exactly two terms: r = v1 x[c1] + v2 x[c2] - b
     b = np.concatenate(rhs)
+    c1, c2 = np.concatenate(rows_j[0::2]), np.concatenate(rows_j[1::2])
+    v1, v2 = np.concatenate(vals[0::2]), np.concatenate(vals[1::2])
     w0 = np.concatenate(wts)
     kind = np.concatenate(kinds)
     # gauge: a ridge towards 0 on every offset (tiny; with a prior the prior fixes the constant)
@@ -160,11 +196,10 @@ def fit_offsets(height_front: np.ndarray, height_back: np.ndarray, labels_front:
         # then ever closer to the L1 fit (a fixed floor leaves a bias where one kind of
         # evidence sits inside the floor and another outside it)
         delta = float(pixel) * max(0.5 ** (it - 1), 0.01)
-        r = A @ x - b
+        r = v1 * x[c1] + v2 * x[c2] - b
         w = w0 / np.maximum(np.abs(r), delta)
-        AtW = A.T.multiply(w)
-        N = (AtW @ A).toarray() + ridge * np.eye(n)
-        x_new = np.linalg.solve(N, AtW @ b)
+        N, y = pair_normal_equations(c1, c2, v1, v2, b, w, n)
+        x_new = np.linalg.solve(N + ridge * np.eye(n), y)
         done = delta <= 0.01 * pixel and np.max(np.abs(x_new - x)) < 1e-4 * pixel
         x = x_new
         if done:
@@ -178,7 +213,8 @@ def fit_offsets(height_front: np.ndarray, height_back: np.ndarray, labels_front:
     elif not have_prior:
         s = -cf[0]
         cf, cb = cf + s, cb + s
-    r = A @ np.concatenate([cf, cb]) - b
+    xc = np.concatenate([cf, cb])
+    r = v1 * xc[c1] + v2 * xc[c2] - b
     terms = {}
     for k in ("silhouette", "prior", "contact"):
         sel = kind == k
