@@ -136,6 +136,8 @@ def _folder(tmp: Path, person, *, normals: str | None = "black", body: str | Non
         write_obj(tmp / "me_smpl.obj", person["Vr"], person["Fb"])
     elif body == "icon_first":  # (x, -y, z) of the render frame, faces as they were: a mirror image
         write_obj(tmp / "me_smpl.obj", person["Vr"] * [1.0, -1.0, 1.0], person["Fb"])
+    elif body == "icon_first_as_body":  # the same file renamed to the project's NAME_body
+        write_obj(tmp / "me_body.obj", person["Vr"] * [1.0, -1.0, 1.0], person["Fb"])
     return tmp
 
 
@@ -291,12 +293,14 @@ def test_back_map_facing_forward_is_named(tmp_path, person):
 
 
 # --------------------------------------------------------------------------- 2. their body meshes
-@pytest.mark.parametrize("kind, frame", [("econ", "crop"), ("icon", "crop"), ("icon_first", "crop_y_down")])
-def test_their_body_lands_on_the_mask(tmp_path, person, kind, frame):
+@pytest.mark.parametrize("kind, file, frame", [("econ", "me_smpl_00.obj", "crop"), ("icon", "me_smpl.obj", "crop"),
+                                               ("icon_first", "me_smpl.obj", "crop_y_down"),
+                                               ("icon_first_as_body", "me_body.obj", "crop_y_down")])
+def test_their_body_lands_on_the_mask(tmp_path, person, kind, file, frame):
     folder = _folder(tmp_path, person, body=kind)
     prep = _prepare(folder)
     rec = read_json(prep / "sample.json")["body"]
-    assert rec["file"] == ("me_smpl_00.obj" if kind == "econ" else "me_smpl.obj") and rec["frame"] == frame
+    assert rec["file"] == file and rec["frame"] == frame
     body = read_ply(prep / "body.ply")
     assert np.allclose(body.V, person["Vr"], atol=1e-6)
     assert signed_volume(body.V, body.F) > 0  # outward faces, as the body was
