@@ -168,11 +168,18 @@ def read_png(path: str | Path) -> np.ndarray:
 
 
 def read_mask(path: str | Path) -> np.ndarray:
-    """Read a mask image: (H, W) bool, non-zero = inside (alpha for an RGBA image)."""
+    """Read a mask image: (H, W) bool (alpha for an RGBA image, the brightest channel for RGB).
+
+    Inside is where the value is at least half the image's largest value: a binary mask (0/255,
+    or a 0/1 label image) reads as itself, and a soft, anti-aliased one as the pixels at least
+    half covered, as prepare reads an alpha channel (the half-covered rim taken as inside widens
+    the silhouette by half a pixel, which cost ~1 cm Chamfer on ICON-format maps at 256^2).
+    """
     img = read_png(path)
     if img.ndim == 3:
         img = img[..., 3] if img.shape[2] == 4 else img.max(axis=2)
-    return img > 0
+    top = int(img.max()) if img.size else 0
+    return img >= top / 2.0 if top > 0 else np.zeros(img.shape, dtype=bool)
 
 
 def write_mask(path: str | Path, mask: np.ndarray) -> None:

@@ -531,3 +531,24 @@ def test_write_json_that_fails_to_encode_leaves_neither_the_file_nor_a_part_file
     assert list(tmp_path.iterdir()) == []
     write_json(target, {"ok": 1})  # and a good value still lands
     assert [p.name for p in tmp_path.iterdir()] == ["meta.json"]
+
+
+def test_read_mask_takes_binary_label_and_soft_masks(tmp_path):
+    import numpy as np
+
+    from pipeline.io import read_mask, write_png
+
+    inside = np.zeros((6, 8), bool)
+    inside[1:5, 2:6] = True
+    for name, img in (("binary", inside * 255), ("label", inside * 1)):
+        write_png(tmp_path / f"{name}.png", img.astype(np.uint8))
+        assert np.array_equal(read_mask(tmp_path / f"{name}.png"), inside), name
+    soft = (inside * 255).astype(np.uint8)
+    soft[0, 2:6] = 60       # an anti-aliased rim a quarter covered: outside
+    soft[5, 2:6] = 128      # half covered: inside
+    write_png(tmp_path / "soft.png", soft)
+    want = inside.copy()
+    want[5, 2:6] = True
+    assert np.array_equal(read_mask(tmp_path / "soft.png"), want)
+    write_png(tmp_path / "empty.png", np.zeros((6, 8), np.uint8))
+    assert not read_mask(tmp_path / "empty.png").any()
