@@ -81,7 +81,8 @@ class BodyFitParams:
     w_keypoints: float = 1.0
     w_world: float = 0.5          # 3D bone directions: the only depth cue of an orthographic view
     w_inside: float = 1.0
-    w_coverage: float = 0.1       # low: clothing hides the skin; on the 8 renders front IoU 0.82 -> 0.83
+    w_coverage: float = 0.0       # off: it pulls the body out into loose clothing (front IoU 0.93 -> 0.90
+                                  # with exact keypoints on the 8 renders; +0.01 with mediapipe's)
     w_pose_prior: float = 0.05
     w_joint_limits: float = 5.0
     w_shape_prior: float = 0.02   # ~N(0, 1) coefficients; weak so the silhouette can move them
