@@ -283,10 +283,12 @@ def write_card(r: dict) -> None:
         "",
         "## Licence",
         "",
-        "anny 0.6.2, Copyright (C) 2025 NAVER Corporation, Apache License 2.0 (its LICENSE file in the",
-        "installed package's dist-info; anny builds on MakeHuman assets that anny distributes under that",
-        "licence). This file is a derived work of anny's template mesh, skinning weights, phenotype blend",
-        "shapes and COCO keypoint regressor, redistributed under Apache-2.0 with this notice.",
+        "anny 0.6.2: its code is Copyright (c) 2025 NAVER Corp., Apache License 2.0 (LICENSE in the package's",
+        "dist-info); its body data (`anny/data/mpfb2`: MakeHuman assets adapted from MPFB2: mesh, skinning",
+        "weights, phenotype targets) is CC0 1.0 Universal (`anny/data/mpfb2/LICENSE.md`), as its README's",
+        "License section says. The COCO keypoint regressor is shipped with anny's code (`anny/data/keypoints`).",
+        "This file is derived from those (a PCA of anny's outputs, merged weights, the regressor sparsified) and",
+        "is redistributed under Apache-2.0 with this notice; the non-commercial SMPL-X topology of anny is not used.",
         "",
         "## Contents",
         "",
@@ -298,7 +300,7 @@ def write_card(r: dict) -> None:
         "- `joints` (19, 3), `parents` (19,): rest joints (head of each group's first anny bone)",
         f"- `shapedirs` ({p['components']}, n, 3), `jointdirs` ({p['components']}, 19, 3): PCA of "
         f"{p['samples_train']} phenotypes drawn uniformly in [0, 1]^6 (gender, age, muscle, weight, height, "
-        "proportions), posed at rest; unit-variance coefficients",
+        "proportions), in anny's neutral posture (no pose parameters); unit-variance coefficients",
         "- `pheno_from_beta` (K + 1, 6): least-squares map back to anny's phenotype values (for reporting; "
         f"RMS error {p['phenotype_from_beta_rms']:.3f} on held-out samples)",
         "- `regressor` (33, n), `kp_valid` (33,): BlazePose's 33 landmarks. 21 from anny's COCO regressor "
@@ -313,7 +315,7 @@ def write_card(r: dict) -> None:
         "## Accuracy of the linear approximation",
         "",
         f"Shape basis, {p['components']} components ({100 * p['explained_variance']:.2f} % of the variance), on "
-        f"{p['samples_test']} held-out phenotypes at rest: vertex error mean {p['test_vertex_mean_mm']:.2f} mm, "
+        f"{p['samples_test']} held-out phenotypes in the neutral posture: vertex error mean {p['test_vertex_mean_mm']:.2f} mm, "
         f"max {p['test_vertex_max_mm']:.2f} mm; joints mean {p['test_joint_mean_mm']:.2f} mm, max "
         f"{p['test_joint_max_mm']:.2f} mm.",
         "",
