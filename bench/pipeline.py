@@ -15,6 +15,13 @@ Three parts, each optional:
              ``complete.variants=ours``, previews off), fresh cache: the wall time of the
              command, base and new alternating; and how far the new ``ours`` mesh is from the
              base's (``chamfer_vs_base_cm``: symmetric vertex-to-surface Chamfer, ``max_move_cm``).
+``complete`` the ``complete`` stage alone on that person's interpolated mesh (built once by the
+             new code, ``--until interpolate``), in a fresh process per run with each side's
+             code and its *defaults* (the stage's dataclass, not params.yaml, which the lead
+             regenerates), variants ``--complete-variants`` (default ``ours``, no previews;
+             ``all`` = every variant with previews, the full run's setting): wall and CPU time
+             of the process (CPU is what a loaded machine changes least), base and new
+             alternating, best of ``--person-repeat``; and the ``ours`` mesh of new against base.
 ``memory``   the peak memory (``meta.json`` ``peak_mb``: the task process's peak resident size)
              of every stage of that person at 256^2, 512^2 and 1024^2 (``prepare.resolution``
              and ``normals.resolution``), new code only, with the growth fitted as
@@ -28,6 +35,7 @@ after each command is recorded. Prints tables and writes ``bench/results/pipelin
     .venv/bin/python -m bench.pipeline                        # all parts, --base = before issue 15
     .venv/bin/python -m bench.pipeline --parts run --repeat 2
     .venv/bin/python -m bench.pipeline --parts person,memory --new HEAD
+    .venv/bin/python -m bench.pipeline --parts complete --complete-variants all --new HEAD
 """
 from __future__ import annotations
 
@@ -244,6 +252,68 @@ def mesh_difference(a, b) -> dict:
             "max_move_cm": 100 * float(np.linalg.norm(Va - Vb, axis=1).max()) if same else None}
 
 
+_COMPLETE_JOB = """
+import json, resource, sys, time
+from pathlib import Path
+from stages.complete.stage import CompleteParams, run
+variants, preview, interp, stitch, out = sys.argv[1].split(","), sys.argv[2] == "1", *map(Path, sys.argv[3:6])
+out.mkdir(parents=True)
+t = time.perf_counter()
+run({"interpolate": interp, "stitch": stitch}, CompleteParams(variants=tuple(variants), preview=preview), out)
+wall = time.perf_counter() - t
+ru = resource.getrusage(resource.RUSAGE_SELF)
+print(json.dumps({"wall_s": wall, "cpu_s": ru.ru_utime + ru.ru_stime, "peak_mb": ru.ru_maxrss / 1024}))
+"""
+
+
+def part_complete(trees: dict[str, Path], person: str, variants: str, repeat: int, tmp: Path,
+                  timeout: float) -> list:
+    d = tmp / "complete_inputs"
+    args = ["synthetic", "--only", person, "--until", "interpolate", "-j", "1", "--set", "normals.source=render",
+            "--set", "stitch.preview=false", "--set", "interpolate.preview=false"]
+    res = pipeline(trees["new"], args, d / "cache", d / "reports", timeout)
+    arts = artifacts(d / "cache")
+    if res["rc"] != 0 or ("interpolate", person) not in arts:
+        print(res["tail"], flush=True)
+        return []
+    interp, stitch = arts[("interpolate", person)]["_dir"], arts[("stitch", person)]["_dir"]
+    names = "ours,linear,direct,poisson" if variants == "all" else variants
+    preview = "1" if variants == "all" else "0"
+    best: dict[str, dict] = {}
+    meshes: dict = {}
+    for r in range(repeat):
+        for side, tree in trees.items():
+            out = tmp / f"complete_{side}_{r}"
+            env = dict(os.environ, PYTHONPATH=str(tree), OMP_NUM_THREADS="1")
+            load0 = _loadavg()
+            p = subprocess.run(["nice", "-n", "10", PYTHON, "-c", _COMPLETE_JOB, names, preview, interp, stitch, str(out)],
+                               cwd=tree, env=env, capture_output=True, text=True, timeout=timeout)
+            if p.returncode != 0:
+                print(p.stdout[-800:] + p.stderr[-1500:], flush=True)
+                continue
+            t = json.loads(p.stdout.strip().splitlines()[-1])
+            t["load"] = [load0, _loadavg()]
+            print(f"complete {side} round {r}: wall {t['wall_s']:.1f} s cpu {t['cpu_s']:.1f} s load {t['load']}", flush=True)
+            if side not in meshes and "ours" in names:
+                from pipeline.io import read_ply
+
+                m = read_ply(out / "ours" / "complete.ply")
+                meshes[side] = (np.asarray(m.V, np.float64), np.asarray(m.F, np.int64))
+            keep = best.setdefault(side, {"wall_s": np.inf, "cpu_s": np.inf})
+            keep["wall_s"], keep["cpu_s"] = min(keep["wall_s"], t["wall_s"]), min(keep["cpu_s"], t["cpu_s"])
+            keep["peak_mb"] = t["peak_mb"]
+            shutil.rmtree(out, ignore_errors=True)
+    if "base" not in best or "new" not in best:
+        return []
+    acc = mesh_difference(meshes.get("base"), meshes.get("new"))
+    case = f"complete {person} ({names}{', previews' if preview == '1' else ''}), stage defaults"
+    return [{"case": case, "stage": "wall", "base_s": best["base"]["wall_s"], "new_s": best["new"]["wall_s"],
+             "ratio": best["base"]["wall_s"] / best["new"]["wall_s"], **acc},
+            {"case": case, "stage": "cpu", "base_s": best["base"]["cpu_s"], "new_s": best["new"]["cpu_s"],
+             "ratio": best["base"]["cpu_s"] / best["new"]["cpu_s"], "base_peak_mb": best["base"]["peak_mb"],
+             "new_peak_mb": best["new"]["peak_mb"], **acc}]
+
+
 def part_memory(tree: Path, person: str, sizes: list[int], tmp: Path, timeout: float) -> tuple[list, dict]:
     peaks: dict[str, dict[int, float]] = {}
     pixels = {}
@@ -288,6 +358,7 @@ def main() -> None:
     ap.add_argument("--person-repeat", type=int, default=2)
     ap.add_argument("--jobs", type=int, default=2)
     ap.add_argument("--person", default="p00_skirt")
+    ap.add_argument("--complete-variants", default="ours", help="the complete part's variants ('all': every one, previews)")
     ap.add_argument("--sizes", default="256,512,1024")
     ap.add_argument("--timeout", type=float, default=3600.0)
     ap.add_argument("--name", default="pipeline")
@@ -318,6 +389,12 @@ def main() -> None:
             print_table(r, ("case", "stage", "base_s", "new_s", "ratio", "chamfer_vs_base_cm", "max_move_cm"),
                         title=f"one person, image -> completed mesh (ours only, no evaluation, no previews), 512^2, "
                               f"best of {args.person_repeat}")
+        if "complete" in parts:
+            r = part_complete(trees, args.person, args.complete_variants, args.person_repeat, tmp, args.timeout)
+            rec += r
+            print_table(r, ("case", "stage", "base_s", "new_s", "ratio", "chamfer_vs_base_cm", "max_move_cm",
+                            "base_peak_mb", "new_peak_mb"),
+                        title=f"the complete stage alone, best of {args.person_repeat}, one BLAS thread")
         if "memory" in parts:
             sizes = [int(s) for s in args.sizes.split(",")]
             r, info = part_memory(trees["new"], args.person, sizes, tmp, args.timeout)
