@@ -19,7 +19,8 @@ For each setting the pipeline runs once (``python -m pipeline run``; every varia
 pictures) into its own report folder;
 the scores come from each sample's ``evaluate/metrics.json`` (the evaluation protocol, DESIGN
 §4) and the surface checks from its ``interpolate.json`` and ``complete.json`` (pymeshlab's
-self-intersecting faces, watertightness, components, genus), all found with ``pipeline show``.
+self-intersecting faces, watertightness, components, genus), found through the evaluation's
+``meta.json`` (the keys of its inputs), not by recomputing keys from the code.
 
     .venv/bin/python -m bench.fidelity [--settings render network noprior] [-j 2] [--cache DIR]
 
@@ -87,13 +88,22 @@ def pipeline_args(dataset: str, sets: list[str], variants: str, jobs: int, cache
     return args
 
 
-def listed_samples(stdout: str) -> list[str]:
-    """The sample names of ``pipeline run``'s closing listing (``  NAME<TAB>PATH`` lines after
-    ``outputs (...)``)."""
+def listed_samples(stdout: str) -> dict[str, str]:
+    """``{sample: artifact folder}`` from ``pipeline run``'s closing listing (``  NAME<TAB>PATH``
+    lines after ``outputs (...)``; the folder of the last stage, here ``evaluate``)."""
     if "\noutputs (" not in "\n" + stdout:
-        return []
+        return {}
     listed = ("\n" + stdout).split("\noutputs (", 1)[1].splitlines()[1:]
-    return [ln.strip().split("\t", 1)[0] for ln in listed if ln.startswith("  ") and "\t" in ln]
+    pairs = [ln.strip().split("\t", 1) for ln in listed if ln.startswith("  ") and "\t" in ln]
+    return {name: path.strip() for name, path in pairs}
+
+
+def upstream_dirs(evaluate_dir: Path) -> dict[str, Path]:
+    """The artifact folder of every stage an evaluation read, from its ``meta.json`` (the input
+    keys it was built from), so that the files are found even if the code changed since."""
+    meta = json.loads((evaluate_dir / "meta.json").read_text())
+    cache = evaluate_dir.parent.parent
+    return {st: cache / st / key for st, key in meta["key_parts"]["inputs"].items()}
 
 
 def run_setting(dataset: str, sets: list[str], variants: str, jobs: int, reports: Path,
@@ -106,43 +116,42 @@ def run_setting(dataset: str, sets: list[str], variants: str, jobs: int, reports
     seconds = time.perf_counter() - t
     if proc.returncode != 0:
         raise SystemExit(f"pipeline run failed (exit {proc.returncode}):\n{proc.stdout[-3000:]}\n{proc.stderr[-3000:]}")
-    # the samples from the run's own listing ("  NAME<TAB>PATH" under "outputs (...)"); their scores
-    # from each evaluate/metrics.json (the report's summary.csv is not written for an --only run)
-    samples = listed_samples(proc.stdout)
-    if not samples:
+    listed = listed_samples(proc.stdout)
+    if not listed:
         raise SystemExit(f"no samples listed by the pipeline run:\n{proc.stdout[-2000:]}")
+    scores, surfaces = read_samples(listed)
+    return scores, surfaces, seconds
+
+
+def read_samples(listed: dict[str, str]) -> tuple[dict, dict]:
+    """Scores (each ``evaluate/metrics.json``) and surface checks (``interpolate.json``,
+    ``complete.json``, ``stitch.json`` of the same run) of the listed samples."""
     scores: dict = {}
-    shown = {}
-    for sample in samples:
-        opts = base[1:base.index("--only")] if "--only" in base else base[1:]
-        show = subprocess.run([sys.executable, "-m", "pipeline", "show", base[0], sample, *opts], cwd=ROOT,
-                              capture_output=True, text=True)
-        shown[sample] = dict(line.split("\t", 1) for line in show.stdout.splitlines() if "\t" in line)
-        mpath = shown[sample].get("evaluate/metrics.json")
-        if mpath is None:
-            raise SystemExit(f"{sample}: no evaluate/metrics.json in `pipeline show`:\n{show.stdout[-2000:]}")
-        for v, e in json.loads(Path(mpath).read_text())["variants"].items():
-            scores.setdefault(v, {})[sample] = {m: float(e[m]) for m in METRICS}
     surfaces = {}
-    for sample in samples:
-        paths = shown[sample]
+    for sample, folder in listed.items():
+        ev = Path(folder)
+        if not (ev / "metrics.json").is_file():
+            raise SystemExit(f"{sample}: no metrics.json in {ev}")
+        for v, e in json.loads((ev / "metrics.json").read_text())["variants"].items():
+            scores.setdefault(v, {})[sample] = {m: float(e[m]) for m in METRICS}
+        dirs = upstream_dirs(ev)
         entry = {}
-        if "interpolate/interpolate.json" in paths:
-            js = json.loads(Path(paths["interpolate/interpolate.json"]).read_text())
+        if (dirs.get("interpolate", ev) / "interpolate.json").is_file():
+            js = json.loads((dirs["interpolate"] / "interpolate.json").read_text())
             entry["interpolated"] = dict(js.get("surface", {}), rows_max=js.get("rows"),
-                                         rows_capped=js.get("rows_capped"),
+                                         rows_capped=js.get("rows_capped"), handles=js.get("handles"),
                                          strip_fraction=js.get("interpolated_vertices", 0) / max(js.get("vertices", 1), 1))
-        if "complete/complete.json" in paths:
-            js = json.loads(Path(paths["complete/complete.json"]).read_text())
+        if (dirs.get("complete", ev) / "complete.json").is_file():
+            js = json.loads((dirs["complete"] / "complete.json").read_text())
             for v, e in js.get("variants", {}).items():
                 entry[v] = dict(e.get("surface", {}), reset=e.get("reset"))
-        if "stitch/stitch.json" in paths:
-            js = json.loads(Path(paths["stitch/stitch.json"]).read_text())
+        if (dirs.get("stitch", ev) / "stitch.json").is_file():
+            js = json.loads((dirs["stitch"] / "stitch.json").read_text())
             a = js.get("anchor", {})
             entry["stitch"] = {"rule": a.get("rule"), "regions_front": a.get("regions_front"),
                                "regions_back": a.get("regions_back"), "prior": a.get("prior")}
         surfaces[sample] = entry
-    return scores, surfaces, seconds
+    return scores, surfaces
 
 
 def summarise(setting: str, scores: dict, surfaces: dict) -> list[dict]:

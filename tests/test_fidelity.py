@@ -260,7 +260,7 @@ def test_fidelity_bench_reads_the_run_listing_and_pairs_front_and_side():
     from bench.fidelity import frontal_and_side, listed_samples
 
     out = "ran 3 task(s)\n\noutputs (evaluate of each sample; ...):\n  p00\t/c/evaluate/a\n  p 01\t/c/evaluate/b\n"
-    assert listed_samples(out) == ["p00", "p 01"] and listed_samples("nothing ran") == []
+    assert listed_samples(out) == {"p00": "/c/evaluate/a", "p 01": "/c/evaluate/b"} and listed_samples("nothing ran") == {}
     rows = [{"case": c, "sample": s, "ours_chamfer_cm": v, "poisson_chamfer_cm": v + d, "genus": 0}
             for c, s, v, d in (("render", "a", 1.0, 0.5), ("render", "b", 2.0, 0.5), ("side", "a", 3.0, -1.0),
                                ("side", "b", 5.0, 1.0), ("noprior", "a", 9.0, 0.0))]
