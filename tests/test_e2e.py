@@ -86,4 +86,4 @@ def test_pipeline_end_to_end_on_one_person(tmp_path):
              "--set", "normals.resolution=96")
     would = [ln.split()[2] for ln in r.stdout.splitlines() if ln.startswith("would run")]
     assert would and not any(w.startswith("prepare/") for w in would)
-    assert [w.split("/")[0] for w in would] == stages[1:]
+    assert [w.split("/")[0] for w in would] == stages[stages.index("normals"):]   # not prepare, not body
