@@ -23,11 +23,43 @@ stages:
     - stages/common/render.py
     - stages/prepare/__init__.py
     - stages/prepare/checks.py
+    - stages/prepare/icon_body.py
     - stages/prepare/stage.py
     params:
     - prepare
     outs:
     - dvc/prepare.json:
+        cache: false
+  body:
+    cmd: ${python} -m pipeline run "${dataset}" --until body && ${python} -m pipeline manifest "${dataset}" body dvc/body.json
+    deps:
+    - data/__init__.py
+    - data/synthetic/__init__.py
+    - data/synthetic/garments.py
+    - data/synthetic/generate.py
+    - pipeline/__init__.py
+    - pipeline/camera.py
+    - pipeline/errors.py
+    - pipeline/io.py
+    - pipeline/stage.py
+    - stages/__init__.py
+    - stages/body/__init__.py
+    - stages/body/detect.py
+    - stages/body/export_model.py
+    - stages/body/fit.py
+    - stages/body/model.py
+    - stages/body/stage.py
+    - stages/body/weights/README.md
+    - stages/body/weights/body_model.npz
+    - stages/common/__init__.py
+    - stages/common/meshcheck.py
+    - stages/common/native.py
+    - stages/common/render.py
+    - dvc/prepare.json
+    params:
+    - body
+    outs:
+    - dvc/body.json:
         cache: false
   normals:
     cmd: ${python} -m pipeline run "${dataset}" --until normals && ${python} -m pipeline manifest "${dataset}" normals dvc/normals.json
@@ -60,6 +92,7 @@ stages:
     - stages/normals/weights/README.md
     - stages/normals/weights/normals_256.pt
     - dvc/prepare.json
+    - dvc/body.json
     params:
     - normals
     outs:
@@ -107,6 +140,7 @@ stages:
     - stages/stitch/__init__.py
     - stages/stitch/align.py
     - stages/stitch/grid_mesh.py
+    - stages/stitch/keysets.py
     - stages/stitch/offsets.py
     - stages/stitch/regions.py
     - stages/stitch/stage.py
@@ -131,11 +165,13 @@ stages:
     - stages/common/preview.py
     - stages/interpolate/__init__.py
     - stages/interpolate/bridge.py
+    - stages/interpolate/handles.py
     - stages/interpolate/quality.py
     - stages/interpolate/stage.py
     - stages/interpolate/strip.py
     - stages/stitch/__init__.py
     - stages/stitch/grid_mesh.py
+    - stages/stitch/keysets.py
     - dvc/stitch.json
     params:
     - interpolate
@@ -158,8 +194,10 @@ stages:
     - stages/common/render.py
     - stages/complete/__init__.py
     - stages/complete/editing.py
+    - stages/complete/factor.py
     - stages/complete/harmonics.py
     - stages/complete/laplacian.py
+    - stages/complete/lu_solve.c
     - stages/complete/poisson.py
     - stages/complete/stage.py
     - stages/complete/synthetic.py

@@ -6,12 +6,36 @@ prepare:
   projection: orthographic
   margin: 0.05
   fov_deg: 30.0
+body:
+  min_height_px: 64
+  seen_visibility: 0.5
+  mask_threshold: 0.5
+  detect_confidence: 0.5
+  max_people: 3
+  iters_global: 60
+  iters_pose: 140
+  iters_shape: 80
+  lr: 0.03
+  w_keypoints: 1.0
+  w_world: 0.5
+  w_inside: 1.0
+  w_coverage: 0.0
+  w_pose_prior: 0.05
+  w_joint_limits: 5.0
+  w_shape_prior: 0.02
+  w_upright: 1.0
+  robust_sigma: 0.01
+  coverage_trunc: 0.03
+  min_visibility: 0.3
+  silhouette_vertices: 1500
+  coverage_pixels: 800
 normals:
   source: network
   resolution: 512
   checkpoint: ''
   network_size: 0
   smooth_normals: true
+  mirror: true
 depth:
   k: 2.0
   max_iter: 100
@@ -47,6 +71,8 @@ interpolate:
   rim: 0.45
   pinch_shift: 0.2
   tent: 0.2
+  fill_holes: 4
+  cut_handles: true
   self_intersections: true
   preview: true
 complete:
@@ -59,12 +85,12 @@ complete:
   mode: fast
   band: 200
   fast_rel_width: 0.1
-  fast_damping: jackson
+  fast_damping: lanczos
   rows: p
   bulge_threshold: 0.5
   bulge_fix: plane
   bulge_cap: 1.0
-  poisson_depth: 10
+  poisson_depth: 9
   poisson_trim: 0.0
   poisson_scale: 1.5
   edit_tears: false
