@@ -12,6 +12,7 @@ body:
   mask_threshold: 0.5
   detect_confidence: 0.5
   max_people: 3
+  missing: fit
   iters_global: 60
   iters_pose: 140
   iters_shape: 80

@@ -149,6 +149,43 @@ def test_given_body_is_passed_through(tmp_path, monkeypatch):
     assert ov.shape == img.shape and (ov[32, 24] != img[32, 24]).any() and (ov[3, 3] == img[3, 3]).all()
 
 
+def test_given_body_without_a_mask_gets_the_detectors_mask(tmp_path, monkeypatch):
+    """ICON's crop (no alpha) with its _smpl.obj: the body is theirs, the mask the detector's."""
+    H, W = 200, 120
+    prob = _person_mask(H, W).astype(np.float32)
+    fake = _fake_detector(monkeypatch, _detection(_standing(H, W), prob=prob))
+    prep = _prep_folder(tmp_path / "prep", np.full((H, W, 3), 100, np.uint8), body=True)
+    out = _run_body(prep, tmp_path / "out")
+    info = read_json(out / "body.json")
+    assert info["source"] == "given" and info["mask"] == "detected" and not fake.calls
+    assert np.array_equal(read_mask(out / "mask.png"), _person_mask(H, W))
+    assert (out / "body.ply").read_bytes() == (prep / "body.ply").read_bytes()
+    assert (out / "overlay.png").is_file()
+    monkeypatch.setitem(sys.modules, "mediapipe", None)      # no detector: the error says what to give
+    monkeypatch.setattr(B, "detect_person", D.detect_person)
+    with pytest.raises(InputError, match="came with a body but no mask") as e:
+        _run_body(prep, tmp_path / "out2")
+    assert "make body-extra" in str(e.value)
+
+
+def test_missing_none_goes_on_without_a_body(tmp_path, monkeypatch):
+    """body.missing=none: the no-prior ablation; a masked sample is not detected at all, a plain
+    photo gets the detector's mask and still no body."""
+    H, W = 200, 120
+    params = B.BodyParams(missing="none")
+    prep = _prep_folder(tmp_path / "prep", np.full((H, W, 3), 100, np.uint8), mask=_person_mask(H, W))
+    monkeypatch.setattr(B, "detect_person", lambda *a, **k: pytest.fail("a given mask needs no detection"))
+    out = _run_body(prep, tmp_path / "out", params)
+    assert read_json(out / "body.json")["source"] == "none" and not (out / "body.ply").exists()
+    fake = _fake_detector(monkeypatch, _detection(_standing(H, W), prob=_person_mask(H, W).astype(np.float32)))
+    prep2 = _prep_folder(tmp_path / "prep2", np.full((H, W, 3), 100, np.uint8))
+    out2 = _run_body(prep2, tmp_path / "out2", params)
+    assert read_json(out2 / "body.json")["source"] == "none" and not (out2 / "body.ply").exists()
+    assert np.array_equal(read_mask(out2 / "mask.png"), _person_mask(H, W)) and not fake.calls
+    with pytest.raises(ValueError, match="body.missing"):
+        B.BodyParams(missing="maybe")
+
+
 # --------------------------------------------------------------------------- mediapipe missing
 def test_without_mediapipe_a_plain_photo_names_the_install_command(tmp_path, monkeypatch):
     monkeypatch.setitem(sys.modules, "mediapipe", None)     # `import mediapipe` raises ImportError

@@ -3,7 +3,12 @@
 ::
 
     prepare/body.ply given  --copy-->  body.ply, body.json {"source": "given"}
-                            (+ overlay.png for a photo: the given body drawn over it)
+                            (+ overlay.png for a photo: the given body drawn over it; a photo
+                            with a body but no mask, e.g. ICON's crop and its _smpl.obj, gets
+                            the detector's mask.png)
+    body.missing=none       a sample without a body goes on without one (body.json
+                            {"source": "none"}; a plain photo still gets the detector's mask):
+                            the no-body-prior ablation
 
     otherwise:
     prepare/image.png --detect_person (mediapipe)--> 33 landmarks, world landmarks, mask probability
@@ -38,6 +43,7 @@ import time
 import typing
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Literal
 
 import numpy as np
 
@@ -66,8 +72,13 @@ class DetectParams:
     mask_threshold: float = 0.5    # person where the mask probability is above even odds
     detect_confidence: float = 0.5  # mediapipe's min_detection_confidence, its default
     max_people: int = 3            # detection passes (detect.detect_people): enough to tell one person from several
+    # A sample that came without a body: "fit" one (the system), or "none": go on without a body
+    # prior (the no-prior ablation of bench/fidelity.py; the network normals then refuse it).
+    missing: Literal["fit", "none"] = "fit"
 
     def __post_init__(self) -> None:
+        if self.missing not in ("fit", "none"):
+            raise ValueError(f"body.missing must be 'fit' or 'none', got {self.missing!r}")
         for name in ("min_height_px", "max_people"):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int) or v < 1:
@@ -199,8 +210,44 @@ def _given_overlay(prep: Path, out: Path) -> None:
     cam = Camera.load(prep / "camera.json")
     body = read_ply(out / "body.ply")
     r = Renderer(body.V, body.F).render(cam)
-    write_png(out / "overlay.png", draw_overlay(image, read_mask(prep / "mask.png"), r.mask, r.normal_front[..., 2],
-                                                None, None))
+    mask = read_mask(out / "mask.png" if (out / "mask.png").is_file() else prep / "mask.png")
+    write_png(out / "overlay.png", draw_overlay(image, mask, r.mask, r.normal_front[..., 2], None, None))
+
+
+def _detect(image: np.ndarray, given: np.ndarray | None, dp, source_image: Path, warnings: list[str]):
+    """(detection, mask, where the mask came from) for the stage: one pass under a given mask,
+    else :func:`detect.detect_people` and the largest person (several: a warning each)."""
+    H, W = image.shape[:2]
+    if given is not None:   # the given mask says who the person is: one pass
+        det, people = detect_person(image, min_confidence=dp.detect_confidence), []
+    else:
+        people = detect_people(image, max_people=dp.max_people, min_confidence=dp.detect_confidence,
+                               threshold=dp.mask_threshold, min_visibility=dp.seen_visibility,
+                               detector=detect_person)
+        people.sort(key=lambda p: -int(p[1].mask.sum()))          # the largest first
+        det = people[0][0] if people else None
+    if det is None:
+        raise InputError(source_image, f"no person found: mediapipe's pose model sees no one in this {W}x{H} image "
+                                       f"(expected one person, whole or mostly in the frame, at least "
+                                       f"{dp.min_height_px} px tall)")
+    if given is not None:
+        return det, given, "given"
+    if det.probability is None:
+        raise InputError(source_image, "mediapipe returned no segmentation mask (expected one with "
+                                       "enable_segmentation=True)")
+    choice = people[0][1]
+    if not choice.mask.any():
+        raise InputError(source_image, f"the person mask is empty: no pixel has a probability above "
+                                       f"body.mask_threshold={dp.mask_threshold}")
+    if choice.regions > 1:
+        _log(f"the person mask has {choice.regions} separate regions (several people?): kept the one with "
+             f"the landmarks ({int(choice.mask.sum())} px), dropped {choice.dropped_px} px; mediapipe's pose model "
+             f"follows one person", warnings)
+    if len(people) > 1:
+        areas = ", ".join(str(int(c.mask.sum())) for _, c in people)
+        _log(f"{len(people)} people found (mask areas {areas} px): fitted the largest; the others are left "
+             f"out of the mask and the reconstruction", warnings)
+    return det, choice.mask, "detected"
 
 
 @stage(name="body", after=("prepare",), params=BodyParams,
@@ -208,30 +255,37 @@ def _given_overlay(prep: Path, out: Path) -> None:
 def run(inputs: Inputs, params, out: Path) -> None:
     """The body prior: prepare's body.ply passed through, or a body-model fit to the detected person."""
     prep = inputs["prepare"]
-    if (prep / "body.ply").is_file():
-        shutil.copyfile(prep / "body.ply", out / "body.ply")
-        write_json(out / "body.json", {"source": "given", "warnings": []})
-        if not (prep / "gt.ply").is_file() and (prep / "mask.png").is_file():   # a photo: show how it lies
-            _given_overlay(prep, out)
-        return
     dp = params.detect if hasattr(params, "detect") else params
     source_image = Path(inputs.sample.files.get("image", prep / "image.png"))
+    has_mask = mask_given(prep)
+    photo = not (prep / "gt.ply").is_file()
+    warnings: list[str] = []
+    if (prep / "body.ply").is_file():
+        shutil.copyfile(prep / "body.ply", out / "body.ply")
+        info = {"source": "given", "warnings": warnings}
+        if not has_mask and photo:   # e.g. ICON's crop (no alpha) with its _smpl.obj: the detector gives the mask
+            image = read_png(prep / "image.png")[..., :3]
+            try:
+                _, mask, info["mask"] = _detect(image, None, dp, source_image, warnings)
+            except DetectorMissing as exc:
+                raise InputError(source_image, f"this photo came with a body but no mask (no NAME_mask.png, no "
+                                               f"alpha): give one, or install person detection: {exc}") from None
+            write_mask(out / "mask.png", mask)
+        write_json(out / "body.json", info)
+        if photo and (has_mask or (out / "mask.png").is_file()):   # a photo: show how it lies
+            _given_overlay(prep, out)
+        return
     image = read_png(prep / "image.png")[..., :3]
     H, W = image.shape[:2]
     cam = Camera.load(prep / "camera.json")
-    given = read_mask(prep / "mask.png") if mask_given(prep) else None
-    warnings: list[str] = []
+    given = read_mask(prep / "mask.png") if has_mask else None
+    if dp.missing == "none" and given is not None:
+        write_json(out / "body.json", {"source": "none", "mask": "given", "reason": "body.missing=none",
+                                       "warnings": warnings})
+        return
     t0 = time.perf_counter()
     try:
-        if given is not None:   # the given mask says who the person is: one pass
-            det = detect_person(image, min_confidence=dp.detect_confidence)
-            people = []
-        else:
-            people = detect_people(image, max_people=dp.max_people, min_confidence=dp.detect_confidence,
-                                   threshold=dp.mask_threshold, min_visibility=dp.seen_visibility,
-                                   detector=detect_person)
-            people.sort(key=lambda p: -int(p[1].mask.sum()))          # the largest first
-            det = people[0][0] if people else None
+        det, mask, mask_from = _detect(image, given, dp, source_image, warnings)
     except DetectorMissing as exc:
         if given is None:
             raise InputError(source_image, f"a plain photo (no mask, no body) needs person detection: {exc}") from None
@@ -240,30 +294,12 @@ def run(inputs: Inputs, params, out: Path) -> None:
                                        "install": INSTALL_COMMAND, "warnings": warnings})
         return
     detect_s = time.perf_counter() - t0
-    if det is None:
-        raise InputError(source_image, f"no person found: mediapipe's pose model sees no one in this {W}x{H} image "
-                                       f"(expected one person, whole or mostly in the frame, at least "
-                                       f"{dp.min_height_px} px tall)")
+    if dp.missing == "none":   # a plain photo under body.missing=none: the mask only
+        write_mask(out / "mask.png", mask)
+        write_json(out / "body.json", {"source": "none", "mask": mask_from, "reason": "body.missing=none",
+                                       "warnings": warnings})
+        return
     ok = seen(det.keypoints, det.visibility, (H, W), dp.seen_visibility)
-    if given is not None:
-        mask, mask_from = given, "given"
-    else:
-        if det.probability is None:
-            raise InputError(source_image, "mediapipe returned no segmentation mask (expected one with "
-                                           "enable_segmentation=True)")
-        choice = people[0][1]
-        mask, mask_from = choice.mask, "detected"
-        if not mask.any():
-            raise InputError(source_image, f"the person mask is empty: no pixel has a probability above "
-                                           f"body.mask_threshold={dp.mask_threshold}")
-        if choice.regions > 1:
-            _log(f"the person mask has {choice.regions} separate regions (several people?): kept the one with "
-                 f"the landmarks ({int(mask.sum())} px), dropped {choice.dropped_px} px; mediapipe's pose model "
-                 f"follows one person", warnings)
-        if len(people) > 1:
-            areas = ", ".join(str(int(c.mask.sum())) for _, c in people)
-            _log(f"{len(people)} people found (mask areas {areas} px): fitted the largest; the others are left "
-                 f"out of the mask and the reconstruction", warnings)
     fr = framing(det.keypoints, det.visibility, mask, min_height_px=dp.min_height_px,
                  min_visibility=dp.seen_visibility)
     if fr.error:
