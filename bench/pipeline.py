@@ -56,7 +56,7 @@ from bench.common import print_table, write_results
 ROOT = Path(__file__).resolve().parents[1]
 # the commit before the first speed-up commit of issue 15 (53750df: evaluate kernels)
 DEFAULT_BASE = "53750df~1"
-STAGES = ("prepare", "normals", "depth", "stitch", "interpolate", "complete", "evaluate")
+STAGES = ("prepare", "body", "normals", "depth", "stitch", "interpolate", "complete", "evaluate")  # a base without a stage: no row
 PYTHON = str(ROOT / ".venv" / "bin" / "python") if (ROOT / ".venv" / "bin" / "python").is_file() else sys.executable
 
 
