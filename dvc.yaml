@@ -33,10 +33,6 @@ stages:
   body:
     cmd: ${python} -m pipeline run "${dataset}" --until body && ${python} -m pipeline manifest "${dataset}" body dvc/body.json
     deps:
-    - data/__init__.py
-    - data/synthetic/__init__.py
-    - data/synthetic/garments.py
-    - data/synthetic/generate.py
     - pipeline/__init__.py
     - pipeline/camera.py
     - pipeline/errors.py
@@ -45,7 +41,6 @@ stages:
     - stages/__init__.py
     - stages/body/__init__.py
     - stages/body/detect.py
-    - stages/body/export_model.py
     - stages/body/fit.py
     - stages/body/model.py
     - stages/body/stage.py

@@ -94,7 +94,7 @@ def main() -> None:
     ap.add_argument("--name", default="body", help="results file bench/results/<name>.json")
     args = ap.parse_args()
 
-    from stages.body.export_model import COCO_TO_BLAZEPOSE
+    from data.export_body_model import COCO_TO_BLAZEPOSE
     from stages.body.fit import BodyFitParams, fit_body
     from stages.body.model import BLAZEPOSE, load_model
     from stages.common.render import Renderer, shade

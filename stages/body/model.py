@@ -1,6 +1,6 @@
 """The compact body model: a linear-blend-skinning body with a linear shape basis.
 
-Derived once from the anny body model by :mod:`stages.body.export_model` and committed as
+Derived once from the anny body model by :mod:`data.export_body_model` and committed as
 ``stages/body/weights/body_model.npz`` (see the README card there), so nothing at run time
 needs anny. The model lives in anny's frame: metres, +Z up, facing -Y, the body's left side
 at +X, origin at the pelvis.
@@ -115,7 +115,7 @@ def load_model(path: str | Path = WEIGHTS) -> BodyModel:
     path = Path(path)
     if not path.is_file():
         raise InputError(path, "the body model file is missing (regenerate it with "
-                               "`python -m stages.body.export_model`, which needs anny)")
+                               "`python -m data.export_body_model`, which needs anny)")
     try:
         with np.load(path, allow_pickle=False) as z:
             data = {k: z[k] for k in z.files}

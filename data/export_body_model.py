@@ -1,6 +1,6 @@
 """Derive the compact body model from anny (a tool run once by hand; needs the ``anny`` package).
 
-    .venv/bin/python -m stages.body.export_model            # writes stages/body/weights/body_model.npz
+    .venv/bin/python -m data.export_body_model            # writes stages/body/weights/body_model.npz
                                                              # and prints the verification table
 
 What it does:
@@ -32,10 +32,10 @@ from pathlib import Path
 
 import numpy as np
 
-from .model import BLAZEPOSE, BONES, PARENTS, load_model, pose_reference
+from stages.body.model import BLAZEPOSE, BONES, PARENTS, load_model, pose_reference
 
-ROOT = Path(__file__).resolve().parents[2]
-OUT = Path(__file__).resolve().parent / "weights"
+ROOT = Path(__file__).resolve().parents[1]
+OUT = ROOT / "stages" / "body" / "weights"
 N_SAMPLES = 400      # phenotype samples for the PCA; the error curve is flat beyond ~300
 N_SHAPE = 10         # shape coefficients; 10 keep the PCA residual near 1 mm (see the card)
 SEED = 16
@@ -277,7 +277,7 @@ def write_card(r: dict) -> None:
     lines = [
         "# body_model.npz: a compact linear-blend-skinning body derived from anny",
         "",
-        "Made by `python -m stages.body.export_model` (needs the `anny` package, 0.6.2, and its cache);",
+        "Made by `python -m data.export_body_model` (needs the `anny` package, 0.6.2, and its cache);",
         "loaded by `stages.body.model.load_model`. Everything is in anny's frame: metres, +Z up, facing -Y,",
         "the body's left at +X, origin at the pelvis.",
         "",
