@@ -345,9 +345,13 @@ def test_cut_false_handles_only_through_torn_triangles():
     vv, uu = np.divmod(T, 20)
     v, u = vv.mean(axis=1), uu.mean(axis=1)           # triangle centroids, pixel rows and columns
     radial = (np.abs(v - 9.5) < 1.0) & (u > 11)       # a band of torn triangles from hole to outside
-    keep, st, _ = cut_false_handles(T, radial)
+    keep, st, _ = cut_false_handles(T, radial, widen=False)
     assert st["holes"] == 1 and st["cut"] == 1 and st["kept"] == 0
     assert 0 < (~keep).sum() <= radial.sum() and not (~keep & ~radial).any()
+    wide, st, _ = cut_false_handles(T, radial)        # plus every triangle on a corner of the chain
+    assert st["cut"] == 1 and st["removed_faces"] == (~wide).sum() > (~keep).sum() and not (wide & ~keep).any()
+    cut_pix = np.unique(T[~keep])
+    assert not np.isin(T[wide], cut_pix).any()        # the two sides share no pixel
     ring = (np.abs(v - 9.5) > 5.5) | (np.abs(u - 9.5) > 5.5)   # torn triangles only near the outside
     keep, st, _ = cut_false_handles(T, ring & ~((np.abs(v - 9.5) > 6.5) | (np.abs(u - 9.5) > 6.5)))
     assert st == {"holes": 1, "cut": 0, "kept": 1, "removed_faces": 0} and keep.all()

@@ -152,7 +152,7 @@ def _shortest_chain(Tc: np.ndarray, torn: np.ndarray, loop: np.ndarray, hole: in
     return None
 
 
-def cut_false_handles(T: np.ndarray, torn: np.ndarray, max_cuts: int = 64):
+def cut_false_handles(T: np.ndarray, torn: np.ndarray, max_cuts: int = 64, widen: bool = True):
     """Remove, for each hole of ``T`` reachable through torn triangles, the shortest chain of
     them that joins it to another boundary loop (module docstring).
 
@@ -162,6 +162,10 @@ def cut_false_handles(T: np.ndarray, torn: np.ndarray, max_cuts: int = 64):
     torn : (m,) bool      triangles missing on the front or the back of holed.ply (a depth
                           discontinuity or a boundary between two regions)
     max_cuts : int        safety bound on the number of chains removed
+    widen : bool          also remove the triangles that touch the chain's corners (a cut one
+                          triangle wide leaves the two sides on shared, pinch-split pixels,
+                          where their long strip columns crossed: 416 faces on p01 seen from
+                          the side)
 
     Returns
     -------
@@ -209,12 +213,18 @@ def cut_false_handles(T: np.ndarray, torn: np.ndarray, max_cuts: int = 64):
         name, faces = found
         trial = keep.copy()
         trial[faces] = False
+        if widen:
+            # and every kept triangle on a corner of the chain: the two sides of the cut then share
+            # no vertex, so their strip walls stand a pixel apart, not on one (pinch-split) pixel
+            on = np.zeros(int(T.max()) + 1, bool)
+            on[T[faces].ravel()] = True
+            trial &= ~on[T].any(axis=1)
         nxt = state(trial)
         if nxt[4] > npieces:                          # through a pinch after all: undo
             refused.add(name)
             continue
+        removed += int(keep.sum() - trial.sum())
         keep, cur = trial, nxt
-        removed += len(faces)
         cuts += 1
     left = int(cur[3].sum())
     return keep, {"holes": holes0, "cut": holes0 - left, "kept": left, "removed_faces": removed}, cur[:2]
