@@ -64,15 +64,23 @@ class Toy:
                               timeout=300)
 
     def start(self, *args: str, sleep: float = 0.0) -> subprocess.Popen:
-        """The CLI in its own process group (its pid is the group id), as a shell job would be."""
+        """The CLI in its own process group (its pid is the group id), as a shell job would be,
+        with the default signal dispositions a terminal gives it (under ``nohup`` or a CI runner
+        the tests themselves may have inherited SIGINT ignored, which a child would keep)."""
         return subprocess.Popen(self.argv(*args), cwd=ROOT, env=self.env(sleep), stdout=subprocess.PIPE,
-                                stderr=subprocess.PIPE, text=True, start_new_session=True)
+                                stderr=subprocess.PIPE, text=True, start_new_session=True,
+                                preexec_fn=_default_signals)
 
     def stale(self, *sets: str) -> list[str]:
         """Task ids ``run --dry-run`` would run."""
         r = self.run("run", self.spec, "--dry-run", *sets)
         assert r.returncode == 0, r.stderr
         return [ln.split()[2] for ln in r.stdout.splitlines() if ln.startswith("would run ")]
+
+
+def _default_signals() -> None:
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, signal.SIG_DFL)
 
 
 def visible(cache: Path) -> dict[tuple[str, str], Path]:
@@ -503,6 +511,7 @@ def test_a_worker_deaf_to_sigterm_is_killed_after_the_grace_time_and_its_folder_
     from pipeline import executor
 
     monkeypatch.setattr(executor, "GRACE_S", 0.2)
+    before = signal.getsignal(signal.SIGINT)   # default_int_handler, or SIG_IGN under nohup
     ctx = mp.get_context("fork")
     ready, child_end = ctx.Pipe(duplex=False)
     p = ctx.Process(target=_stubborn, args=(child_end,))
@@ -518,7 +527,7 @@ def test_a_worker_deaf_to_sigterm_is_killed_after_the_grace_time_and_its_folder_
     assert stopped == [task] and task.state == "failed" and task.error == "interrupted"
     assert not p.is_alive() and p.exitcode == -signal.SIGKILL
     assert not tmp.exists()
-    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler  # the caller's handler is back
+    assert signal.getsignal(signal.SIGINT) is before  # the caller's handler is back
 
 
 def test_write_json_that_fails_to_encode_leaves_neither_the_file_nor_a_part_file(tmp_path):
