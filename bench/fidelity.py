@@ -6,8 +6,8 @@ Settings (``--settings``, any of):
 * ``render``   the bundled people, ground-truth normals (``normals.source=render``), body prior;
 * ``network``  the same with the shipped normal network (``normals.source=network``);
 * ``noprior``  the bundled scans without their ``_body`` files (a ``meshes:`` folder of links
-               made here), ground-truth normals: every offset from the silhouette, the region
-               contacts and the camera alone;
+               made here) and no body fitted in their place (``body.missing=none``), ground-truth
+               normals: every offset from the silhouette, the region contacts and the camera alone;
 * ``side``     the bundled people (with their bodies) turned 90 degrees (``--yaw``) about the up
                axis before the front view (a ``meshes:`` folder of links with a ``dataset.json``
                ``{"yaw_deg": 90}``), ground-truth normals: the legs and an arm overlap the body,
@@ -48,7 +48,8 @@ METRICS = ("chamfer_cm", "p2s_cm", "normal")
 SETTINGS = {
     "render": {"dataset": "synthetic", "set": ["normals.source=render"], "variants": "ours,linear,direct,poisson"},
     "network": {"dataset": "synthetic", "set": ["normals.source=network"], "variants": "ours,linear"},
-    "noprior": {"dataset": None, "set": ["normals.source=render"], "variants": "ours,linear"},
+    # body.missing=none: no body fitted by the body stage (issue 16) in place of the missing files
+    "noprior": {"dataset": None, "set": ["normals.source=render", "body.missing=none"], "variants": "ours,linear"},
     "side": {"dataset": None, "set": ["normals.source=render"], "variants": "ours,linear,poisson"},
 }
 
