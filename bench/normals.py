@@ -8,8 +8,11 @@ never trained on by either checkpoint, and the 8 bundled ``synthetic`` people), 
 
     own @ S      the network on views rendered at its training size S with the training
                  framing, run directly (``run_network``): the network's own error
-    stage @ S    the same views through ``predict_normals`` (crop, resample, paste): what the
-                 pipeline loses by its framing; the target is <= 0.3 degrees over ``own @ S``
+    own mirrored @ S  the same, averaged with the prediction of the mirrored view
+                 (``run_network_mirrored``, what the stage runs by default, ``normals.mirror``)
+    stage @ S    the same views through ``predict_normals`` (crop, resample, paste; mirrored):
+                 what the pipeline loses by its framing; the target is <= 0.3 degrees over
+                 ``own mirrored @ S`` (``loss_vs_own_deg``)
     stage @ R    views rendered at the stage's resolution R (default 512) through
                  ``predict_normals``: the number the pipeline sees (includes the resolution loss
                  from S to R, whose floor is ``oracle @ S`` below)
@@ -57,12 +60,13 @@ def _fill(n: np.ndarray, sign: float) -> np.ndarray:
 def score(ck_path: Path, people: list, set_name: str, size_r: int) -> list[dict]:
     """Rows of the table for one checkpoint on one list of people (see the module docstring)."""
     from stages.normals.dataset import NormalDataset
-    from stages.normals.infer import _resize_normals, load_model, predict_normals, run_network
+    from stages.normals.infer import _resize_normals, load_model, predict_normals, run_network, run_network_mirrored
     from stages.normals.losses import angular_error_deg
 
     model, ck = load_model(ck_path, "cpu")
     S = int(ck.meta["size"])
-    acc = {k: ([], []) for k in ("own @ S", "stage @ S", "stage @ R", "oracle @ S", "body prior")}
+    acc = {k: ([], []) for k in ("own @ S", "own mirrored @ S", "stage @ S", "stage @ R", "oracle @ S",
+                                 "body prior")}
     secs = []
     views_s = NormalDataset(people, S).fixed_views(YAWS)
     views_r = NormalDataset(people, size_r).fixed_views(YAWS)
@@ -72,6 +76,9 @@ def score(ck_path: Path, people: list, set_name: str, size_r: int) -> list[dict]
         f, b = run_network(model, vs["input"][None])
         acc["own @ S"][0].append(angular_error_deg(f[0], gfs, ms))
         acc["own @ S"][1].append(angular_error_deg(b[0], gbs, ms))
+        f, b = run_network_mirrored(model, vs["input"][None])
+        acc["own mirrored @ S"][0].append(angular_error_deg(f[0], gfs, ms))
+        acc["own mirrored @ S"][1].append(angular_error_deg(b[0], gbs, ms))
         bf, bb = (np.ascontiguousarray(vs["input"][c:c + 3].transpose(1, 2, 0)) for c in (3, 6))
         pf, pb = predict_normals(vs["image"], ms, bf, bb, str(ck_path))
         acc["stage @ S"][0].append(angular_error_deg(pf, gfs, ms))
@@ -100,7 +107,7 @@ def score(ck_path: Path, people: list, set_name: str, size_r: int) -> list[dict]
                      "front_deg": float(np.mean(fr)), "back_deg": float(np.mean(bk)),
                      "front_median_deg": float(np.median(fr)), "back_median_deg": float(np.median(bk)),
                      "s_per_view": float(np.mean(secs)) if method == "stage @ R" else None})
-    own, stage = rows[0], rows[1]
+    own, stage = rows[1], rows[2]
     stage["loss_vs_own_deg"] = max(stage["front_deg"] - own["front_deg"], stage["back_deg"] - own["back_deg"])
     return rows
 
