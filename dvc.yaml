@@ -228,6 +228,7 @@ stages:
     - stages/evaluate/report.py
     - stages/evaluate/stage.py
     - dvc/prepare.json
+    - dvc/body.json
     - dvc/normals.json
     - dvc/depth.json
     - dvc/stitch.json

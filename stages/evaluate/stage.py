@@ -43,7 +43,7 @@ from pipeline.stage import Inputs, stage
 from . import metrics as M
 
 VARIANTS = ("ours", "linear", "direct", "poisson")
-UPSTREAM = ("prepare", "normals", "depth", "stitch", "interpolate", "complete")
+UPSTREAM = ("prepare", "body", "normals", "depth", "stitch", "interpolate", "complete")
 
 
 @dataclass(frozen=True)
