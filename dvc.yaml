@@ -131,11 +131,11 @@ stages:
     - pipeline/stage.py
     - stages/__init__.py
     - stages/common/__init__.py
+    - stages/common/keysets.py
     - stages/common/preview.py
     - stages/stitch/__init__.py
     - stages/stitch/align.py
     - stages/stitch/grid_mesh.py
-    - stages/stitch/keysets.py
     - stages/stitch/offsets.py
     - stages/stitch/regions.py
     - stages/stitch/stage.py
@@ -157,6 +157,7 @@ stages:
     - pipeline/stage.py
     - stages/__init__.py
     - stages/common/__init__.py
+    - stages/common/keysets.py
     - stages/common/preview.py
     - stages/interpolate/__init__.py
     - stages/interpolate/bridge.py
@@ -166,7 +167,6 @@ stages:
     - stages/interpolate/strip.py
     - stages/stitch/__init__.py
     - stages/stitch/grid_mesh.py
-    - stages/stitch/keysets.py
     - dvc/stitch.json
     params:
     - interpolate
@@ -183,6 +183,7 @@ stages:
     - pipeline/stage.py
     - stages/__init__.py
     - stages/common/__init__.py
+    - stages/common/keysets.py
     - stages/common/meshcheck.py
     - stages/common/native.py
     - stages/common/preview.py

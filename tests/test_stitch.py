@@ -262,7 +262,7 @@ def test_anchor_to_body_recovers_the_free_offset_per_piece():
 
 # --------------------------------------------------------------------------- key sets (issue 15)
 def test_keysets_match_numpy():
-    from stages.stitch.keysets import member, unique_inverse, unique_keys
+    from stages.common.keysets import member, unique_inverse, unique_keys
 
     rng = np.random.default_rng(3)
     for n, hi in ((0, 5), (1, 5), (1000, 50), (5000, 10 ** 12)):

@@ -14,6 +14,7 @@ from __future__ import annotations
 import numpy as np
 import scipy.sparse as sp
 
+from stages.common.keysets import unique_keys
 from stages.common.render import vertex_normals  # noqa: F401  (one implementation, shared)
 
 
@@ -79,17 +80,6 @@ def vertex_adjacency(F: np.ndarray, n: int) -> sp.csr_matrix:
     return A
 
 
-def sorted_unique(a: np.ndarray) -> np.ndarray:
-    """``np.unique`` of a 1-D array (sorted distinct values) by one sort and a mask."""
-    s = np.sort(np.asarray(a).ravel())
-    if len(s) == 0:
-        return s
-    keep = np.empty(len(s), bool)
-    keep[0] = True
-    np.not_equal(s[1:], s[:-1], out=keep[1:])
-    return s[keep]
-
-
 def mean_edge_length(V: np.ndarray, F: np.ndarray) -> float:
     """Mean length of the (unique) edges of a triangle mesh.
 
@@ -99,7 +89,7 @@ def mean_edge_length(V: np.ndarray, F: np.ndarray) -> float:
     F = np.asarray(F, dtype=np.int64)
     E = np.sort(np.concatenate([F[:, [0, 1]], F[:, [1, 2]], F[:, [2, 0]]]), axis=1)
     n = int(max(len(V), int(F.max()) + 1 if len(F) else 0))
-    key = sorted_unique(E[:, 0] * n + E[:, 1])
+    key = unique_keys(E[:, 0] * n + E[:, 1])
     a, b = key // n, key % n
     return float(np.linalg.norm(V[a] - V[b], axis=1).mean())
 

@@ -52,7 +52,7 @@ import numpy as np
 
 from stages.stitch.grid_mesh import grid_faces, small_component_faces
 
-from stages.stitch.keysets import member, unique_inverse, unique_keys
+from stages.common.keysets import member, unique_inverse, unique_keys
 from .handles import cut_false_handles, fill_small_holes
 from .strip import build_strip
 

@@ -34,7 +34,7 @@ from collections import deque
 
 import numpy as np
 
-from stages.stitch.keysets import member, unique_inverse, unique_keys
+from stages.common.keysets import member, unique_inverse, unique_keys
 
 
 def fill_small_holes(mask: np.ndarray, max_pixels: int) -> tuple[np.ndarray, int]:

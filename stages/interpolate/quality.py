@@ -14,6 +14,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from stages.common.keysets import unique_keys
+
 
 def self_intersecting_faces(V: np.ndarray, F: np.ndarray) -> np.ndarray:
     """Faces that intersect another face they share no edge with (pymeshlab's test).
@@ -52,13 +54,6 @@ def component_labels(F: np.ndarray, n: int) -> tuple[int, np.ndarray]:
     return connected_components(g, directed=False)
 
 
-def _distinct(a: np.ndarray) -> np.ndarray:
-    """Sorted distinct values of an int array, by one sort (numpy 2.4's np.unique hashes and
-    took 40x longer on a mesh's 700 k edge keys, issue 15)."""
-    s = np.sort(np.asarray(a).ravel())
-    return s[np.concatenate([[True], s[1:] != s[:-1]])] if len(s) else s
-
-
 def surface_report(V: np.ndarray, F: np.ndarray, intersections: bool = True) -> dict:
     """Counts for a stage's JSON: ``self_intersecting_faces`` (None when not asked for),
     ``watertight`` (every edge in two faces, once in each direction), ``components``,
@@ -70,14 +65,14 @@ def surface_report(V: np.ndarray, F: np.ndarray, intersections: bool = True) -> 
     n = len(V)
     key = directed[:, 0] * n + directed[:, 1]
     rev = directed[:, 1] * n + directed[:, 0]
-    ukey = _distinct(key)
+    ukey = unique_keys(key)
     pos = np.minimum(np.searchsorted(ukey, rev), len(ukey) - 1)
     watertight = bool(len(ukey) == len(key) and np.all(ukey[pos] == rev))
-    used = _distinct(F)
-    ne = len(_distinct(he[:, 0] * n + he[:, 1]))
+    used = unique_keys(F)
+    ne = len(unique_keys(he[:, 0] * n + he[:, 1]))
     euler = int(len(used) - ne + len(F))
     c, lab = component_labels(F, n)
-    comps = int(len(_distinct(lab[used])))
+    comps = int(len(unique_keys(lab[used])))
     return {"self_intersecting_faces": int(self_intersecting_faces(V, F).sum()) if intersections else None,
             "watertight": watertight, "components": comps, "euler": euler,
             "genus": int((2 * comps - euler) // 2)}

@@ -44,7 +44,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from stages.stitch.keysets import unique_keys
+from stages.common.keysets import unique_keys
 
 
 @dataclass(frozen=True)

@@ -29,7 +29,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .keysets import unique_inverse
+from stages.common.keysets import unique_inverse
 
 # cell corner offsets (dv, du): a, b, c, d
 _A, _B, _C, _D = 0, 1, 2, 3

@@ -2,8 +2,8 @@
 
 numpy 2's ``np.unique`` and ``np.isin`` hash int64 keys; on the 10^5-10^6 edge keys of a
 512^2 person that took 0.3-1.2 s a call on this machine (load 2-11), against 0.01-0.1 s for
-a sort, and ``close_holed`` makes a dozen such calls. These are the sort-based equivalents,
-each checked against numpy's in the tests::
+a sort, and ``close_holed`` makes a dozen such calls. These are the sort-based equivalents
+that stitch, interpolate and complete share, each checked against numpy's in the tests::
 
     unique_keys(a)       == np.unique(a)
     unique_inverse(a)    == np.unique(a, return_inverse=True)
