@@ -233,9 +233,9 @@ def _report(plan: Plan, cache: Cache, adapter: Any, reports: Path, stages: Any =
             entries.append({"sample": s, "dirs": dirs})
         elif (err := failed_task_error(full, cache, s)) is not None:
             failures.append({"sample": s, "dirs": dirs, "error": err})
-    if not entries:
+    if not entries and not failures:
         return
-    entries += failures
+    entries += failures   # a dataset whose every sample failed still gets its report of failures
     out = Path(reports) / adapter.name
     carried = []
     if (out / "sources.json").is_file():

@@ -164,3 +164,23 @@ def test_a_long_task_is_not_silent_when_piped(cli, tmp_path):
                                              SPECTRAL_REPORTS=str(tmp_path / "reports")))
     assert r.returncode == 0, r.stderr
     assert re.search(r"\] 1/3 .* running b/alice \d+s", r.stderr), r.stderr
+
+
+def test_a_dataset_whose_every_sample_fails_still_gets_a_report_of_the_failures(tmp_path):
+    """The real stages on a folder whose only scan is unreadable: prepare fails, the run exits
+    non-zero, and the report says nothing was reconstructed and why, with no empty metric table."""
+    data = tmp_path / "scans"
+    data.mkdir()
+    (data / "broken.ply").write_text("ply\nformat ascii 1.0\nelement vertex 1\nproperty float x\nend_header\n")
+    env = {k: v for k, v in os.environ.items() if k != "SPECTRAL_STAGES"}
+    env.update(SPECTRAL_CACHE=str(tmp_path / "cache"), SPECTRAL_REPORTS=str(tmp_path / "reports"))
+    (tmp_path / "empty.yaml").write_text("")
+    r = subprocess.run([sys.executable, "-m", "pipeline", "run", f"meshes:{data}", "--params", str(tmp_path / "empty.yaml")],
+                       cwd=ROOT, env=env, capture_output=True, text=True, timeout=300)
+    assert r.returncode == 1, r.stderr
+    (md,) = (tmp_path / "reports").glob("*/summary.md")
+    text = md.read_text()
+    assert "no sample was reconstructed; 1 failed" in text
+    assert "## Failed" in text and "broken" in text and "not a readable mesh" in text
+    assert "Chamfer (cm)" not in text
+    assert (md.parent / "index.html").is_file() and "not a readable mesh" in (md.parent / "index.html").read_text()

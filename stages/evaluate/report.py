@@ -359,6 +359,10 @@ def build_report(dataset: str, entries: list[dict], out_dir: Path, carried: list
         caption = (f"{dataset}: {len(rows)} samples reconstructed, no ground truth (nothing to measure: "
                    f"the page shows each input, the person found in it and the body fitted, its normal maps and the "
                    f"reconstruction); normals: {normals['label']}")
+    if not rows:   # every sample failed before its evaluation: the report lists the failures
+        caption = (f"{dataset}: no sample was reconstructed; "
+                   f"{sum(1 for e in entries if e.get('error'))} failed (listed under Failed)")
+    no_table = truthless or not rows
     md_table = _markdown(table)
     times = _stage_times(rows)
     current = source_summary(scored, variants, caption)
@@ -399,7 +403,7 @@ def build_report(dataset: str, entries: list[dict], out_dir: Path, carried: list
     time_table = [["stage", "mean wall (s)", "max peak (MB)", "samples"]] + [
         [s, f"{t['wall_s_mean']:.2f}", f"{t['peak_mb_max']:.0f}", str(t["samples"])] for s, t in times.items()]
     heading = f"{'Reconstructions' if truthless else 'Evaluation'}: {dataset}"
-    md = [f"# {heading}", "", caption, ""] + ([] if truthless else [md_table, ""])
+    md = [f"# {heading}", "", caption, ""] + ([] if no_table else [md_table, ""])
     if len(side) > 1:
         md += ["## By normals source", ""]
         for title, tab, cap in side:
@@ -451,7 +455,7 @@ def build_report(dataset: str, entries: list[dict], out_dir: Path, carried: list
          f"<h1>{esc(heading)}</h1>", f"<p>{esc(caption)}</p>",
          f"<p><b>Normals:</b> {esc(SOURCE_TITLES.get(normals['source'], normals['source']))} "
          f"&mdash; {esc(normals['label'])}</p>"]
-    if not truthless:
+    if not no_table:
         h += ["<h2>Mean and median per variant</h2>", _html_table(table)]
     if len(side) > 1:
         h += ["<h2>By normals source</h2>", "<div class=\"side\">"]
@@ -492,7 +496,7 @@ def build_report(dataset: str, entries: list[dict], out_dir: Path, carried: list
         h.append(f"<p class=\"warn\">{esc(d_)}</p>")
     h += ["</body>", "</html>", ""]
     (out_dir / "index.html").write_text("\n".join(h))
-    text = f"{caption}\n" if truthless else f"{caption}\n\n{md_table}\n"
+    text = f"{caption}\n" if no_table else f"{caption}\n\n{md_table}\n"
     if len(side) > 1:   # both runs exist: each table under its title, the image run first
         text = "\n".join(f"== {title}\n{cap}\n\n{tab}\n" for title, tab, cap in side)
     for s_, w_ in warned:
