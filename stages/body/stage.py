@@ -202,15 +202,13 @@ def _keypoints_json(det, ok: np.ndarray, shape: tuple[int, int], min_visibility:
                                                                       ok))]}
 
 
-def _given_overlay(prep: Path, out: Path) -> None:
+def _given_overlay(prep: Path, out: Path, image: np.ndarray, mask: np.ndarray) -> None:
     """overlay.png of an image sample that came with its body (an ICON / ECON fit): body over photo."""
     from stages.common.render import Renderer
 
-    image = read_png(prep / "image.png")[..., :3]
     cam = Camera.load(prep / "camera.json")
     body = read_ply(out / "body.ply")
     r = Renderer(body.V, body.F).render(cam)
-    mask = read_mask(out / "mask.png" if (out / "mask.png").is_file() else prep / "mask.png")
     write_png(out / "overlay.png", draw_overlay(image, mask, r.mask, r.normal_front[..., 2], None, None))
 
 
@@ -263,17 +261,19 @@ def run(inputs: Inputs, params, out: Path) -> None:
     if (prep / "body.ply").is_file():
         shutil.copyfile(prep / "body.ply", out / "body.ply")
         info = {"source": "given", "warnings": warnings}
-        if not has_mask and photo:   # e.g. ICON's crop (no alpha) with its _smpl.obj: the detector gives the mask
+        if photo:   # show how the given body lies on the photo
             image = read_png(prep / "image.png")[..., :3]
-            try:
-                _, mask, info["mask"] = _detect(image, None, dp, source_image, warnings)
-            except DetectorMissing as exc:
-                raise InputError(source_image, f"this photo came with a body but no mask (no NAME_mask.png, no "
-                                               f"alpha): give one, or install person detection: {exc}") from None
-            write_mask(out / "mask.png", mask)
+            if has_mask:
+                mask = read_mask(prep / "mask.png")
+            else:   # e.g. ICON's crop (no alpha) with its _smpl.obj: the detector gives the mask
+                try:
+                    _, mask, info["mask"] = _detect(image, None, dp, source_image, warnings)
+                except DetectorMissing as exc:
+                    raise InputError(source_image, f"this photo came with a body but no mask (no NAME_mask.png, "
+                                                   f"no alpha): give one, or install person detection: {exc}") from None
+                write_mask(out / "mask.png", mask)
+            _given_overlay(prep, out, image, mask)
         write_json(out / "body.json", info)
-        if photo and (has_mask or (out / "mask.png").is_file()):   # a photo: show how it lies
-            _given_overlay(prep, out)
         return
     image = read_png(prep / "image.png")[..., :3]
     H, W = image.shape[:2]
