@@ -36,6 +36,8 @@ import numpy as np
 
 from stages.common.keysets import member, unique_inverse, unique_keys
 
+from .quality import component_labels
+
 
 def fill_small_holes(mask: np.ndarray, max_pixels: int) -> tuple[np.ndarray, int]:
     """Fill the 4-connected background pieces of ``mask`` that touch no image border and have
@@ -102,8 +104,7 @@ def boundary_loops(Tc: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray, np.n
     loop = np.full(n, -1, np.int64)
     ids, inv = unique_inverse(lab[on])
     loop[on] = inv
-    gp = coo_matrix((np.ones(len(src)), (src, dst)), shape=(n, n))
-    _, piece = connected_components(gp, directed=False)
+    _, piece = component_labels(Tc, n)
     k = len(ids)
     is_hole = np.ones(k, bool)
     verts = np.nonzero(on)[0]                         # ascending
