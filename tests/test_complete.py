@@ -364,3 +364,88 @@ def test_untangle_local_check_equals_whole_mesh_check():
     b = untangle(edit, V, F, cap, local=False)
     assert np.array_equal(a.V, b.V) and a.stats() == b.stats()
     assert not swept_neighbourhood(V, V, F).any()
+
+
+# ----------------------------------------------------------------------------- self-intersection prefilter
+def _tangled(blend=1.0):
+    """The icosphere whose cap dives through its bottom (the untangle tests' fold), blended."""
+    V, F = _ico(3)
+    cap = V[:, 2] > 0.6
+    E = V.copy()
+    E[cap, 2] -= 2.4 * (V[cap, 2] - 0.6) / 0.4
+    return V, V + blend * (E - V), F
+
+
+def _pair_faces(pairs, m):
+    out = np.zeros(m, bool)
+    out[pairs.ravel()] = True
+    return out
+
+
+def test_candidate_pairs_on_analytic_triangles():
+    """Crossing triangles are candidates, triangles 1e-3 apart are not, touching ones (within
+    eps) are; a shared edge never is, a shared vertex only when a face folds through the other."""
+    from stages.complete.intersect import candidate_faces, candidate_pairs_reference
+
+    T = np.array([[0.0, 0, 0], [1, 0, 0], [0, 1, 0]])
+    F = np.array([[0, 1, 2], [3, 4, 5]])
+    cases = {
+        "crossing": (np.array([[0.2, 0.2, -0.5], [0.2, 0.2, 0.5], [2, 2, 0]]), True),
+        "above": (T + [0.0, 0.0, 1e-3], False),
+        "touching": (np.array([[0.2, 0.2, 0.0], [0.2, 0.3, 1], [0.3, 0.2, 1]]), True),
+        "coplanar overlap": (T + [0.3, 0.3, 0.0], True),
+        "coplanar apart": (T + [1.2, 0.0, 0.0], False),
+    }
+    for name, (U, want) in cases.items():
+        V = np.vstack([T, U])
+        flag, count = candidate_faces(V, F, eps=1e-9)
+        assert (count == 1) == want and flag.all() == want, name
+        assert len(candidate_pairs_reference(V, F, eps=1e-9)) == int(want), name
+    # sharing vertex 0: folded through the first face, or standing up off it
+    fold = np.vstack([T, [[0.6, 0.6, 0.5], [0.6, 0.6, -0.5]]])
+    up = np.vstack([T, [[0.0, 0.0, 1.0], [-1.0, 0.0, 1.0]]])
+    Fv = np.array([[0, 1, 2], [0, 3, 4]])
+    assert candidate_faces(fold, Fv, eps=1e-9)[1] == 1 and candidate_faces(up, Fv, eps=1e-9)[1] == 0
+    # sharing the edge 0-1, folded flat onto the first face: never a candidate (pymeshlab skips it)
+    edge = np.vstack([T, [[0.5, 0.5, 0.0]]])
+    assert candidate_faces(edge, np.array([[0, 1, 2], [1, 0, 3]]), eps=1e-9)[1] == 0
+    # a duplicate face always is
+    assert candidate_faces(T, np.array([[0, 1, 2], [2, 1, 0]]), eps=1e-9)[1] == 1
+
+
+@pytest.mark.parametrize("blend", [1.0, 0.9, 0.8])
+def test_candidate_kernel_matches_numpy_reference(blend):
+    """The compiled grid + separating-axis prefilter flags the faces of the numpy brute force's
+    pairs and counts as many, on the whole mesh and with only the moved faces active."""
+    from stages.complete.intersect import candidate_faces, candidate_pairs_reference
+
+    V0, V, F = _tangled(blend)
+    moved = np.any(V != V0, axis=1)[F].any(axis=1)
+    for active in (None, moved):
+        ref = candidate_pairs_reference(V, F, active)
+        flag, count = candidate_faces(V, F, active)
+        assert count == len(ref) and (count > 0 or blend < 0.9)      # the fold: blend >= 0.9
+        assert np.array_equal(flag, _pair_faces(ref, len(F)))
+
+
+def test_self_intersections_equal_pymeshlab_whole_mesh():
+    """The prefiltered check (pymeshlab on the candidates' faces) selects exactly pymeshlab's
+    whole-mesh faces: on the fold at several blends, with and without the moved faces as the
+    active set, on a clean sphere (no candidate at all) and on a noisy one."""
+    from stages.complete.intersect import candidate_faces, self_intersections
+    from stages.interpolate.quality import self_intersecting_faces
+
+    for blend in (1.0, 0.95, 0.9, 0.8):
+        V0, V, F = _tangled(blend)
+        ref = self_intersecting_faces(V, F)
+        moved = np.any(V != V0, axis=1)[F].any(axis=1)
+        assert np.array_equal(self_intersections(V, F), ref)
+        assert np.array_equal(self_intersections(V, F, moved), ref)
+    V0, _, F = _tangled()
+    assert candidate_faces(V0, F)[1] == 0 and not self_intersections(V0, F).any()
+    W = V0 + np.random.default_rng(3).standard_normal(V0.shape) * 0.08
+    ref = self_intersecting_faces(W, F)
+    assert ref.any() and np.array_equal(self_intersections(W, F), ref)
+    assert np.array_equal(self_intersections(W, F, native=False), ref)
+    with pytest.raises(ValueError, match=r"expected active \(1280,\) bool"):
+        self_intersections(W, F, np.ones(3, bool))

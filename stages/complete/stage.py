@@ -55,10 +55,11 @@ import numpy as np
 from pipeline.errors import InputError
 from pipeline.io import read_ply, write_json, write_ply, write_png
 from pipeline.stage import Inputs, stage
-from stages.interpolate.quality import self_intersecting_faces, surface_report
+from stages.interpolate.quality import surface_report
 
 from . import harmonics as H
 from .editing import complete_region
+from .intersect import self_intersections
 from .laplacian import check_mesh, cotan_laplacian, is_watertight_manifold, mean_edge_length, surface_area, vertex_normals
 from .poisson import oriented_points, screened_poisson
 from .untangle import untangle
@@ -238,7 +239,10 @@ def _surface(var: Variant, mesh, shared: dict, base_sel: int | None, params: Com
     faces near what moved, which holds every intersection when the input has none,
     :mod:`.untangle`); anything else is checked here."""
     if not _same_faces(var, mesh):
-        return surface_report(var.V, var.F, params.self_intersections)
+        rep = surface_report(var.V, var.F, intersections=False)
+        if params.self_intersections:
+            rep["self_intersecting_faces"] = int(self_intersections(var.V, var.F).sum())
+        return rep
     out = dict(shared)
     if not params.self_intersections:
         out["self_intersecting_faces"] = None
@@ -247,7 +251,9 @@ def _surface(var: Variant, mesh, shared: dict, base_sel: int | None, params: Com
     elif var.untangled is not None:
         out["self_intersecting_faces"] = int(var.untangled["self_intersecting_after"])
     else:
-        out["self_intersecting_faces"] = int(self_intersecting_faces(var.V, var.F).sum())
+        # a clean input: only pairs with a moved face can intersect
+        active = np.any(var.V != mesh.V, axis=1)[var.F].any(axis=1) if base_sel == 0 else None
+        out["self_intersecting_faces"] = int(self_intersections(var.V, var.F, active).sum())
     return out
 
 
@@ -300,7 +306,7 @@ def run(inputs: Inputs, params: CompleteParams, out: Path) -> None:
     shared = surface_report(mesh.V, mesh.F, intersections=False)
     base_sel = None
     if params.self_intersections or (params.untangle and {"ours", "direct"} & set(params.variants)):
-        base_sel = int(self_intersecting_faces(mesh.V, mesh.F).sum())
+        base_sel = int(self_intersections(mesh.V, mesh.F).sum())
     variants, spec = complete_variants(mesh.V, mesh.F, edit, params, holed,
                                        base_clean=None if base_sel is None else base_sel == 0)
     spacing = mean_edge_length(mesh.V, mesh.F)

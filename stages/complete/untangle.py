@@ -16,12 +16,15 @@ never move, and a point far from every fold keeps its full edit. What it did (ro
 touched, how far they went back) is returned for complete.json.
 
 Where the check looks. The base mesh is clean, so a face pair can only intersect if one of
-its faces moved; and a blended vertex stays on the segment from its base to its edited place.
-Each round's check therefore runs on the moved faces and the faces whose box overlaps one of
-their swept boxes (:func:`swept_neighbourhood`, computed once; about a third of the mesh on
-the bundled people) instead of the whole mesh, and finds the same faces (``local=False`` checks
-the whole mesh every round: the reference, and what ``local`` falls back to when the base has
-an intersection of its own)::
+its faces moved. Each round's check therefore looks only at the pairs with a face that is not at
+its base place (:func:`stages.complete.intersect.self_intersections` with those faces active:
+a compiled grid + separating-axis prefilter, then pymeshlab on the few candidate faces; 30-60 ms
+a round on the bundled people instead of ~0.4 s), and finds the same faces as the whole-mesh
+check (``local=False`` checks the whole mesh every round: the reference, and what ``local``
+falls back to when the base has an intersection of its own). Without a C compiler the check
+runs pymeshlab on the moved faces and those whose box overlaps one of their swept boxes
+(:func:`swept_neighbourhood`, computed once; a blended vertex stays on the segment from its
+base to its edited place; about a third of the mesh)::
 
     moved face  f: box of f's 3 vertices at both ends (edit, base)  = every place f can take
     near face   g: unmoved, box(g) overlaps a swept box (+ 1e-9 of the mesh size)
@@ -35,7 +38,7 @@ import numpy as np
 
 from scipy.spatial import cKDTree
 
-from stages.interpolate.quality import self_intersecting_faces
+from .intersect import native_available, selection_on, self_intersections
 
 
 @dataclass(frozen=True)
@@ -125,23 +128,6 @@ def swept_neighbourhood(V_edit: np.ndarray, V_base: np.ndarray, F: np.ndarray) -
     return keep
 
 
-def _selection(V: np.ndarray, F: np.ndarray, faces: np.ndarray | None) -> np.ndarray:
-    """pymeshlab's intersecting faces of the whole mesh, or of the sub-mesh ``faces`` (m,) bool
-    (vertices renumbered; faces that share an edge still share it), as a (m,) bool of the whole."""
-    if faces is None:
-        return self_intersecting_faces(V, F)
-    out = np.zeros(len(F), bool)
-    sub = np.flatnonzero(faces)
-    if len(sub) < 2:
-        return out
-    Fs = F[sub]
-    used = np.zeros(len(V), bool)
-    used[Fs.ravel()] = True
-    remap = np.cumsum(used) - 1                   # vertex order kept: the same as np.unique's
-    out[sub] = self_intersecting_faces(V[used], remap[Fs])
-    return out
-
-
 def untangle(V_edit: np.ndarray, V_base: np.ndarray, F: np.ndarray, region: np.ndarray, rings: int = 1,
              max_rounds: int = 24, local: bool = True, base_clean: bool | None = None) -> Untangled:
     """Blend the edited points of ``region`` back towards ``V_base`` where faces intersect.
@@ -156,7 +142,7 @@ def untangle(V_edit: np.ndarray, V_base: np.ndarray, F: np.ndarray, region: np.n
                              (at first; module docstring)
     max_rounds : int         checks at most before the fallback (all of ``region`` back to
                              ``V_base``), so the result is clean whenever ``V_base`` is
-    local : bool             check only the faces near what moved (module docstring); the
+    local : bool             check only the pairs with a moved face (module docstring); the
                              same faces as the whole-mesh check when ``V_base`` is clean
     base_clean : bool or None  ``V_base`` has no intersecting face (None: checked here, once);
                              False makes every check a whole-mesh one
@@ -177,12 +163,21 @@ def untangle(V_edit: np.ndarray, V_base: np.ndarray, F: np.ndarray, region: np.n
     A = vertex_adjacency(F, len(Ve)).astype(bool)
     share = np.ones(len(Ve))
     V = Ve.copy()
-    faces = None
+    faces, grid = None, False
     if local:
         if base_clean is None:
-            base_clean = not self_intersecting_faces(Vb, F).any()
-        faces = swept_neighbourhood(Ve, Vb, F) if base_clean else None
-    sel = _selection(V, F, faces)
+            base_clean = not self_intersections(Vb, F).any()
+        grid = bool(base_clean) and native_available()
+        if base_clean and not grid:
+            faces = swept_neighbourhood(Ve, Vb, F)
+
+    def check(X):
+        if not grid:
+            return selection_on(X, F, faces)
+        active = np.any(X != Vb, axis=1)[F].any(axis=1)
+        return self_intersections(X, F, active, native=True) if active.any() else np.zeros(len(F), bool)
+
+    sel = check(V)
     before = int(sel.sum())
     rounds = 1
     fallback = False
@@ -201,6 +196,6 @@ def untangle(V_edit: np.ndarray, V_base: np.ndarray, F: np.ndarray, region: np.n
         else:
             share[hit] = np.where(share[hit] > 1 / 16, share[hit] / 2, 0.0)
         V = Vb + share[:, None] * (Ve - Vb)
-        sel = _selection(V, F, faces)
+        sel = check(V)
         rounds += 1
     return Untangled(V=V, share=share, rounds=rounds, before=before, after=int(sel.sum()), fallback=fallback)
