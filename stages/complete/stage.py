@@ -172,7 +172,8 @@ def _untangle(Y: np.ndarray, V: np.ndarray, F: np.ndarray, region: np.ndarray, p
 
 def complete_variants(V: np.ndarray, F: np.ndarray, region: np.ndarray, params: CompleteParams,
                       holed: tuple[np.ndarray, np.ndarray] | None = None,
-                      base_clean: bool | None = None) -> tuple[dict[str, Variant], Spectral | None]:
+                      base_clean: bool | None = None,
+                      mean_edge: float | None = None) -> tuple[dict[str, Variant], Spectral | None]:
     """Every requested variant from one interpolated mesh (no I/O).
 
     Parameters
@@ -183,6 +184,7 @@ def complete_variants(V: np.ndarray, F: np.ndarray, region: np.ndarray, params: 
         of the closed mesh with its normals
     base_clean : whether (V, F) has no self-intersecting face, when the caller knows (the
         stage counts them once for ``linear``); None lets the repair check it
+    mean_edge : the mean edge length of (V, F) when the caller has it (None: computed here)
     """
     V, F = check_mesh(V, F)
     region = np.asarray(region, dtype=bool)
@@ -205,7 +207,7 @@ def complete_variants(V: np.ndarray, F: np.ndarray, region: np.ndarray, params: 
             Y, info = _untangle(Y, V, F, region, params, base_clean)
             out[name] = Variant(Y, F, region, np.zeros(0, np.int64), time.perf_counter() - t0 + spec.seconds, info)
         elif name == "ours":
-            h = mean_edge_length(V, F)
+            h = mean_edge_length(V, F) if mean_edge is None else float(mean_edge)
             thr = params.bulge_threshold * h if params.bulge_threshold > 0 else None
             r = complete_region(V, F, L, region, spec.Xk, thr, params.rows, params.bulge_fix, params.bulge_cap * h)
             Y, info = _untangle(r.V, V, F, region, params, base_clean)
@@ -307,9 +309,9 @@ def run(inputs: Inputs, params: CompleteParams, out: Path) -> None:
     base_sel = None
     if params.self_intersections or (params.untangle and {"ours", "direct"} & set(params.variants)):
         base_sel = int(self_intersections(mesh.V, mesh.F).sum())
-    variants, spec = complete_variants(mesh.V, mesh.F, edit, params, holed,
-                                       base_clean=None if base_sel is None else base_sel == 0)
     spacing = mean_edge_length(mesh.V, mesh.F)
+    variants, spec = complete_variants(mesh.V, mesh.F, edit, params, holed,
+                                       base_clean=None if base_sel is None else base_sel == 0, mean_edge=spacing)
     log = {"k": params.k, "mode": params.mode, "rows": params.rows, "mean_edge": spacing,
            "edited": int(edit.sum()),
            "bulge_threshold_rel": params.bulge_threshold,

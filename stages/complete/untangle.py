@@ -16,11 +16,13 @@ never move, and a point far from every fold keeps its full edit. What it did (ro
 touched, how far they went back) is returned for complete.json.
 
 Where the check looks. The base mesh is clean, so a face pair can only intersect if one of
-its faces moved. Each round's check therefore looks only at the pairs with a face that is not at
-its base place (:func:`stages.complete.intersect.self_intersections` with those faces active:
-a compiled grid + separating-axis prefilter, then pymeshlab on the few candidate faces; 30-60 ms
-a round on the bundled people instead of ~0.4 s), and finds the same faces as the whole-mesh
-check (``local=False`` checks the whole mesh every round: the reference, and what ``local``
+its faces moved. The first check therefore looks only at the pairs with a face that is not at its
+base place (:func:`stages.complete.intersect.self_intersections` with those faces active: a
+compiled grid + separating-axis prefilter, then pymeshlab on the few candidate faces), every
+later one at the pairs with a face that moved since the last check or that it selected (a pair
+of two other faces is the last check's clean pair, unchanged); ~0.1 s for the first and ~20 ms
+for a later round on the bundled people instead of ~0.4 s each. Every check finds the same faces
+as the whole-mesh check (``local=False`` checks the whole mesh every round: the reference, and what ``local``
 falls back to when the base has an intersection of its own). Without a C compiler the check
 runs pymeshlab on the moved faces and those whose box overlaps one of their swept boxes
 (:func:`swept_neighbourhood`, computed once; a blended vertex stays on the segment from its
@@ -171,11 +173,21 @@ def untangle(V_edit: np.ndarray, V_base: np.ndarray, F: np.ndarray, region: np.n
         if base_clean and not grid:
             faces = swept_neighbourhood(Ve, Vb, F)
 
+    last: dict = {}
+
     def check(X):
+        """The selection of X; on the grid, only pairs with an active face: those moved from the
+        base at first, then those moved since the last check and those it selected (a pair of two
+        faces that did neither was clean then and is the same pair now)."""
         if not grid:
             return selection_on(X, F, faces)
-        active = np.any(X != Vb, axis=1)[F].any(axis=1)
-        return self_intersections(X, F, active, native=True) if active.any() else np.zeros(len(F), bool)
+        if last:
+            active = np.any(X != last["V"], axis=1)[F].any(axis=1) | last["sel"]
+        else:
+            active = np.any(X != Vb, axis=1)[F].any(axis=1)
+        out = self_intersections(X, F, active, native=True) if active.any() else np.zeros(len(F), bool)
+        last.update(V=X, sel=out)
+        return out
 
     sel = check(V)
     before = int(sel.sum())
