@@ -27,19 +27,31 @@ and 2.7 GB on that person.)
 ``bulge_threshold`` = 0.5 mean edge lengths -- the edited strip's largest point-to-plane
 distance was 0.19-0.31 edge lengths for every k, the integrated front/back surface's own
 99.9th percentile 0.50, so the test only fires on real spikes;
-``mode`` = "fast" with ``fast_rel_width`` = 0.1 -- on p00_skirt 0.009 / 0.002 / 0.002 cm
-Chamfer from "exact" at k = 200 / 500 / 1000 in 12-17 s, where exact takes 126 / 356 / 598 s;
+``mode`` = "fast" with ``fast_rel_width`` = 0.2 -- on p00_skirt 0.009 / 0.002 / 0.002 cm
+Chamfer from "exact" at k = 200 / 500 / 1000 in 12-17 s (at 0.1), where exact takes 126 / 356
+/ 598 s; the width and the degree it sets are in the ``fast_damping`` paragraph;
 ``poisson_depth`` = 9 -- octree cells of ~5 mm at the 512^2 people's 1.8 m, about the input's
 4.2 mm vertex spacing: 111 k vertices on p00_skirt for 116 k input points (depth 10 made 212 k,
 twice the screened-Poisson time and twice the cost of every check, preview and evaluation of
 the baseline after it); its Chamfer to the scan 0.248 cm at depth 9 against 0.241 at depth 10
 (10 000 samples: 0.260 / 0.257), the baseline's own resolution limit, not a change of method;
 ``fast_damping`` = "lanczos" -- the same transition width at half the degree (63 shift-invert
-solves instead of Jackson's 126; ~1 % overshoot next to the cutoff). On p00_skirt (issue 15,
-116 k vertices) ``ours`` is 0.0014 cm Chamfer from exact k = 1000 (over the interpolated
-vertices 0.0075), against 0.0012 (0.0065) with Jackson at 126 and 0.0017 (0.0094) with Jackson
-at 63 (``fast_rel_width`` 0.2); Lanczos at 32 terms 0.0020 (0.0108); the filter's CPU time
-5.2 s -> 3.1 s;
+solves instead of Jackson's 126 at width 0.1; ~1 % overshoot next to the cutoff). On p00_skirt
+(issue 15, 116 k vertices) ``ours`` is 0.0014 cm Chamfer from exact k = 1000 (over the
+interpolated vertices 0.0075), against 0.0012 (0.0065) with Jackson at 126 and 0.0017 (0.0094)
+with Jackson at 63 (``fast_rel_width`` 0.2); Lanczos at 32 terms 0.0020 (0.0108). The width
+0.2 (32 solves) was chosen for the one-person target of issue 15, measured again on the whole
+stage (bulge fix and untangling included) against the exact k = 1000 ``ours``:
+
+    width  degree  Chamfer to exact  (interpolated)  to width 0.1   max move   stage CPU
+    0.10     63       0.0014 cm        0.0052 cm          -           0.40 cm    3.98 s
+    0.15     42       0.0017           0.0064           0.0004        0.25       3.50
+    0.20     32       0.0020           0.0074           0.0007        0.60       3.11
+    0.25     26       0.0022           0.0082           0.0010        0.60       2.99
+
+(CPU of :func:`complete_variants` for ``ours``, load 7-8; 7 untangling rounds in every row; at
+0.2 the stage's mesh has 0 self-intersecting faces, watertight, one component); 0.2 is the widest that keeps the mesh within 1e-3 cm of the 0.1
+default it replaced, and 5x inside the 0.01 cm bound;
 ``rows`` = "p" -- the square system; the paper's over-determined "ring" rows keep the linear
 crease of the anchors' delta coordinates and were worse than ``linear`` on the band-cut sphere.
 """
@@ -102,7 +114,7 @@ class CompleteParams:
     k: int = 1000
     mode: Literal["exact", "fast", "fast_plain"] = "fast"
     band: int = 200
-    fast_rel_width: float = 0.1
+    fast_rel_width: float = 0.2
     fast_damping: Literal["jackson", "lanczos"] = "lanczos"
     rows: Literal["p", "ring"] = "p"
     bulge_threshold: float = 0.5
