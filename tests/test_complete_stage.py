@@ -32,11 +32,18 @@ def test_ours_beats_linear_and_direct_on_band_sphere(mode):
     assert (len(spec.eigenvalues) == 25) == (mode == "exact")
 
 
-def test_exact_and_fast_variants_agree():
+@pytest.mark.parametrize("k, rel_width", [(16, None), (25, 0.1)])
+def test_exact_and_fast_variants_agree(k, rel_width):
+    """Fast mode gives exact mode's mesh where the sphere's spectrum has a gap wider than the
+    filter's transition around the cutoff: the default width 0.2 at k = 16 (l = 3 | 4:
+    eigenvalues 12 | 20 around the cutoff 16, +-25 %), the narrower 0.1 at k = 25 (20 | 30
+    around 25, +-20 %; at 0.2 the transition reaches both and the meshes differ by 9 %)."""
     c = band_sphere(64, 32, 0.4)
-    pe = CompleteParams(variants=("ours",), k=25, mode="exact")
+    pe = CompleteParams(variants=("ours",), k=k, mode="exact")
     ve = complete_variants(c.V, c.F, c.interpolated, pe)[0]["ours"].V
-    vf = complete_variants(c.V, c.F, c.interpolated, CompleteParams(variants=("ours",), k=25))[0]["ours"].V
+    pf = CompleteParams(variants=("ours",), k=k) if rel_width is None else \
+        CompleteParams(variants=("ours",), k=k, fast_rel_width=rel_width)
+    vf = complete_variants(c.V, c.F, c.interpolated, pf)[0]["ours"].V
     move = np.linalg.norm(ve - c.V, axis=1).max()
     assert np.linalg.norm(ve - vf, axis=1).max() < 0.02 * move
 
