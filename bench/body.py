@@ -20,8 +20,10 @@ so in the table and the JSON), the render's mask, then the fit. Scores:
   landmarks projected (the 21 joints; 0 with ``--keypoints truth``): the detector's share;
 * ``fit_s``: wall seconds of ``fit_body`` (load shown in the header).
 
-The baseline in the same run is the fit's initialisation (zero iterations: the rest pose
-scaled and placed on the keypoints). Targets (issue 16): joint <= 3 cm, front IoU >= 0.9, side
+The baselines in the same run are the fit's initialisation (zero iterations: the rest pose
+scaled and placed on the keypoints) and the fit without the landmark calibration
+(``uncalibrated``: ``calibrate=0``, mediapipe's landmarks as they come, hand-set trusts).
+``--pictures DIR`` writes each person's front and side silhouettes (true body grey, fit in red). Targets (issue 16): joint <= 3 cm, front IoU >= 0.9, side
 IoU >= 0.7, <= 10 s.
 
 Run: ``.venv/bin/python -m bench.body [--keypoints mediapipe|truth] [--people p00_skirt,...]
@@ -45,19 +47,13 @@ EYE = tuple(map(tuple, np.eye(4).tolist()))
 
 
 def mediapipe_landmarks(image: np.ndarray):
-    """(keypoints (33, 2) px, visibility (33,), world (33, 3) m) from mediapipe, or None (no person)."""
-    import mediapipe as mp
+    """(keypoints (33, 2) px, visibility (33,), world (33, 3) m) from the body stage's detector, or None."""
+    from stages.body.detect import detect_person
 
-    H, W = image.shape[:2]
-    with mp.solutions.pose.Pose(static_image_mode=True, model_complexity=1, enable_segmentation=False) as pose:
-        res = pose.process(np.ascontiguousarray(image[..., :3]))
-    if res.pose_landmarks is None:
+    det = detect_person(np.ascontiguousarray(image[..., :3]))
+    if det is None:
         return None
-    lm = res.pose_landmarks.landmark
-    kp = np.array([[p.x * W, p.y * H] for p in lm])
-    vis = np.clip(np.array([p.visibility for p in lm]), 0, 1)
-    world = np.array([[p.x, p.y, p.z] for p in res.pose_world_landmarks.landmark])
-    return kp, vis, world
+    return det.keypoints, det.visibility, det.world
 
 
 def truth_landmarks(model, Vb_cam: np.ndarray, cam: Camera):
@@ -70,14 +66,36 @@ def truth_landmarks(model, Vb_cam: np.ndarray, cam: Camera):
     return uv, model.kp_valid.astype(float), (kp3 - hip) * np.array([1.0, -1.0, -1.0])
 
 
-def procrustes_error(A: np.ndarray, B: np.ndarray) -> float:
-    """Mean distance between A and B (k, 3) after the similarity transform that best maps A onto B."""
+def aligned_errors(A: np.ndarray, B: np.ndarray) -> np.ndarray:
+    """(k,) distances between A and B (k, 3) after the similarity transform that best maps A onto B."""
     a, b = A - A.mean(0), B - B.mean(0)
     U, S, Vt = np.linalg.svd(a.T @ b)
     D = np.diag([1.0, 1.0, np.sign(np.linalg.det(U @ Vt))])
     R = U @ D @ Vt
     s = (S * np.diag(D)).sum() / (a ** 2).sum()
-    return float(np.linalg.norm(s * a @ R - b, axis=1).mean())
+    return np.linalg.norm(s * a @ R - b, axis=1)
+
+
+def procrustes_error(A: np.ndarray, B: np.ndarray) -> float:
+    """Mean distance between A and B (k, 3) after the similarity transform that best maps A onto B."""
+    return float(aligned_errors(A, B).mean())
+
+
+def side_picture(path: str, true_side: np.ndarray, fit_side: np.ndarray, true_front: np.ndarray,
+                 fit_front: np.ndarray) -> None:
+    """Front and side silhouettes side by side: true body grey, fitted body's outline red (PNG)."""
+    from scipy.ndimage import binary_erosion
+
+    from pipeline.io import write_png
+
+    tiles = []
+    for t, f in ((true_front, fit_front), (true_side, fit_side)):
+        img = np.full(t.shape + (3,), 255, np.uint8)
+        img[t] = 150
+        img[f & ~binary_erosion(f, iterations=2)] = (220, 30, 30)
+        tiles.append(img)
+    os.makedirs(os.path.dirname(path) or ".", exist_ok=True)
+    write_png(path, np.concatenate(tiles, 1))
 
 
 def iou(a: np.ndarray, b: np.ndarray) -> float:
@@ -92,6 +110,8 @@ def main() -> None:
     ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                     help="override a BodyFitParams field for the 'fit' setting (repeatable)")
     ap.add_argument("--name", default="body", help="results file bench/results/<name>.json")
+    ap.add_argument("--pictures", default="", help="folder for a side-view picture per person (true body "
+                                                   "grey, fitted red outline)")
     args = ap.parse_args()
 
     from data.export_body_model import COCO_TO_BLAZEPOSE
@@ -146,6 +166,7 @@ def main() -> None:
         detector_px = float(np.linalg.norm(kp[joints] - true_uv[joints], axis=1).mean())
         own = dataclasses.replace(cam, world_to_camera=EYE)
         for setting, params in (("init", BodyFitParams(iters_global=0, iters_pose=0, iters_shape=0)),
+                                ("uncalibrated", dataclasses.replace(fit_params, calibrate=0.0)),
                                 ("fit", fit_params)):
             t = time.perf_counter()
             f = fit_body(kp, vis, mask, cam, world=world, params=params, model=model)
@@ -168,13 +189,19 @@ def main() -> None:
                    "mean_visibility": float(vis.mean()), "detector_px": detector_px,
                    "person_px": float(np.ptp(np.nonzero(mask)[0]) + 1)}
             records.append(rec)
+            if setting == "fit":
+                rec["per_joint_cm"] = {BLAZEPOSE[j]: round(float(e), 2) for j, e in
+                                       zip(joints, 100 * aligned_errors(f.joints[joints], true_kp[joints]))}
+                if args.pictures:
+                    side_picture(os.path.join(args.pictures, f"{name}_side.png"), true_side,
+                                 Renderer(Vf, f.F).render(side_cam).mask, truth_front, front)
             print(f"{name} {setting}: joint {rec['joint_cm']:.2f} cm, front IoU {rec['front_iou']:.3f}, side IoU "
                   f"{rec['side_iou']:.3f} (raw {rec['side_iou_raw']:.3f}), {secs:.2f} s", flush=True)
     cols = ["person", "setting", "joint_cm", "front_iou", "side_iou", "side_iou_raw", "coverage", "inside",
             "reproj_px", "detector_px", "fit_s"]
     ok = [r for r in records if "error" not in r]
     summary = []
-    for setting in ("init", "fit"):
+    for setting in ("init", "uncalibrated", "fit"):
         rs = [r for r in ok if r["setting"] == setting]
         if rs:
             summary.append({"person": "MEAN", "setting": setting,

@@ -11,7 +11,8 @@ from stages.body.model import BLAZEPOSE, BONES, TorchBody, load_model, pose, pos
 
 torch = pytest.importorskip("torch")
 
-FAST = BodyFitParams(iters_global=40, iters_pose=80, iters_shape=30, silhouette_vertices=600)
+FAST = BodyFitParams(iters_global=40, iters_pose=80, iters_shape=30, silhouette_vertices=600,
+                    calibrate=0.0)   # the keypoints here are the model's own: nothing to calibrate
 
 
 @pytest.fixture(scope="module")
@@ -185,7 +186,108 @@ def test_perspective_fit_finds_depth(model):
     uv = np.stack([K[0, 2] + K[0, 0] * kc[:, 0] / -kc[:, 2], K[1, 2] - K[1, 1] * kc[:, 1] / -kc[:, 2]], 1)
     mask = Renderer(V, model.faces).render(cam).mask
     f = fit_body(uv, np.ones(33), mask, cam, model=model,
-                 params=BodyFitParams(iters_global=30, iters_pose=40, iters_shape=10, silhouette_vertices=400))
+                 params=BodyFitParams(iters_global=30, iters_pose=40, iters_shape=10, silhouette_vertices=400,
+                                       calibrate=0.0))
     true_z = cam.to_camera(V)[:, 2].mean()
     assert abs(f.V[:, 2].mean() - true_z) < 0.05 * abs(true_z)
     assert f.info["keypoint_reprojection_px"] < 2.0
+
+
+# --------------------------------------------------------------------------- landmark calibration
+def _people(n, rng):
+    """n random 2D skeletons: the model's rest landmarks turned, scaled and jittered (pixels)."""
+    m = load_model()
+    base = (m.regressor @ m.template)[:, [0, 2]] * [1.0, -1.0]          # x right, v down
+    out = []
+    for _ in range(n):
+        a = rng.uniform(-0.4, 0.4)
+        R = np.array([[np.cos(a), -np.sin(a)], [np.sin(a), np.cos(a)]])
+        out.append(300 * (base + rng.normal(0, 0.03, base.shape)) @ R.T + rng.uniform(100, 200, 2))
+    return np.array(out)
+
+
+def test_local_frames_are_orthonormal_and_mirror_with_the_person():
+    from stages.body.calibration import local_frames
+
+    kp = _people(1, np.random.default_rng(0))[0]
+    E = local_frames(kp)
+    assert np.allclose(np.linalg.norm(E, axis=-1), 1) and np.allclose((E[:, 0] * E[:, 1]).sum(-1), 0)
+    # e2 points to the body's own left: the left shoulder lies on the e2 side of the right one
+    ls, rs = kp[BLAZEPOSE.index("left_shoulder")], kp[BLAZEPOSE.index("right_shoulder")]
+    assert (E[BLAZEPOSE.index("left_shoulder"), 1] @ (ls - rs)) > 0
+    # a mirrored image (u -> -u) of the person mirrors both axes' u components: e1 mirrors, e2 too
+    Em = local_frames(kp * [-1.0, 1.0])
+    assert np.allclose(Em[..., 0], -E[..., 0]) and np.allclose(Em[..., 1], E[..., 1])
+
+
+def test_learn_recovers_a_known_offset_and_trusts_the_precise_landmarks_more():
+    from stages.body.calibration import learn, local_frames
+
+    rng = np.random.default_rng(1)
+    kp = _people(60, rng)
+    h = np.full(60, 300.0)
+    off = rng.normal(0, 0.02, (33, 2))                                  # units of the height
+    noise = np.full(33, 0.002)
+    noisy = BLAZEPOSE.index("left_knee")
+    noise[noisy] = 0.02
+    truth = kp + h[:, None, None] * np.einsum("jc,njcd->njd", off, local_frames(kp)) \
+        + rng.normal(0, 1, kp.shape) * (h[:, None, None] * noise[None, :, None])
+    cal = learn(kp, truth, h)
+    assert np.abs(cal.offset - off).max() < 0.004
+    fixed = np.array([cal.apply(k, 300.0) for k in kp])
+    assert np.linalg.norm(fixed - truth, axis=-1).mean() < 0.3 * np.linalg.norm(kp - truth, axis=-1).mean()
+    assert cal.trust[noisy] < 0.2 and cal.trust[BLAZEPOSE.index("left_ankle")] == 1.0
+    with pytest.raises(ValueError, match="at least 3"):
+        learn(kp[:2], truth[:2], h[:2])
+
+
+def test_calibration_file_round_trip_and_errors(tmp_path):
+    from stages.body.calibration import CALIBRATION, load, save
+
+    cal = load(CALIBRATION)                                            # the committed file
+    assert cal.offset.shape == (33, 2) and np.all((cal.trust > 0) & (cal.trust <= 1))
+    # learnt on generated people and scored on held-out ones: the correction helps there
+    assert np.mean(cal.info["held_out_px_after"]) < np.mean(cal.info["held_out_px_before"])
+    save(cal, tmp_path / "c.json")
+    again = load(tmp_path / "c.json")
+    assert np.allclose(again.offset, cal.offset, atol=1e-6) and np.allclose(again.trust, cal.trust, atol=1e-4)
+    (tmp_path / "bad.json").write_text('{"landmarks": ["nose"]}')
+    with pytest.raises(InputError, match="bad.json"):
+        load(tmp_path / "bad.json")
+    with pytest.raises(InputError, match="cannot read"):
+        load(tmp_path / "none.json")
+
+
+def test_fit_undoes_the_calibrated_offset(model, view):
+    """Keypoints displaced by the inverse of the calibration fit as well as the exact ones."""
+    from stages.body.calibration import load
+
+    uv, vis, mask, cam, kpc, _ = view
+    cal = load()
+    h = float(np.ptp(np.nonzero(mask)[0]) + 1)
+    det = uv.copy()
+    for _ in range(10):                          # det such that cal.apply(det) == uv (fixed point)
+        det = uv - (cal.apply(det, h) - det)
+    assert np.abs(cal.apply(det, h) - uv).max() < 0.05
+    ok = model.kp_valid
+    height = kpc[:, 1].max() - kpc[:, 1].min()
+    on = fit_body(det, vis, mask, cam, params=BodyFitParams(**{**FAST.__dict__, "calibrate": 1.0}), model=model)
+    off = fit_body(det, vis, mask, cam, params=FAST, model=model)
+    e_on = _aligned_error(on.joints[ok], kpc[ok]) / height
+    e_off = _aligned_error(off.joints[ok], kpc[ok]) / height
+    assert e_on < 0.02 and e_on < e_off
+
+
+def test_leg_starts_keep_the_lowest_loss(model, view):
+    from stages.body.fit import _starts
+
+    S = _starts(0.3)
+    L, R = BONES.index("upperleg.L"), BONES.index("upperleg.R")
+    assert S.shape == (3, len(BONES), 3) and np.allclose(S[1, [L, R], 0], [-0.3, 0.3])
+    assert np.allclose(S[2], -S[1]) and not S[0].any() and len(_starts(0.0)) == 1
+    uv, vis, mask, cam, _, _ = view
+    f = fit_body(uv, vis, mask, cam, params=BodyFitParams(**{**FAST.__dict__, "leg_starts": 0.3}), model=model)
+    assert f.info["starts"] == 3 and len(f.info["start_losses"]) == 3
+    assert f.info["start_losses"][f.info["start_kept"]] == min(f.info["start_losses"])
+    one = fit_body(uv, vis, mask, cam, params=BodyFitParams(**{**FAST.__dict__, "leg_starts": 0.0}), model=model)
+    assert one.info["starts"] == 1 and one.info["start_kept"] == 0

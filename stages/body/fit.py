@@ -20,6 +20,8 @@ not depend on the resolution)::
                 projected vertex, weighted low: it pulls the body's outline onto the tight parts
                 (arms, legs in trousers) while the outline of loose clothing, farther than the
                 truncation, pulls nothing
+    depth       the limbs' bone directions stay in the image plane (weak): the foreshortening
+                of noisy 2D landmarks otherwise invents depth
     upright     the body's up axis does not lean towards or away from the camera (a front
                 view cannot see that lean; the world landmarks' depth is unreliable)
     pose prior  small rotations (stronger on the spine, neck, clavicles, hands and feet),
@@ -35,6 +37,7 @@ camera fits the depth of the translation with the scale fixed at 1 (camera units
 from __future__ import annotations
 
 import time
+from functools import lru_cache
 from dataclasses import asdict, dataclass
 
 import numpy as np
@@ -42,6 +45,8 @@ import numpy as np
 from pipeline.camera import Camera
 from pipeline.errors import InputError
 
+from .calibration import Calibration
+from .calibration import load as load_calibration
 from .model import BLAZEPOSE, BONES, BodyModel, TorchBody, load_model, pose, rodrigues, rotation_matrix
 
 # The turn that takes anny's frame (Z up, facing -Y) to a camera frame with the person facing the
@@ -86,12 +91,20 @@ class BodyFitParams:
     w_pose_prior: float = 0.05
     w_joint_limits: float = 5.0
     w_shape_prior: float = 0.02   # ~N(0, 1) coefficients; weak so the silhouette can move them
+    w_depth: float = 0.0          # limbs' depth (camera z of the 8 limb bones' directions) pulled to 0
     w_upright: float = 1.0        # lean towards / away from the camera: invisible in a front view
     robust_sigma: float = 0.01    # pseudo-Huber scale, fraction of the person's height (~1.7 cm)
     coverage_trunc: float = 0.03  # mask pixels farther than this from the body pull nothing
     min_visibility: float = 0.3   # landmarks below this are ignored (mediapipe guesses them)
     silhouette_vertices: int = 1500   # vertex subsample of the silhouette terms (speed)
     coverage_pixels: int = 800        # mask pixel subsample of the coverage term
+    calibrate: float = 1.0            # fraction of the learnt landmark offsets applied (0: raw
+                                      # mediapipe landmarks with the hand-set trusts KP_TRUST); 1
+                                      # because the offsets are medians over ~200 generated people
+    leg_starts: float = 0.0           # hip swing (radians) of two extra stride starts (the start of
+                                      # lowest loss is kept); off: on p02 / p05 (walking) and 40
+                                      # generated people all starts ended in the same basin (equal
+                                      # losses), so they only tripled the time
 
     def __post_init__(self) -> None:
         for k in ("iters_global", "iters_pose", "iters_shape", "silhouette_vertices", "coverage_pixels"):
@@ -196,7 +209,8 @@ def _pseudo_huber(r, sigma):
 
 def fit_body(keypoints: np.ndarray, visibility: np.ndarray, mask: np.ndarray, camera: Camera,
              world: np.ndarray | None = None, params: BodyFitParams | None = None, *,
-             model: BodyModel | None = None, source: str = "keypoints", seed: int = 0) -> BodyFit:
+             model: BodyModel | None = None, source: str = "keypoints", seed: int = 0,
+             calibration: Calibration | None = None) -> BodyFit:
     """Fit shape, pose, scale and placement of the body model to one view.
 
     Parameters
@@ -218,6 +232,10 @@ def fit_body(keypoints: np.ndarray, visibility: np.ndarray, mask: np.ndarray, ca
         What to name in an InputError (the keypoints file of the sample).
     seed : int
         Seed of the coverage term's pixel subsample (the fit is otherwise deterministic).
+    calibration : Calibration or None
+        The landmark calibration (default: the committed one, when ``params.calibrate > 0``):
+        the keypoints are moved by ``params.calibrate`` times its offsets, and its trusts weigh
+        the keypoints and the world bones.
 
     Returns
     -------
@@ -234,12 +252,12 @@ def fit_body(keypoints: np.ndarray, visibility: np.ndarray, mask: np.ndarray, ca
     threads = torch.get_num_threads()
     torch.set_num_threads(1)      # tiny tensors: one thread is faster, and ~4x faster on a loaded machine
     try:
-        return _fit(keypoints, visibility, mask, camera, world, params, model, source, seed)
+        return _fit(keypoints, visibility, mask, camera, world, params, model, source, seed, calibration)
     finally:
         torch.set_num_threads(threads)
 
 
-def _fit(keypoints, visibility, mask, camera, world, params, model, source, seed) -> BodyFit:
+def _fit(keypoints, visibility, mask, camera, world, params, model, source, seed, calibration) -> BodyFit:
     import torch
     from scipy.ndimage import distance_transform_edt
 
@@ -264,8 +282,13 @@ def _fit(keypoints, visibility, mask, camera, world, params, model, source, seed
     project = _projector(camera)
 
     # ---- targets
+    trust, world_trust = KP_TRUST, np.ones(len(WORLD_BONES))
+    if params.calibrate > 0:
+        calibration = calibration or _default_calibration()
+        kp = np.where(use[:, None], kp + params.calibrate * (calibration.apply(kp, h_px) - kp), kp)
+        trust, world_trust = calibration.trust, calibration.world_trust
     kp_t = torch.as_tensor(kp, dtype=dt)
-    w_kp = torch.as_tensor(np.where(use, vis * KP_TRUST, 0.0), dtype=dt)
+    w_kp = torch.as_tensor(np.where(use, vis * trust, 0.0), dtype=dt)
     # distance outside the mask less one pixel: a vertex on the outline falls up to a pixel
     # beyond the last mask pixel's centre and must not be pushed in (it shrank the body)
     outside = np.maximum(distance_transform_edt(~mask) - 1.0, 0.0) / h_px
@@ -283,7 +306,7 @@ def _fit(keypoints, visibility, mask, camera, world, params, model, source, seed
         ib = np.array([BLAZEPOSE.index(b) for _, b in WORLD_BONES])
         d = wc[ib] - wc[ia]
         d /= np.maximum(np.linalg.norm(d, axis=1, keepdims=True), 1e-9)
-        ww = np.minimum(vis[ia], vis[ib]) * (use[ia] & use[ib])
+        ww = np.minimum(vis[ia], vis[ib]) * (use[ia] & use[ib]) * world_trust
         wpairs = (torch.as_tensor(ia), torch.as_tensor(ib), torch.as_tensor(d, dtype=dt), torch.as_tensor(ww, dtype=dt))
 
     # ---- initialisation: rest pose facing the camera, scaled to the keypoints' height
@@ -319,16 +342,18 @@ def _fit(keypoints, visibility, mask, camera, world, params, model, source, seed
         transl0 = p - R0 @ hip_model
 
     J, K = model.n_bones, model.n_shape
-    rot = torch.zeros(1, J, 3, dtype=dt)
-    rot[0, 0] = torch.as_tensor(root_aa, dtype=dt)
+    starts = _starts(params.leg_starts)
+    B = len(starts)
+    rot = torch.as_tensor(starts, dtype=dt).clone()
+    rot[:, 0] = torch.as_tensor(root_aa, dtype=dt)
     rot.requires_grad_(True)
-    log_s = torch.tensor([np.log(scale0)], dtype=dt, requires_grad=ortho)
+    log_s = torch.full((B,), float(np.log(scale0)), dtype=dt, requires_grad=ortho)
     # the translation is fitted as an offset in units of the person's height, so one Adam step
     # (~lr) moves the body by a fraction of its size whatever the camera's units
     unit = h_px * camera.pixel_size if ortho else float(model_h) * max(px, 1.0) / max(h_px, 1.0)
     transl_0 = torch.as_tensor(transl0[None], dtype=dt)
-    dtransl = torch.zeros(1, 3, dtype=dt, requires_grad=True)
-    beta = torch.zeros(1, K, dtype=dt, requires_grad=True)
+    dtransl = torch.zeros(B, 3, dtype=dt, requires_grad=True)
+    beta = torch.zeros(B, K, dtype=dt, requires_grad=True)
     tmask = torch.ones(1, 3, dtype=dt) if not ortho else torch.tensor([[1.0, 1.0, 0.0]], dtype=dt)
 
     # ---- prior constants
@@ -339,66 +364,93 @@ def _fit(keypoints, visibility, mask, camera, world, params, model, source, seed
     fore = model.joints[hands] - model.joints[elbows]
     fore_dir = torch.as_tensor(fore / np.linalg.norm(fore, axis=1, keepdims=True), dtype=dt)
     sig = params.robust_sigma
+    limb_a = torch.as_tensor([BLAZEPOSE.index(a) for a, _ in WORLD_BONES[:8]])
+    limb_b = torch.as_tensor([BLAZEPOSE.index(b) for _, b in WORLD_BONES[:8]])
 
     cache = {"step": 0, "near": None}
 
     def losses(stage: str) -> dict:
+        """Each term as a (B,) tensor: one value per start (the starts do not interact)."""
         R = rot if stage != "global" else torch.cat([rot[:, :1], rot[:, 1:].detach()], 1)
         transl = transl_0 + unit * dtransl * tmask
         V, kp3, _ = pose(body, beta if stage == "shape" else beta.detach(), R, transl, log_s.exp())
-        uv = project(kp3[0])
+        uv = project(kp3)
         r = torch.linalg.norm(uv - kp_t, dim=-1) / h_px
-        out = {"keypoints": params.w_keypoints * (w_kp * _pseudo_huber(r, sig)).sum() / w_kp.sum() / sig}
+        out = {"keypoints": params.w_keypoints * (w_kp * _pseudo_huber(r, sig)).sum(-1) / w_kp.sum() / sig}
         if wpairs is not None and params.w_world > 0:
             ia, ib, d, ww = wpairs
-            md = kp3[0, ib] - kp3[0, ia]
+            md = kp3[:, ib] - kp3[:, ia]
             md = md / torch.linalg.norm(md, dim=-1, keepdim=True).clamp_min(1e-9)
-            out["world"] = params.w_world * (ww * (1 - (md * d).sum(-1))).sum() / ww.sum().clamp_min(1e-9)
+            out["world"] = params.w_world * (ww * (1 - (md * d).sum(-1))).sum(-1) / ww.sum().clamp_min(1e-9)
         if stage != "global":
-            uvs = project(V[0, sil_rows])
-            g = torch.stack([2 * uvs[:, 0] / (camera.width - 1) - 1, 2 * uvs[:, 1] / (camera.height - 1) - 1], -1)
-            dist = torch.nn.functional.grid_sample(field, g[None, None], mode="bilinear", padding_mode="border",
-                                                   align_corners=True)[0, 0, 0]
-            out["inside"] = params.w_inside * _pseudo_huber(dist, sig).mean() / sig
+            uvs = project(V[:, sil_rows])
+            g = torch.stack([2 * uvs[..., 0] / (camera.width - 1) - 1, 2 * uvs[..., 1] / (camera.height - 1) - 1], -1)
+            dist = torch.nn.functional.grid_sample(field.expand(B, -1, -1, -1), g[:, None], mode="bilinear",
+                                                   padding_mode="border", align_corners=True)[:, 0, 0]
+            out["inside"] = params.w_inside * _pseudo_huber(dist, sig).mean(-1) / sig
             if params.w_coverage > 0:
                 if cache["step"] % 10 == 0:                      # nearest vertex of each outline pixel,
                     with torch.no_grad():                        # refreshed every 10 steps (it moves slowly)
-                        cache["near"] = torch.cdist(cov_px, uvs).argmin(1)
+                        cache["near"] = torch.cdist(cov_px[None].expand(B, -1, -1), uvs).argmin(-1)
                 cache["step"] += 1
                 near = cache["near"]
-                d2 = ((cov_px - uvs[near]) ** 2).sum(-1)             # gradient through those vertices only
+                d2 = ((cov_px[None] - torch.gather(uvs, 1, near[..., None].expand(-1, -1, 2))) ** 2).sum(-1)
                 dmin = torch.sqrt(d2 + 1e-6) / h_px                 # eps: no NaN gradient at 0
                 c = params.coverage_trunc
-                out["coverage"] = params.w_coverage * (dmin.clamp(max=c) ** 2).mean() / (c * c)
-            aa = rot[0]
-            out["pose_prior"] = params.w_pose_prior * (prior_w * (aa ** 2).sum(-1)).sum()
+                out["coverage"] = params.w_coverage * (dmin.clamp(max=c) ** 2).mean(-1) / (c * c)
+            aa = rot
+            out["pose_prior"] = params.w_pose_prior * (prior_w * (aa ** 2).sum(-1)).sum(-1)
+            if params.w_depth > 0:       # a depth the image shows only as foreshortening, noisily
+                md = kp3[:, limb_b] - kp3[:, limb_a]
+                dz = md[..., 2] / torch.linalg.norm(md, dim=-1).clamp_min(1e-9)
+                out["depth"] = params.w_depth * (dz ** 2).mean(-1)
             if params.w_upright > 0:     # the body's up axis (model +Z) should not tilt in camera z
-                up = rodrigues(aa[:1])[0, :, 2]
-                out["upright"] = params.w_upright * up[2] ** 2
-            kx = aa[knees]
-            lim = torch.relu(-kx[:, 0]) ** 2 + kx[:, 1] ** 2 + kx[:, 2] ** 2
-            ea = aa[elbows]
+                up = rodrigues(aa[:, 0])[:, :, 2]
+                out["upright"] = params.w_upright * up[:, 2] ** 2
+            kx = aa[:, knees]
+            lim = torch.relu(-kx[..., 0]) ** 2 + kx[..., 1] ** 2 + kx[..., 2] ** 2
+            ea = aa[:, elbows]
             ang = torch.sqrt((ea ** 2).sum(-1) + 1e-9)
-            lim = lim.sum() + (torch.relu(ang - 2.6) ** 2).sum() + (((ea * fore_dir).sum(-1)) ** 2).sum()
+            lim = lim.sum(-1) + (torch.relu(ang - 2.6) ** 2).sum(-1) + (((ea * fore_dir).sum(-1)) ** 2).sum(-1)
             out["joint_limits"] = params.w_joint_limits * lim
         if stage == "shape":
-            out["shape_prior"] = params.w_shape_prior * (beta ** 2).sum()
+            out["shape_prior"] = params.w_shape_prior * (beta ** 2).sum(-1)
         return out
 
     history = {}
-    for stage, iters, leaves in (("global", params.iters_global, [rot, log_s, dtransl]),
-                                 ("pose", params.iters_pose, [rot, log_s, dtransl]),
-                                 ("shape", params.iters_shape, [rot, log_s, dtransl, beta])):
+    start_loss = None
+
+    def keep_best():
+        """Keep the start of lowest total loss (the pose stage's terms): rebinds the leaves."""
+        nonlocal rot, log_s, dtransl, beta, B, start_loss
+        with torch.no_grad():
+            tot = sum(losses("pose").values())
+        k = int(torch.argmin(tot))
+        start_loss = [round(float(x), 6) for x in tot]
+        rot, log_s, dtransl, beta = (x.detach()[k:k + 1].clone().requires_grad_(x.requires_grad)
+                                     for x in (rot, log_s, dtransl, beta))
+        B = 1
+        return k
+
+    best = 0
+    for stage, iters in (("global", params.iters_global), ("pose", params.iters_pose),
+                         ("shape", params.iters_shape)):
         if iters == 0:
             continue
+        if stage == "shape" and B > 1:
+            best = keep_best()
+        leaves = [rot, log_s, dtransl] + ([beta] if stage == "shape" else [])
         opt = torch.optim.Adam([x for x in leaves if x.requires_grad], lr=params.lr)
         for _ in range(iters):
             opt.zero_grad()
             terms = losses(stage)
             total = sum(terms.values())
-            total.backward()
+            total.sum().backward()
             opt.step()
-        history[stage] = {k: round(float(v.detach()), 6) for k, v in terms.items()}
+        history[stage] = {k: round(float(v.detach()[0]), 6) for k, v in terms.items()} if B == 1 else \
+            {k: [round(float(x), 6) for x in v.detach()] for k, v in terms.items()}
+    if B > 1:
+        best = keep_best()
 
     # ---- the full body at the solution
     with torch.no_grad():
@@ -425,10 +477,33 @@ def _fit(keypoints, visibility, mask, camera, world, params, model, source, seed
             "keypoint_reprojection_px": round(reproj, 3), "keypoints_used": int(use.sum()),
             "silhouette_iou": round(iou, 4), "scale": float(np.exp(log_s.item())),
             "shape_coefficients": [round(float(x), 4) for x in b], "phenotype": model.phenotype(b),
-            "world_landmarks": world is not None, "person_height_px": h_px,
+            "world_landmarks": world is not None, "starts": len(starts), "start_kept": best,
+            "start_losses": start_loss, "person_height_px": h_px,
             "depth": "body z range centred on z = 0 (orthographic: no depth cue)" if ortho else "fitted",
             "warnings": warnings}
     return BodyFit(V=V, F=model.faces.copy(), joints=kp3, info=info)
+
+
+@lru_cache(maxsize=1)
+def _default_calibration() -> Calibration:
+    """The committed landmark calibration, read once per process."""
+    return load_calibration()
+
+
+def _starts(swing: float) -> np.ndarray:
+    """(S, J, 3) initial bone rotations (axis-angle, the root's row is set by the caller).
+
+    Start 0 is the rest pose; with ``swing > 0`` two more swing the legs in opposite directions
+    about the hips' x axis (model frame: -x rotation moves the foot forward, to -Y), one start
+    per stride, because an orthographic front view shows the two the same way.
+    """
+    S = 1 if swing <= 0 else 3
+    out = np.zeros((S, len(BONES), 3))
+    if S == 3:
+        L, R = BONES.index("upperleg.L"), BONES.index("upperleg.R")
+        out[1, L, 0], out[1, R, 0] = -swing, swing       # left leg forward
+        out[2, L, 0], out[2, R, 0] = swing, -swing       # right leg forward
+    return out
 
 
 def _matrix_to_aa(R: np.ndarray) -> np.ndarray:
