@@ -34,7 +34,7 @@ def _kernel():
         fn = None
         if lib is not None:
             split, solve = lib.lu_split, lib.lu_solve
-            split.argtypes = [ctypes.c_int64] + [ctypes.c_void_p] * 7
+            split.argtypes = [ctypes.c_int64] + [ctypes.c_void_p] * 4
             solve.argtypes = [ctypes.c_int64, ctypes.c_int64] + [ctypes.c_void_p] * 13
             split.restype = solve.restype = ctypes.c_int64
             fn = (split, solve)
@@ -43,17 +43,18 @@ def _kernel():
 
 
 def _split(split, T) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """(indptr int64, indices int32, data float64) of the off-diagonal part of a CSC triangle
-    and the inverse of its diagonal (the kernel's ``lu_split``); ValueError on a zero pivot."""
+    """(indptr int64, indices int32, data float64) of a CSC triangle with each column's
+    diagonal swapped to its front (in place where T's arrays already have those types) and the
+    inverse of the diagonal (the kernel's ``lu_split``); ValueError on a zero pivot."""
     n = T.shape[1]
     P = np.ascontiguousarray(T.indptr, np.int64)
     I = np.ascontiguousarray(T.indices, np.int32)
     X = np.ascontiguousarray(T.data, np.float64)
-    Po, Io, Xo, D = np.empty(n + 1, np.int64), np.empty(len(I), np.int32), np.empty(len(X)), np.empty(n)
-    rc = split(n, *(a.ctypes.data for a in (P, I, X, Po, Io, Xo, D)))
+    D = np.empty(n)
+    rc = split(n, *(a.ctypes.data for a in (P, I, X, D)))
     if rc != 0:
         raise ValueError(f"the factorisation has a zero pivot in column {-2 - rc}")
-    return Po, Io[: Po[-1]], Xo[: Po[-1]], D
+    return P, I, X, D
 
 
 class Factor:

@@ -1,9 +1,10 @@
 /* Solves with the factors of a SuperLU factorisation, for several right-hand sides at once.
  *
  * scipy's splu gives Pr A Pc = L U with L unit lower and U upper triangular, both CSC with
- * the diagonal among each column's entries. lu_split() moves each diagonal out once, as its
- * inverse (D), and leaves the off-diagonal entries (P, I, X: column pointers, row indices,
- * values). Then for b (n, k), row-major, lu_solve() does
+ * the diagonal among each column's entries. lu_split() swaps each column's diagonal to the
+ * front of the column, in place, and keeps its inverse (D); the sweeps read the entries after
+ * it (P, I, X: column pointers, row indices, values; no copy of the factor: on p00_skirt two
+ * 64 MB copies took 0.2-0.5 s). Then for b (n, k), row-major, lu_solve() does
  *
  *     w[perm_r[i]] = b[i]          (Pr b)
  *     w <- L^-1 w                  columns left to right:  w_j *= Ld_j;  w_i -= L_ij w_j (i > j)
@@ -16,28 +17,22 @@
 #include <stdint.h>
 #include <string.h>
 
-/* Off-diagonal part of a CSC matrix (n columns) into (Po, Io, Xo) and 1 / diagonal into D.
- * Returns 0, or -2 - j for a column j without a non-zero diagonal entry. */
-int64_t lu_split(int64_t n, const int64_t *P, const int32_t *I, const double *X,
-                 int64_t *Po, int32_t *Io, double *Xo, double *D)
+/* Swap the diagonal entry of each column j of a CSC matrix (n columns) to position P[j], in
+ * place, and write 1 / diagonal into D. The order of a column's other entries does not change
+ * a sweep's result (each updates another row). Returns 0, or -2 - j for a column j without a
+ * non-zero diagonal entry. */
+int64_t lu_split(int64_t n, const int64_t *P, int32_t *I, double *X, double *D)
 {
-    int64_t q = 0;
-    Po[0] = 0;
     for (int64_t j = 0; j < n; ++j) {
-        double d = 0.0;
-        for (int64_t p = P[j]; p < P[j + 1]; ++p) {
-            if ((int64_t)I[p] == j) {
-                d = X[p];
-            } else {
-                Io[q] = I[p];
-                Xo[q] = X[p];
-                ++q;
-            }
-        }
-        if (d == 0.0)
+        int64_t q = -1;
+        for (int64_t p = P[j]; p < P[j + 1]; ++p)
+            if ((int64_t)I[p] == j) { q = p; break; }
+        if (q < 0 || X[q] == 0.0)
             return -2 - j;
-        D[j] = 1.0 / d;
-        Po[j + 1] = q;
+        int64_t f = P[j];
+        int32_t ti = I[f]; I[f] = I[q]; I[q] = ti;
+        double tx = X[f]; X[f] = X[q]; X[q] = tx;
+        D[j] = 1.0 / X[f];
     }
     return 0;
 }
@@ -52,7 +47,7 @@ static void sweep3(int64_t n, int forward, const int64_t *P, const int32_t *I, c
         wj[0] = a;
         wj[1] = b;
         wj[2] = c;
-        for (int64_t p = P[j]; p < P[j + 1]; ++p) {
+        for (int64_t p = P[j] + 1; p < P[j + 1]; ++p) {
             double v = X[p];
             double *wi = w + 3 * (int64_t)I[p];
             wi[0] -= v * a;
@@ -70,7 +65,7 @@ static void sweep(int64_t n, int64_t k, int forward, const int64_t *P, const int
         double *wj = w + k * j;
         for (int64_t c = 0; c < k; ++c)
             wj[c] *= D[j];
-        for (int64_t p = P[j]; p < P[j + 1]; ++p) {
+        for (int64_t p = P[j] + 1; p < P[j + 1]; ++p) {
             double v = X[p];
             double *wi = w + k * (int64_t)I[p];
             for (int64_t c = 0; c < k; ++c)
