@@ -423,9 +423,10 @@ def test_candidate_kernel_matches_numpy_reference(blend):
     moved = np.any(V != V0, axis=1)[F].any(axis=1)
     for active in (None, moved):
         ref = candidate_pairs_reference(V, F, active)
-        flag, count = candidate_faces(V, F, active)
-        assert count == len(ref) and (count > 0 or blend < 0.9)      # the fold: blend >= 0.9
-        assert np.array_equal(flag, _pair_faces(ref, len(F)))
+        for threads in (1, 3):                                      # chunks of 1024 faces: 2 of them busy
+            flag, count = candidate_faces(V, F, active, threads=threads)
+            assert count == len(ref) and (count > 0 or blend < 0.9)  # the fold: blend >= 0.9
+            assert np.array_equal(flag, _pair_faces(ref, len(F)))
 
 
 def test_self_intersections_equal_pymeshlab_whole_mesh():

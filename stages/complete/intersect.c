@@ -21,6 +21,7 @@
  * looked at (the caller knows they are clean), and the grid holds only the few active faces.
  */
 #include <math.h>
+#include <pthread.h>
 #include <stdint.h>
 #include <stdlib.h>
 
@@ -128,13 +129,60 @@ static int candidate_pair(const double *V, const int64_t *F, int64_t f, int64_t 
     return close_sets((const double (*)[3])S, 2, (const double (*)[3])T, 3, eps);
 }
 
+#define MAX_THREADS 16
+#define CHUNK 1024
+
+struct scan {
+    const double *V; const int64_t *F; const uint8_t *active; double eps;
+    const double *box; const int32_t *rng; const int64_t *start; const int32_t *list;
+    int64_t dim[3]; int64_t m; int nthreads; int part; uint8_t *flag; int64_t count;
+};
+
+/* One thread's share of the scan: the faces g of chunks part, part + nthreads, ... against the
+ * listed faces of the cells of g's box; flags into its own array. */
+static void *scan_run(void *arg)
+{
+    struct scan *j = arg;
+    const int64_t *dim = j->dim;
+    for (int64_t c0 = (int64_t)j->part * CHUNK; c0 < j->m; c0 += (int64_t)j->nthreads * CHUNK) {
+        int64_t c1 = c0 + CHUNK < j->m ? c0 + CHUNK : j->m;
+        for (int64_t g = c0; g < c1; ++g) {            /* every face against the listed ones */
+            const int32_t *s = j->rng + 6 * g;
+            const double *bg = j->box + 6 * g;
+            int g_listed = !j->active || j->active[g];
+            for (int64_t x = s[0]; x <= s[3]; ++x)
+                for (int64_t y = s[1]; y <= s[4]; ++y)
+                    for (int64_t z = s[2]; z <= s[5]; ++z) {
+                        int64_t cell = (x * dim[1] + y) * dim[2] + z;
+                        for (int64_t p = j->start[cell]; p < j->start[cell + 1]; ++p) {
+                            int64_t f = j->list[p];
+                            if (f == g || (g_listed && f > g)) continue;     /* a listed pair once */
+                            const int32_t *r = j->rng + 6 * f;
+                            /* the first cell both ranges cover, so that a pair is seen once */
+                            if ((s[0] > r[0] ? s[0] : r[0]) != x || (s[1] > r[1] ? s[1] : r[1]) != y ||
+                                (s[2] > r[2] ? s[2] : r[2]) != z) continue;
+                            const double *bf = j->box + 6 * f;
+                            if (bf[0] > bg[3] || bg[0] > bf[3] || bf[1] > bg[4] || bg[1] > bf[4] ||
+                                bf[2] > bg[5] || bg[2] > bf[5]) continue;
+                            if (candidate_pair(j->V, j->F, f, g, j->eps)) {
+                                j->flag[f] = j->flag[g] = 1;
+                                ++j->count;
+                            }
+                        }
+                    }
+        }
+    }
+    return NULL;
+}
+
 /* Flag (flag[f] = 1) every face of a candidate pair; pairs of two inactive faces are skipped
- * (active NULL: every face is active). Returns the number of candidate pairs, -1 when out of
- * memory. */
+ * (active NULL: every face is active), the scan split over ``threads`` threads. Returns the
+ * number of candidate pairs, -1 when out of memory. */
 int64_t candidate_faces(int64_t n, const double *V, int64_t m, const int64_t *F, const uint8_t *active,
-                        double eps, uint8_t *flag)
+                        double eps, int64_t threads, uint8_t *flag)
 {
     (void)n;
+    int nthreads = threads < 1 ? 1 : threads > MAX_THREADS ? MAX_THREADS : (int)threads;
     for (int64_t f = 0; f < m; ++f) flag[f] = 0;
     if (m < 2) return 0;
     double *box = malloc(sizeof(double) * 6 * (size_t)m);
@@ -193,32 +241,27 @@ int64_t candidate_faces(int64_t n, const double *V, int64_t m, const int64_t *F,
                 for (int64_t z = r[2]; z <= r[5]; ++z) list[fill[(x * dim[1] + y) * dim[2] + z]++] = (int32_t)f;
     }
     free(fill);
-    int64_t count = 0;
-    for (int64_t g = 0; g < m; ++g) {                  /* every face against the listed ones */
-        const int32_t *s = rng + 6 * g;
-        const double *bg = box + 6 * g;
-        int g_listed = !active || active[g];
-        for (int64_t x = s[0]; x <= s[3]; ++x)
-            for (int64_t y = s[1]; y <= s[4]; ++y)
-                for (int64_t z = s[2]; z <= s[5]; ++z) {
-                    int64_t cell = (x * dim[1] + y) * dim[2] + z;
-                    for (int64_t p = start[cell]; p < start[cell + 1]; ++p) {
-                        int64_t f = list[p];
-                        if (f == g || (g_listed && f > g)) continue;     /* a listed pair once */
-                        const int32_t *r = rng + 6 * f;
-                        /* the first cell both ranges cover, so that a pair is seen once */
-                        if ((s[0] > r[0] ? s[0] : r[0]) != x || (s[1] > r[1] ? s[1] : r[1]) != y ||
-                            (s[2] > r[2] ? s[2] : r[2]) != z) continue;
-                        const double *bf = box + 6 * f;
-                        if (bf[0] > bg[3] || bg[0] > bf[3] || bf[1] > bg[4] || bg[1] > bf[4] ||
-                            bf[2] > bg[5] || bg[2] > bf[5]) continue;
-                        if (candidate_pair(V, F, f, g, eps)) {
-                            flag[f] = flag[g] = 1;
-                            ++count;
-                        }
-                    }
-                }
+    struct scan job = {V, F, active, eps, box, rng, start, list, {dim[0], dim[1], dim[2]}, m, nthreads, 0, NULL, 0};
+    struct scan jobs[MAX_THREADS];
+    pthread_t tid[MAX_THREADS];
+    int started[MAX_THREADS] = {0};
+    int64_t count = 0, failed = 0;
+    for (int t = 0; t < nthreads; ++t) {
+        jobs[t] = job;
+        jobs[t].part = t;
+        jobs[t].flag = t == 0 ? flag : calloc((size_t)m, 1);
+        if (!jobs[t].flag) { failed = 1; continue; }
+        if (t > 0 && pthread_create(&tid[t], NULL, scan_run, &jobs[t]) == 0) started[t] = 1;
     }
+    if (jobs[0].flag) scan_run(&jobs[0]);
+    for (int t = 1; t < nthreads; ++t) {
+        if (!jobs[t].flag) continue;
+        if (started[t]) pthread_join(tid[t], NULL);
+        else scan_run(&jobs[t]);                     /* no thread: its share here */
+        for (int64_t f = 0; f < m; ++f) flag[f] |= jobs[t].flag[f];
+        free(jobs[t].flag);
+    }
+    for (int t = 0; t < nthreads; ++t) count += jobs[t].count;
     free(box); free(rng); free(start); free(list);
-    return count;
+    return failed ? -1 : count;
 }

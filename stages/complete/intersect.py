@@ -25,6 +25,7 @@ same answer). :func:`candidate_faces_reference` is the numpy version of the pref
 from __future__ import annotations
 
 import ctypes
+import os
 from pathlib import Path
 
 import numpy as np
@@ -47,7 +48,7 @@ def _kernel():
         if lib is not None:
             fn = lib.candidate_faces
             fn.argtypes = [ctypes.c_int64, ctypes.c_void_p, ctypes.c_int64, ctypes.c_void_p, ctypes.c_void_p,
-                           ctypes.c_double, ctypes.c_void_p]
+                           ctypes.c_double, ctypes.c_int64, ctypes.c_void_p]
             fn.restype = ctypes.c_int64
         _state["fn"] = fn
     return _state["fn"]
@@ -79,8 +80,18 @@ def tolerance(V: np.ndarray) -> float:
     return EPS_REL * float(np.linalg.norm(V.max(axis=0) - V.min(axis=0))) + 1e-300 if len(V) else 1e-300
 
 
+def default_threads() -> int:
+    """Threads of the scan: ``OMP_NUM_THREADS`` (what the runner gives a task: cores // jobs),
+    else 1, at most the machine's cores."""
+    try:
+        t = int(os.environ.get("OMP_NUM_THREADS", "1"))
+    except ValueError:
+        t = 1
+    return max(1, min(t, os.cpu_count() or 1))
+
+
 def candidate_faces(V: np.ndarray, F: np.ndarray, active: np.ndarray | None = None,
-                    eps: float | None = None) -> tuple[np.ndarray, int]:
+                    eps: float | None = None, threads: int | None = None) -> tuple[np.ndarray, int]:
     """Faces of the candidate pairs (module docstring), by the compiled kernel.
 
     Parameters
@@ -88,6 +99,8 @@ def candidate_faces(V: np.ndarray, F: np.ndarray, active: np.ndarray | None = No
     V : (n, 3) float, F : (m, 3) int
     active : (m,) bool or None   only pairs with an active face (None: all pairs)
     eps : float or None          the tolerance, a length (None: :func:`tolerance`)
+    threads : int or None        threads of the scan (None: :func:`default_threads`); the same
+                                 result for any number
 
     Returns
     -------
@@ -99,8 +112,9 @@ def candidate_faces(V: np.ndarray, F: np.ndarray, active: np.ndarray | None = No
         raise RuntimeError("the compiled self-intersection prefilter is unavailable (see the warning)")
     eps = tolerance(V) if eps is None else float(eps)
     flag = np.zeros(len(F), np.uint8)
+    threads = default_threads() if threads is None else int(threads)
     count = fn(len(V), V.ctypes.data, len(F), F.ctypes.data, None if act is None else act.ctypes.data, eps,
-               flag.ctypes.data)
+               threads, flag.ctypes.data)
     if count < 0:
         raise MemoryError("candidate_faces: out of memory for the face grid")
     return flag.astype(bool), int(count)
