@@ -450,3 +450,19 @@ def test_self_intersections_equal_pymeshlab_whole_mesh():
     assert np.array_equal(self_intersections(W, F, native=False), ref)
     with pytest.raises(ValueError, match=r"expected active \(1280,\) bool"):
         self_intersections(W, F, np.ones(3, bool))
+
+
+def test_untangle_without_the_compiled_prefilter_takes_the_same_steps(monkeypatch):
+    """Where the prefilter does not build, untangle checks pymeshlab on the swept neighbourhood:
+    the same rounds to the same mesh as with the prefilter and as the whole-mesh check."""
+    import stages.complete.untangle as U
+
+    V0, E, F = _tangled()
+    cap = V0[:, 2] > 0.6
+    grid = U.untangle(E, V0, F, cap)
+    monkeypatch.setattr(U, "native_available", lambda: False)
+    swept = U.untangle(E, V0, F, cap)
+    whole = U.untangle(E, V0, F, cap, local=False)
+    assert grid.rounds > 1 and grid.after == 0
+    for u in (swept, whole):
+        assert np.array_equal(u.V, grid.V) and u.stats() == grid.stats()
