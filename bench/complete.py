@@ -39,6 +39,15 @@ reset                 vertices reset by the bulge test
     .venv/bin/python -m bench.complete --case person_like --exact-k 100 300
     .venv/bin/python -m bench.complete --reuse --interpolate-dir cache/interpolate/<key>   # re-analyse a pinned build
     .venv/bin/python -m bench.complete --append --exact-k 200    # add the current build's case to the results
+    .venv/bin/python -m bench.complete --intersections --interpolate-dir cache/interpolate/<key>
+
+``--intersections`` times the self-intersection check alone (issue 15) on that interpolated
+mesh, in this process: pymeshlab on the whole mesh (the reference) against the compiled
+prefilter + pymeshlab on its candidates (:mod:`stages.complete.intersect`, 1 and 2 threads),
+on the clean mesh and on the ``ours`` edit before the repair (moved faces active), and the
+whole repair (:func:`stages.complete.untangle.untangle`) with each check; best of
+``--repeat``, the selections / repaired meshes compared (``same``). Writes
+``bench/results/complete_intersect.json``.
 
 Finished completions are kept in /tmp/bench_complete/<dataset>_<sample>_<interpolate key>_* so
 ``--reuse`` never mixes meshes; ``runs`` in the JSON holds each case's load averages
@@ -239,6 +248,58 @@ def old_run(old: dict) -> dict:
             "loadavg_end": old.get("loadavg_end"), "inputs": old.get("inputs"), "icp_to_scan": old.get("icp_to_scan")}
 
 
+
+# --------------------------------------------------------------------------- self-intersection check
+def _best(fn, repeat: int):
+    """(best wall seconds, last result) of ``repeat`` calls of ``fn``."""
+    best, out = np.inf, None
+    for _ in range(repeat):
+        t = time.perf_counter()
+        out = fn()
+        best = min(best, time.perf_counter() - t)
+    return best, out
+
+
+def bench_intersections(ply: Path, repeat: int) -> list[dict]:
+    """Rows of ``--intersections`` (module docstring) for the interpolated mesh ``ply``."""
+    from dataclasses import replace
+
+    from pipeline.io import read_ply
+    from stages.complete.editing import complete_region
+    from stages.complete.intersect import self_intersections
+    from stages.complete.laplacian import cotan_laplacian, mean_edge_length, surface_area
+    from stages.complete.stage import CompleteParams, band_limit
+    from stages.complete.untangle import untangle
+
+    m = read_ply(ply)
+    V, F = np.asarray(m.V, np.float64), np.asarray(m.F, np.int64)
+    edit = np.asarray(m.vertex["interpolated"]) > 0
+    if "side" in m.vertex:
+        edit &= np.asarray(m.vertex["side"]) != 3                     # the stage's default edit set
+    p = replace(CompleteParams(), variants=("ours",))
+    L, M = cotan_laplacian(V, F)
+    Xk = band_limit(V, L, M, p.k, p.mode, surface_area(V, F), p.band, p.fast_rel_width, p.fast_damping).Xk
+    h = mean_edge_length(V, F)
+    Y = complete_region(V, F, L, edit, Xk, p.bulge_threshold * h, p.rows, p.bulge_fix, p.bulge_cap * h).V
+    moved = np.any(Y != V, axis=1)[F].any(axis=1)
+    rows = []
+    for name, X, active in (("clean interpolated mesh", V, None), ("ours before the repair", Y, moved)):
+        t_ref, ref = _best(lambda: self_intersections(X, F, native=False), repeat)
+        for threads in (1, 2):
+            os.environ["OMP_NUM_THREADS"] = str(threads)
+            t_new, new = _best(lambda: self_intersections(X, F, active), repeat)
+            rows.append(dict(case=name, faces=len(F), active=None if active is None else int(active.sum()),
+                             threads=threads, intersecting=int(ref.sum()), reference_s=t_ref, prefilter_s=t_new,
+                             ratio=t_ref / t_new, same=bool(np.array_equal(ref, new))))
+    os.environ["OMP_NUM_THREADS"] = "1"
+    t_ref, a = _best(lambda: untangle(Y, V, F, edit, local=False), 1)
+    t_new, b = _best(lambda: untangle(Y, V, F, edit), repeat)
+    rows.append(dict(case="untangle (whole-mesh checks vs prefilter)", faces=len(F), active=int(moved.sum()),
+                     threads=1, intersecting=a.before, rounds=a.rounds, reference_s=t_ref, prefilter_s=t_new,
+                     ratio=t_ref / t_new, same=bool(np.array_equal(a.V, b.V) and a.stats() == b.stats())))
+    return rows
+
+
 def main(argv=None) -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--case", choices=("real", "person_like"), default="real")
@@ -254,7 +315,20 @@ def main(argv=None) -> None:
     ap.add_argument("--interpolate-dir", default="", help="use this interpolate artifact folder instead of the current one")
     ap.add_argument("--append", action="store_true", help="keep the records of other cases already in the results file")
     ap.add_argument("--out", default="complete", help="results name (bench/results/<out>.json)")
+    ap.add_argument("--intersections", action="store_true", help="time the self-intersection check alone (docstring)")
+    ap.add_argument("--repeat", type=int, default=3, help="best of this many runs (--intersections)")
     a = ap.parse_args(argv)
+    if a.intersections:
+        ply = Path(a.interpolate_dir) / "interpolated.ply" if a.interpolate_dir else \
+            artifacts(a.dataset, a.sample)["interpolate/interpolated.ply"]
+        load0 = os.getloadavg()
+        rows = bench_intersections(ply, a.repeat)
+        load1 = os.getloadavg()
+        print_table(rows, ["case", "faces", "active", "threads", "intersecting", "rounds", "reference_s", "prefilter_s",
+                           "ratio", "same"],
+                    title=f"self-intersection check, {a.sample}; best of {a.repeat}; load {load0} -> {load1}")
+        write_results("complete_intersect", rows, extra={"ply": str(ply), "loadavg": [load0, load1]})
+        return
 
     load0 = os.getloadavg()
     paths = None
