@@ -21,8 +21,9 @@ so in the table and the JSON), the render's mask, then the fit. Scores:
 * ``fit_s``: wall seconds of ``fit_body`` (load shown in the header).
 
 The baselines in the same run are the fit's initialisation (zero iterations: the rest pose
-scaled and placed on the keypoints) and the fit without the landmark calibration
-(``uncalibrated``: ``calibrate=0``, mediapipe's landmarks as they come, hand-set trusts).
+scaled and placed on the keypoints) and the fit as it was before the landmark calibration
+(``before``: ``calibrate=0``, mediapipe's landmarks as they come with hand-set trusts,
+``w_world=0.5``, ``w_depth=0``).
 ``--pictures DIR`` writes each person's front and side silhouettes (true body grey, fit in red). Targets (issue 16): joint <= 3 cm, front IoU >= 0.9, side
 IoU >= 0.7, <= 10 s.
 
@@ -166,7 +167,7 @@ def main() -> None:
         detector_px = float(np.linalg.norm(kp[joints] - true_uv[joints], axis=1).mean())
         own = dataclasses.replace(cam, world_to_camera=EYE)
         for setting, params in (("init", BodyFitParams(iters_global=0, iters_pose=0, iters_shape=0)),
-                                ("uncalibrated", dataclasses.replace(fit_params, calibrate=0.0)),
+                                ("before", dataclasses.replace(fit_params, calibrate=0.0, w_world=0.5, w_depth=0.0)),
                                 ("fit", fit_params)):
             t = time.perf_counter()
             f = fit_body(kp, vis, mask, cam, world=world, params=params, model=model)
@@ -201,7 +202,7 @@ def main() -> None:
             "reproj_px", "detector_px", "fit_s"]
     ok = [r for r in records if "error" not in r]
     summary = []
-    for setting in ("init", "uncalibrated", "fit"):
+    for setting in ("init", "before", "fit"):
         rs = [r for r in ok if r["setting"] == setting]
         if rs:
             summary.append({"person": "MEAN", "setting": setting,

@@ -11,8 +11,10 @@ from stages.body.model import BLAZEPOSE, BONES, TorchBody, load_model, pose, pos
 
 torch = pytest.importorskip("torch")
 
+# the keypoints here are the model's own (nothing to calibrate) and the views bend a leg in depth
+# (the depth prior would hold it back: its own test turns it on)
 FAST = BodyFitParams(iters_global=40, iters_pose=80, iters_shape=30, silhouette_vertices=600,
-                    calibrate=0.0)   # the keypoints here are the model's own: nothing to calibrate
+                     calibrate=0.0, w_depth=0.0)
 
 
 @pytest.fixture(scope="module")
@@ -291,3 +293,21 @@ def test_leg_starts_keep_the_lowest_loss(model, view):
     assert f.info["start_losses"][f.info["start_kept"]] == min(f.info["start_losses"])
     one = fit_body(uv, vis, mask, cam, params=BodyFitParams(**{**FAST.__dict__, "leg_starts": 0.0}), model=model)
     assert one.info["starts"] == 1 and one.info["start_kept"] == 0
+
+
+def test_depth_prior_keeps_the_limbs_in_the_image_plane(model, view):
+    from stages.body.fit import WORLD_BONES
+
+    uv, vis, mask, cam, _, _ = view
+    ia = [BLAZEPOSE.index(a) for a, _ in WORLD_BONES[:8]]
+    ib = [BLAZEPOSE.index(b) for _, b in WORLD_BONES[:8]]
+
+    def depth(f):
+        d = f.joints[ib] - f.joints[ia]
+        return np.abs(d[:, 2] / np.linalg.norm(d, axis=1)).mean()
+
+    # the view's right leg swings forward: exact keypoints show it as foreshortening only
+    free = fit_body(uv, vis, mask, cam, params=FAST, model=model)
+    held = fit_body(uv, vis, mask, cam, params=BodyFitParams(**{**FAST.__dict__, "w_depth": 1.0}), model=model)
+    assert depth(held) < 0.7 * depth(free)
+    assert held.info["losses"]["depth"] >= 0 and "depth" not in free.info["losses"]

@@ -10,8 +10,11 @@ Unknowns (torch leaves, fitted with Adam in three stages)::
 Terms (every length is measured in units of the person's height in pixels, so the weights do
 not depend on the resolution)::
 
-    keypoints   visibility-weighted pseudo-Huber of the 2D reprojection residuals
-    world       1 - cos between the model's bone directions and mediapipe's world landmarks
+    keypoints   visibility-weighted pseudo-Huber of the 2D reprojection residuals, against
+                mediapipe's landmarks moved onto the model's convention by the landmark
+                calibration (:mod:`stages.body.calibration`, learnt on generated people) and
+                weighted by its per-landmark trusts
+    world       (off by default) 1 - cos between the model's bone directions and mediapipe's world landmarks
                 (hip-centred metres, y down, z away from the camera) when given
     inside      pseudo-Huber of the distance outside the mask (an exact distance transform,
                 sampled at the projected vertices with bilinear grid_sample): the body stays
@@ -84,14 +87,17 @@ class BodyFitParams:
     iters_shape: int = 80         # + shape: refines once the pose is right
     lr: float = 0.03              # Adam step on radians / log-scale / unit shape coefficients
     w_keypoints: float = 1.0
-    w_world: float = 0.5          # 3D bone directions: the only depth cue of an orthographic view
+    w_world: float = 0.0          # 3D bone directions from mediapipe's world landmarks: off, since on
+                                  # 54 held-out generated people their depth misled more than it told
+                                  # (joint 5.7 cm off vs 6.4 at 0.5 with the calibration's trusts)
     w_inside: float = 1.0
     w_coverage: float = 0.0       # off: it pulls the body out into loose clothing (front IoU 0.93 -> 0.90
                                   # with exact keypoints on the 8 renders; +0.01 with mediapipe's)
     w_pose_prior: float = 0.05
     w_joint_limits: float = 5.0
     w_shape_prior: float = 0.02   # ~N(0, 1) coefficients; weak so the silhouette can move them
-    w_depth: float = 0.0          # limbs' depth (camera z of the 8 limb bones' directions) pulled to 0
+    w_depth: float = 0.05         # limbs' depth (camera z of the 8 limb bones' directions) pulled to 0:
+                                  # weak, so a clear foreshortening still bends a limb (0.1: worse)
     w_upright: float = 1.0        # lean towards / away from the camera: invisible in a front view
     robust_sigma: float = 0.01    # pseudo-Huber scale, fraction of the person's height (~1.7 cm)
     coverage_trunc: float = 0.03  # mask pixels farther than this from the body pull nothing
