@@ -46,6 +46,14 @@ so ``c * D z = g`` holds exactly on a smooth surface and every residual is a slo
 The prior residual is measured in pixels: ``sigma = 1 / s`` (orthographic, prior in the depth
 units) or ``sigma = sqrt(fx fy)`` (perspective, on -log of the prior depth).
 
+Band prior (``prior_bounds = (lo, hi)`` instead of ``prior``; :mod:`stages.depth.band`): the prior
+term becomes ``prior_weight * sum_p sigma^2 dist(z[p], [lo[p], hi[p]])^2``, zero inside the band.
+It is convex and piecewise quadratic; each IRLS iteration solves it on the active set of the
+previous iterate (the pixels outside the band, pulled to the edge they crossed), a semi-smooth
+Newton step that shares the loop with the weight updates. The first solve pulls every pixel to
+the middle of its band (a start with the right offset); a component with band pixels keeps the
+offset the band gives it.
+
 Each IRLS system is the weighted graph Laplacian ``sum_e alpha_e (z_q - z_p)^2`` of the pixel
 edges (see :mod:`stages.depth.grid`), ``alpha_e = w[p] c[p]^2 + (1 - w[q]) c[q]^2``, assembled on a
 fixed CSR pattern by vectorised gathers (:class:`stages.depth.system.IRLSSystem`) and solved by a solver of
@@ -71,7 +79,7 @@ carries no depth information: without an active prior it gets NaN (counted, left
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -210,6 +218,60 @@ def prepare_normals(normals: np.ndarray, mask: np.ndarray, K: np.ndarray | None 
     return n, n_ren, n_clamp
 
 
+@dataclass
+class _Problem:
+    """The state of one map's IRLS (shared by :meth:`BilateralIntegrator._integrate` and the joint
+    front + back iteration of :mod:`stages.depth.joint`): fixed pattern, current unknown and weights."""
+
+    g: PixelGraph
+    valid: np.ndarray
+    system: IRLSSystem
+    gamma: np.ndarray                 # full prior diagonal (the band's active set takes a part of it)
+    k: float
+    z: np.ndarray
+    wu: np.ndarray
+    wv: np.ndarray
+    band: tuple | None                # (lo, hi) of the unknown per pixel, or None
+    counts: tuple                     # renormalised, clamped, isolated, rim pixels
+    energies: list = field(default_factory=list)
+    stop_energies: list = field(default_factory=list)
+    lin_its: list = field(default_factory=list)
+    converged: bool = False
+
+    def weights(self) -> np.ndarray:
+        return np.concatenate([self.wu, self.wv])
+
+    def update(self, z: np.ndarray) -> None:
+        """Take a solved unknown: the band's active set, the bilateral weights, the energies."""
+        self.z = z
+        system = self.system
+        if self.band is not None:     # the active set of the band: pixels outside it, pulled to its edge
+            lo, hi = self.band
+            below, above = z < lo, z > hi
+            system.set_prior(np.where(below | above, self.gamma, 0.0), np.where(below, lo, hi))
+        Az = system.one_sided(z)
+        self.wu = sigmoid(Az[1] ** 2 - Az[0] ** 2, self.k)
+        self.wv = sigmoid(Az[3] ** 2 - Az[2] ** 2, self.k)
+        e_new, s_new = system.energy(Az, self.wu, self.wv, z)
+        self.energies.append(e_new)
+        self.stop_energies.append(s_new)
+
+    def hold_to_inside(self, idx: np.ndarray) -> None:
+        """At the unknowns ``idx`` (contour pixels), give the one-sided difference that exists the
+        full weight: BiNI's sigmoid compares it with the zero difference of the missing neighbour
+        and so, wherever a rim term pulls the pixel, cuts it loose from the inside (a jump)."""
+        s = self.system
+        r_miss, l_miss = s.right[idx] == idx, s.left[idx] == idx
+        d_miss, u_miss = s.down[idx] == idx, s.up[idx] == idx
+        self.wu[idx] = np.where(r_miss & ~l_miss, 0.0, np.where(l_miss & ~r_miss, 1.0, self.wu[idx]))
+        self.wv[idx] = np.where(d_miss & ~u_miss, 0.0, np.where(u_miss & ~d_miss, 1.0, self.wv[idx]))
+
+    def stopped(self, tol: float) -> bool:
+        s_new, s_old = self.stop_energies[-1], self.stop_energies[-2]
+        return s_new == 0.0 or abs(s_new - s_old) / max(s_old, 1e-300) < tol
+
+
+
 class BilateralIntegrator:
     """Bilateral normal integration on a fixed mask and camera; reusable for several normal maps.
 
@@ -250,15 +312,18 @@ class BilateralIntegrator:
                   solver: str = DEFAULT_SOLVER, rtol: float = 1e-3, prior: np.ndarray | None = None,
                   prior_weight: float = 0.0, nonpositive: str = "raise", clamp_nz: float = 0.1,
                   z0: np.ndarray | None = None, perspective: str = "bini",
-                  coarse_to_fine: int = 0, rim_tol: float = 0.05) -> IntegrationResult:
+                  coarse_to_fine: int = 0, rim_tol: float = 0.05,
+                  prior_bounds: tuple[np.ndarray, np.ndarray] | None = None) -> IntegrationResult:
         """Integrate one normal map (see :func:`bilateral_integration` for the parameters)."""
         return self._integrate(normals, k=k, max_iter=max_iter, tol=tol, solver=solver, rtol=rtol, prior=prior,
                                prior_weight=prior_weight, nonpositive=nonpositive, clamp_nz=clamp_nz, z0=z0,
-                               perspective=perspective, coarse_to_fine=coarse_to_fine, rim_tol=rim_tol)[0]
+                               perspective=perspective, coarse_to_fine=coarse_to_fine, rim_tol=rim_tol,
+                               prior_bounds=prior_bounds)[0]
 
     def _integrate(self, normals, *, k, max_iter, tol, solver, rtol, prior, prior_weight, nonpositive, clamp_nz,
-                   z0, perspective, coarse_to_fine, rim_tol=0.0, w0=None):
-        """:meth:`integrate`, also returning the raw unknown (H, W) before the offset rule."""
+                   z0, perspective, coarse_to_fine, rim_tol=0.0, w0=None, prior_bounds=None, setup_only=False):
+        """:meth:`integrate`, also returning the raw unknown (H, W) before the offset rule (or, with
+        ``setup_only``, the problem before its first solve and the linear solver)."""
         H, W = self.mask.shape
         if perspective not in ("bini", "exact"):
             raise ValueError(f"perspective must be 'bini' or 'exact', got {perspective!r}")
@@ -277,12 +342,17 @@ class BilateralIntegrator:
         if coarse_to_fine > 0 and z0 is None and self.mask.sum() >= 4 * MIN_COARSE_PIXELS:
             z0, w0 = self._coarse_start(n, prior, k=k, max_iter=max_iter, tol=tol, solver=solver, rtol=rtol,
                                         prior_weight=prior_weight, perspective=perspective,
-                                        coarse_to_fine=coarse_to_fine - 1)
+                                        coarse_to_fine=coarse_to_fine - 1, prior_bounds=prior_bounds)
 
         # active prior
         gamma_img = np.zeros((H, W))
         zp_img = np.zeros((H, W))
-        if prior is not None and prior_weight > 0:
+        band = None
+        if prior_bounds is not None and prior_weight > 0:
+            if prior is not None:
+                raise ValueError("give a prior depth or prior bounds, not both")
+            band = self._band(prior_bounds, gamma_img, zp_img, prior_weight)
+        elif prior is not None and prior_weight > 0:
             prior = np.asarray(prior, dtype=np.float64)
             if prior.shape != (H, W):
                 raise ValueError(f"prior must be ({H}, {W}) float, got {prior.shape}")
@@ -315,40 +385,66 @@ class BilateralIntegrator:
         zp = zp_img[valid]
         system = IRLSSystem(g, c_u, c_v, g_u, g_v, gamma, zp)
         lin = make_solver(solver, rtol=rtol) if isinstance(solver, str) else solver
-
         z = np.zeros(g.n) if z0 is None else np.asarray(z0, dtype=np.float64)[valid]
         wu = np.full(g.n, 0.5) if w0 is None else w0[0][valid]
         wv = np.full(g.n, 0.5) if w0 is None else w0[1][valid]
+        prob = _Problem(g=g, valid=valid, system=system, gamma=gamma, k=k, z=z, wu=wu, wv=wv,
+                        band=None if band is None else (band[0][valid], band[1][valid]),
+                        counts=(n_ren, n_clamp, int(drop.sum()), int(rim.sum())))
         e0, s0 = system.energy(system.one_sided(z), wu, wv, z)
-        energies, stop_energies = [e0], [s0]
-        lin_its: list[int] = []
-        converged = False
+        prob.energies, prob.stop_energies = [e0], [s0]
+        if setup_only:
+            return prob, lin
         for _ in range(max_iter):
-            L, rhs = system.assemble(np.concatenate([wu, wv]))
-            z, its = lin.solve(L, rhs, z)
-            lin_its.append(int(its))
-            Az = system.one_sided(z)
-            wu = sigmoid(Az[1] ** 2 - Az[0] ** 2, k)
-            wv = sigmoid(Az[3] ** 2 - Az[2] ** 2, k)
-            e_new, s_new = system.energy(Az, wu, wv, z)
-            energies.append(e_new)
-            stop_energies.append(s_new)
-            s_old = stop_energies[-2]
-            if s_new == 0.0 or abs(s_new - s_old) / max(s_old, 1e-300) < tol:
-                converged = True
+            L, rhs = system.assemble(prob.weights())
+            z, its = lin.solve(L, rhs, prob.z)
+            prob.lin_its.append(int(its))
+            prob.update(z)
+            if prob.stopped(tol):
+                prob.converged = True
                 break
+        return self._finish(prob, lin.name, int(lin.setups))
 
-        z_raw = g.scatter(z)
-        z = self._fix_offsets(z, g, gamma)
+    def _finish(self, prob: "_Problem", solver_name: str, setups: int,
+                shift: np.ndarray | None = None) -> tuple[IntegrationResult, np.ndarray]:
+        """The result of a finished iteration and the raw unknown (H, W); the offset rule applied, or
+        the given per-unknown ``shift`` subtracted instead (the joint integration's rule)."""
+        g = prob.g
+        z_raw = g.scatter(prob.z)
+        z = self._fix_offsets(prob.z, g, prob.gamma) if shift is None else prob.z - shift
         depth = np.exp(-z) if self.K is not None else z
+        n_ren, n_clamp, n_iso, n_rim = prob.counts
         return IntegrationResult(
-            depth=g.scatter(depth), w_u=g.scatter(wu), w_v=g.scatter(wv), valid=valid,
-            energies=np.asarray(energies), stop_energies=np.asarray(stop_energies), iterations=len(lin_its), converged=converged,
-            solver=lin.name, linear_iterations=np.asarray(lin_its, dtype=np.int64), setups=int(lin.setups),
+            depth=g.scatter(depth), w_u=g.scatter(prob.wu), w_v=g.scatter(prob.wv), valid=prob.valid,
+            energies=np.asarray(prob.energies), stop_energies=np.asarray(prob.stop_energies),
+            iterations=len(prob.lin_its), converged=prob.converged, solver=solver_name,
+            linear_iterations=np.asarray(prob.lin_its, dtype=np.int64), setups=setups,
             n_components=g.n_components, offset_rule=OFFSET_RULE, n_renormalised=n_ren,
-            n_clamped=n_clamp, n_isolated=int(drop.sum()), n_rim=int(rim.sum())), z_raw
+            n_clamped=n_clamp, n_isolated=n_iso, n_rim=n_rim), z_raw
 
     # ------------------------------------------------------------------ helpers
+    def _band(self, prior_bounds, gamma_img, zp_img, prior_weight):
+        """Fill gamma / target images for the first solve (the band's middle) -> (lo, hi) of the unknown."""
+        H, W = self.mask.shape
+        lo, hi = (np.asarray(b, dtype=np.float64) for b in prior_bounds)
+        if lo.shape != (H, W) or hi.shape != (H, W):
+            raise ValueError(f"prior bounds must be two ({H}, {W}) float arrays, got {lo.shape} and {hi.shape}")
+        ok = np.isfinite(lo) & np.isfinite(hi) & self.mask
+        if np.any(lo[ok] > hi[ok]):
+            raise ValueError(f"prior bounds need lo <= hi, got lo > hi at {int((lo[ok] > hi[ok]).sum())} pixels")
+        u_lo, u_hi = np.zeros((H, W)), np.zeros((H, W))
+        if self.K is not None:
+            if np.any(lo[ok] <= 0):
+                raise ValueError("perspective prior bounds are distances and must be > 0")
+            u_lo[ok], u_hi[ok] = -np.log(hi[ok]), -np.log(lo[ok])     # -log d runs the other way
+            sigma2 = self.K[0, 0] * self.K[1, 1]
+        else:
+            u_lo[ok], u_hi[ok] = lo[ok], hi[ok]
+            sigma2 = 1.0 / self.pixel_size ** 2
+        gamma_img[ok] = prior_weight * sigma2
+        zp_img[ok] = 0.5 * (u_lo[ok] + u_hi[ok])
+        return u_lo, u_hi
+
     def _coefficients(self, n: np.ndarray, g: PixelGraph, perspective: str = "bini"):
         nx, ny, nz = (n[g.v, g.u, i] for i in range(3))
         if self.K is None:
@@ -361,7 +457,7 @@ class BilateralIntegrator:
         cross = ny * (g.v - cy) - nx * (g.u - cx)
         return fx * nz + cross, fy * nz + cross, -nx, ny
 
-    def _coarse_start(self, n: np.ndarray, prior, *, prior_weight, coarse_to_fine, **kw):
+    def _coarse_start(self, n: np.ndarray, prior, *, prior_weight, coarse_to_fine, prior_bounds=None, **kw):
         """Integrate the problem at half resolution; its unknown and weights, upsampled, start this one.
 
         A coarse pixel is in the coarse mask when its 4 fine pixels are; its normal is their mean
@@ -382,6 +478,9 @@ class BilateralIntegrator:
         cprior = None
         if prior is not None and prior_weight > 0:
             cprior = blk(np.asarray(prior, dtype=np.float64)).mean(axis=(1, 3))
+        cbounds = None
+        if prior_bounds is not None and prior_weight > 0:
+            cbounds = tuple(blk(np.asarray(b, dtype=np.float64)).mean(axis=(1, 3)) for b in prior_bounds)
         if self.K is None:
             sub = BilateralIntegrator(cmask, pixel_size=2.0 * self.pixel_size)
         else:
@@ -391,7 +490,7 @@ class BilateralIntegrator:
             Kc[1, 2] = (self.K[1, 2] - 0.5) / 2.0
             sub = BilateralIntegrator(cmask, K=Kc)
         res, zc = sub._integrate(cn, prior=cprior, prior_weight=prior_weight, nonpositive="clamp", clamp_nz=0.1,
-                                 z0=None, coarse_to_fine=coarse_to_fine, **kw)
+                                 z0=None, coarse_to_fine=coarse_to_fine, prior_bounds=cbounds, **kw)
         ok = res.valid          # the unknown (z or -log d) means the same at both resolutions
         _, (iv, iu) = ndimage.distance_transform_edt(~ok, return_indices=True)
         vv = np.minimum(np.arange(H) // 2, h - 1)
@@ -416,7 +515,8 @@ def bilateral_integration(normal_map: np.ndarray, mask: np.ndarray, *, pixel_siz
                           solver: str = DEFAULT_SOLVER, rtol: float = 1e-3, prior: np.ndarray | None = None,
                           prior_weight: float = 0.0, nonpositive: str = "raise", clamp_nz: float = 0.1,
                           z0: np.ndarray | None = None, perspective: str = "bini",
-                          coarse_to_fine: int = 0, rim_tol: float = 0.05) -> IntegrationResult:
+                          coarse_to_fine: int = 0, rim_tol: float = 0.05,
+                          prior_bounds: tuple[np.ndarray, np.ndarray] | None = None) -> IntegrationResult:
     """Bilateral normal integration of one normal map (paper eq. 3; Cao et al. 2022).
 
     Parameters
@@ -440,6 +540,10 @@ def bilateral_integration(normal_map: np.ndarray, mask: np.ndarray, *, pixel_siz
     rtol : float                     relative residual of each CG solve
     prior : (H, W) float or None     prior depth in the output convention (NaN = none)
     prior_weight : float >= 0        weight of the prior term (0: no prior)
+    prior_bounds : (lo, hi) or None  instead of ``prior``: two (H, W) float arrays in the output
+                                     convention (NaN = none), the band the depth should lie in
+                                     (:mod:`stages.depth.band`); the prior term then penalises
+                                     the distance to the band only (module docstring)
     nonpositive : "raise" or "clamp" treatment of normals facing away from the camera
     clamp_nz : float                 facing component given to a clamped normal
     z0 : (H, W) float or None        starting unknown (z, or -log d) instead of zero
@@ -457,4 +561,4 @@ def bilateral_integration(normal_map: np.ndarray, mask: np.ndarray, *, pixel_siz
     return BilateralIntegrator(mask, pixel_size=pixel_size, K=K).integrate(
         normal_map, k=k, max_iter=max_iter, tol=tol, solver=solver, rtol=rtol, prior=prior,
         prior_weight=prior_weight, nonpositive=nonpositive, clamp_nz=clamp_nz, z0=z0, perspective=perspective,
-        coarse_to_fine=coarse_to_fine, rim_tol=rim_tol)
+        coarse_to_fine=coarse_to_fine, rim_tol=rim_tol, prior_bounds=prior_bounds)

@@ -18,6 +18,7 @@ stitch stage aligns front and back.
 """
 from __future__ import annotations
 
+import dataclasses
 import shutil
 import time
 from dataclasses import dataclass
@@ -31,8 +32,12 @@ from pipeline.camera import Camera
 from pipeline.errors import InputError
 from pipeline.stage import Inputs, stage
 
+from .band import BandParams
+from .band import bounds as band_bounds
+from .band import thickness as band_thickness
 from .bini import OFFSET_RULE, BilateralIntegrator
 from .solvers import DEFAULT_SOLVER
+from .joint import integrate_pair
 from .views import integrate_back
 
 
@@ -56,6 +61,15 @@ class DepthParams:
                    BiNI's offsets across occlusions (p05_walk_skirt 1.67 -> 0.78 cm at 3e-6) but
                    pulls well-integrated people onto the body (p01_dress 0.21 -> 0.39 cm), the
                    curve is not monotone, and the medians barely move, so it is not a default
+    prior_band : with ``prior_weight > 0``, the prior term penalises only a depth outside the
+                 clothing band (:mod:`stages.depth.band`: on or outside the body, at most
+                 ``band_base + band_loose * (local sideways stand-off of the clothed silhouette)``
+                 off it, at most ``band_tol`` inside it) instead of any distance to the naked body
+    band_base, band_loose, band_radius, band_tol : the band's shape (:class:`stages.depth.band.BandParams`)
+    rim_weight : > 0 integrates front and back together, tied along the silhouette with this weight
+                 (:mod:`stages.depth.joint`, ECON's d-BiNI coupling); 0 integrates them one at a time
+                 (coarse_to_fine applies to that case only)
+    rim_nz : contour pixels whose normal faces the camera more than this (|n_z|) are walls, not rims
     nonpositive : "clamp" normals that face away from the camera (counted in log.json) or "raise"
     clamp_nz : the facing component a clamped normal gets
     perspective : perspective coefficients, "bini" (the reference implementation's) or "exact"
@@ -73,6 +87,13 @@ class DepthParams:
     solver: Literal["amg", "cg-jacobi", "cg-jacobi-c", "amg-jacobi", "direct"] = DEFAULT_SOLVER
     rtol: float = 1e-3
     prior_weight: float = 0.0
+    prior_band: bool = False
+    band_base: float = 0.03
+    band_loose: float = 1.0
+    band_radius: float = 0.15
+    band_tol: float = 0.01
+    rim_weight: float = 0.0
+    rim_nz: float = 0.5
     nonpositive: Literal["clamp", "raise"] = "clamp"
     clamp_nz: float = 0.1
     perspective: Literal["bini", "exact"] = "bini"
@@ -95,6 +116,21 @@ def _read_side(d: Path, side: str, cam: Camera) -> tuple[np.ndarray, np.ndarray]
     if not np.all(np.isfinite(inside)) or np.any(np.linalg.norm(inside, axis=1) < 1e-6):
         raise InputError(npath, "normals must be finite and non-zero inside the mask, got NaN/inf or zero vectors")
     return normals, mask
+
+
+def _band_bounds(prior: np.ndarray, mask: np.ndarray, side: str, cam: Camera, params: DepthParams):
+    """The clothing band of one map (:mod:`stages.depth.band`) -> ((lo, hi), what the log says)."""
+    bp = BandParams(base=params.band_base, loose=params.band_loose, radius=params.band_radius, tol=params.band_tol)
+    body = np.isfinite(prior)
+    persp = cam.projection == "perspective"
+    # lengths on the image: a perspective pixel spans (distance / fx) at the body's distance
+    px = float(np.median(prior[body]) / cam.Kmat[0, 0]) if persp and body.any() else cam.pixel_size
+    m = band_thickness(mask, body, px, bp)
+    lo, hi = band_bounds(prior, m, side, bp, perspective=persp)
+    on = body & mask
+    info = {"pixels": int(on.sum()), "thickness_median": float(np.median(m[on])) if on.any() else None,
+            "thickness_max": float(m[on].max()) if on.any() else None, "params": dataclasses.asdict(bp)}
+    return (lo, hi), info
 
 
 def _preview_depth(depth: np.ndarray) -> np.ndarray:
@@ -128,31 +164,59 @@ def run(inputs: Inputs, params: DepthParams, out: Path) -> None:
            "rtol": params.rtol, "projection": cam.projection, "offset_rule": OFFSET_RULE,
            "back_map": "negated normals integrated on the front camera's grid (same rays, far surface; the "
                        "front map's pixel graph is reused when the masks agree)",
-           "prior_weight": params.prior_weight, "perspective": params.perspective,
+           "prior_weight": params.prior_weight, "prior_band": params.prior_band, "perspective": params.perspective,
            "coarse_to_fine": params.coarse_to_fine, "rim_tol": params.rim_tol,
+           "rim_weight": params.rim_weight,
            "stop_rule": "relative change of the stacked-system energy < tol (BiNI reference); 'energies' is eq. 3",
            "sides": {}}
     total = time.perf_counter()
-    integ = None
+    maps, priors = {}, {}
     for side in ("front", "back"):
-        normals, mask = _read_side(d, side, cam)
-        prior = None
+        maps[side] = _read_side(d, side, cam)
+        prior = bounds = None
         if params.prior_weight > 0:
             prior = io.read_exr_channel(d / f"prior_{side}.exr", "Z")
-        kw = dict(k=params.k, max_iter=params.max_iter, tol=params.tol, solver=params.solver, rtol=params.rtol,
-                  prior=prior, prior_weight=params.prior_weight, nonpositive=params.nonpositive,
-                  clamp_nz=params.clamp_nz, perspective=params.perspective, coarse_to_fine=params.coarse_to_fine,
-                  rim_tol=params.rim_tol)
+            if prior.shape != maps[side][1].shape:
+                raise InputError(d / f"prior_{side}.exr",
+                                 f"prior must be {maps[side][1].shape} like the mask, got {prior.shape}")
+            if params.prior_band:
+                bounds, log_band = _band_bounds(prior, maps[side][1], side, cam, params)
+                log.setdefault("band", {})[side] = log_band
+                prior = None
+        priors[side] = (prior, bounds)
+    kw = dict(k=params.k, max_iter=params.max_iter, tol=params.tol, solver=params.solver, rtol=params.rtol,
+              prior_weight=params.prior_weight, nonpositive=params.nonpositive, clamp_nz=params.clamp_nz,
+              perspective=params.perspective, rim_tol=params.rim_tol)
+    results, seconds = {}, {}
+    if params.rim_weight > 0:
         t0 = time.perf_counter()
         try:
-            if side == "front":
-                integ = BilateralIntegrator(mask, pixel_size=cam.pixel_size, K=K)
-                res = integ.integrate(normals, **kw)
-            else:   # reuses the front's pixel graph where the masks agree
-                res = integrate_back(normals, mask, pixel_size=cam.pixel_size, K=K, integrator=integ, **kw)
+            results["front"], results["back"], log["joint"] = integrate_pair(
+                maps["front"][0], maps["back"][0], maps["front"][1], maps["back"][1], pixel_size=cam.pixel_size,
+                K=K, rim_weight=params.rim_weight, rim_nz=params.rim_nz, prior_front=priors["front"][0],
+                prior_back=priors["back"][0], bounds_front=priors["front"][1], bounds_back=priors["back"][1], **kw)
         except ValueError as exc:
-            raise InputError(d / f"normal_{side}.exr", str(exc)) from None
-        seconds = time.perf_counter() - t0
+            raise InputError(d / "normal_front.exr", f"front + back integration: {exc}") from None
+        seconds["front"] = seconds["back"] = time.perf_counter() - t0
+    else:
+        integ = None
+        for side in ("front", "back"):
+            normals, mask = maps[side]
+            side_kw = dict(kw, prior=priors[side][0], prior_bounds=priors[side][1],
+                           coarse_to_fine=params.coarse_to_fine)
+            t0 = time.perf_counter()
+            try:
+                if side == "front":
+                    integ = BilateralIntegrator(mask, pixel_size=cam.pixel_size, K=K)
+                    results[side] = integ.integrate(normals, **side_kw)
+                else:   # reuses the front's pixel graph where the masks agree
+                    results[side] = integrate_back(normals, mask, pixel_size=cam.pixel_size, K=K, integrator=integ,
+                                                   **side_kw)
+            except ValueError as exc:
+                raise InputError(d / f"normal_{side}.exr", str(exc)) from None
+            seconds[side] = time.perf_counter() - t0
+    for side in ("front", "back"):
+        res, mask = results[side], maps[side][1]
         io.write_exr(out / f"depth_{side}.exr", {"Z": res.depth.astype(np.float32)})
         io.write_exr(out / f"weights_{side}.exr", {"wu": res.w_u.astype(np.float32), "wv": res.w_v.astype(np.float32)})
         io.write_png(out / f"depth_{side}.png", _preview_depth(res.depth))
@@ -161,7 +225,7 @@ def run(inputs: Inputs, params: DepthParams, out: Path) -> None:
             "pixels": int(mask.sum()), "valid_pixels": int(res.valid.sum()), "iterations": res.iterations,
             "converged": res.converged, "energies": res.energies.tolist(),
             "stop_energies": res.stop_energies.tolist(),
-            "linear_iterations": res.linear_iterations.tolist(), "setups": res.setups, "seconds": seconds,
+            "linear_iterations": res.linear_iterations.tolist(), "setups": res.setups, "seconds": seconds[side],
             "components": res.n_components, "renormalised_normals": res.n_renormalised,
             "clamped_normals": res.n_clamped, "isolated_pixels_dropped": res.n_isolated,
             "rim_pixels_dropped": res.n_rim}

@@ -71,6 +71,11 @@ class IRLSSystem:
         self.gzp = gamma * zp
         self.n = n
 
+    def set_prior(self, gamma: np.ndarray, zp: np.ndarray) -> None:
+        """Replace the prior diagonal and its targets (both (N,)): the band's active set changes them."""
+        self.gamma, self.zp = gamma, zp
+        self.gzp = gamma * zp
+
     def assemble(self, w: np.ndarray) -> tuple[sp.csr_matrix, np.ndarray]:
         """(2N,) weights ``[w_u; w_v]`` -> the system matrix (updated in place, same object) and rhs."""
         n = self.n

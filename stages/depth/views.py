@@ -88,5 +88,8 @@ def integrate_back(normals: np.ndarray, mask: np.ndarray, *, pixel_size: float =
             integrator = BilateralIntegrator(m, pixel_size=pixel_size, K=K)
         return integrator.integrate(-np.asarray(normals, dtype=np.float64), prior=prior, **kwargs)
     nb, mb, pb = back_view(normals, mask, prior, perspective=False)
+    if kwargs.get("prior_bounds") is not None:    # z' = -z mirrored: the bounds swap
+        lo, hi = kwargs["prior_bounds"]
+        kwargs["prior_bounds"] = (-np.asarray(hi, np.float64)[:, ::-1], -np.asarray(lo, np.float64)[:, ::-1])
     res = BilateralIntegrator(mb, pixel_size=pixel_size, K=K).integrate(nb, prior=pb, **kwargs)
     return from_back_view(res, perspective=False)

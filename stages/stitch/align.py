@@ -100,10 +100,26 @@ class RimSamples:
     slope_b: np.ndarray
 
 
-def rim_samples(hf: np.ndarray, hb: np.ndarray, mask: np.ndarray) -> RimSamples:
-    """:func:`rim_heights` with the slopes of both surfaces towards the rim. A true rim has both
-    surfaces turning vertical there (large slopes); a contour pixel where a surface still faces
-    the camera (a sole, a hem seen edge-on) is a wall, where front and back do not meet."""
+@dataclass(frozen=True)
+class RimGeometry:
+    """Per contour pixel of a mask (:func:`rim_geometry`): ``pix`` (k,) int64 flat index; ``inner``
+    (k,) int64 flat index of its inward neighbour q (``pix`` itself where there is none);
+    ``k`` (k,) float64 the extrapolation factor of the module docstring (0 where there is no
+    inward neighbour); ``step`` (k,) float64 the inward progress of the step p -> q (pixels);
+    ``inward`` (k, 2) float64 the unit inward contour normal (v, u); ``dist`` (k,) float64 the
+    distance d_p from p to the rim (pixels)."""
+
+    pix: np.ndarray
+    inner: np.ndarray
+    k: np.ndarray
+    step: np.ndarray
+    inward: np.ndarray
+    dist: np.ndarray
+
+
+def rim_geometry(mask: np.ndarray) -> RimGeometry:
+    """The contour pixels of ``mask``, their inward neighbours and extrapolation factors (module
+    docstring): the rim height of a surface z is ``z(p) - k (z(q) - z(p))``, linear in z."""
     from scipy.ndimage import gaussian_filter
 
     H, W = mask.shape
@@ -132,19 +148,29 @@ def rim_samples(hf: np.ndarray, hb: np.ndarray, mask: np.ndarray) -> RimSamples:
             best[take] = score[take]
             step[take] = proj[take]
             bv[take], bu[take] = v2[take], u2[take]
-    zf_p, zb_p = hf[vs, us].astype(np.float64), hb[vs, us].astype(np.float64)
-    zf_q, zb_q = hf[bv, bu].astype(np.float64), hb[bv, bu].astype(np.float64)
     # a contour pixel lies within max(|n_v|, |n_u|) of the rim; take the middle of that range
     d_p = 0.5 * np.maximum(np.abs(nv), np.abs(nu))
     d_q = d_p + step
     inward = (step > 0.2) & np.isfinite(best)
     k = np.where(inward, np.sqrt(d_p) / np.maximum(np.sqrt(np.maximum(d_q, 0)) - np.sqrt(d_p), 1e-9), 0.0)
-    zf_q = np.where(inward, zf_q, zf_p)
-    zb_q = np.where(inward, zb_q, zb_p)
-    rim_f = zf_p - k * np.maximum(zf_q - zf_p, 0.0)
-    rim_b = zb_p + k * np.maximum(zb_p - zb_q, 0.0)
-    length = np.where(inward, np.maximum(step, 1e-9), 1.0)
-    return RimSamples(pix=vs * W + us, rim_f=rim_f, rim_b=rim_b,
+    pix = vs * W + us
+    return RimGeometry(pix=pix, inner=np.where(inward, bv * W + bu, pix), k=k,
+                       step=np.where(inward, np.maximum(step, 1e-9), 0.0), inward=np.stack([nv, nu], 1), dist=d_p)
+
+
+def rim_samples(hf: np.ndarray, hb: np.ndarray, mask: np.ndarray) -> RimSamples:
+    """:func:`rim_heights` with the slopes of both surfaces towards the rim. A true rim has both
+    surfaces turning vertical there (large slopes); a contour pixel where a surface still faces
+    the camera (a sole, a hem seen edge-on) is a wall, where front and back do not meet."""
+    r = rim_geometry(mask)
+    inward = r.step > 0
+    f, b = np.asarray(hf).ravel(), np.asarray(hb).ravel()
+    zf_p, zb_p = f[r.pix].astype(np.float64), b[r.pix].astype(np.float64)
+    zf_q, zb_q = f[r.inner].astype(np.float64), b[r.inner].astype(np.float64)
+    rim_f = zf_p - r.k * np.maximum(zf_q - zf_p, 0.0)
+    rim_b = zb_p + r.k * np.maximum(zb_p - zb_q, 0.0)
+    length = np.where(inward, r.step, 1.0)
+    return RimSamples(pix=r.pix, rim_f=rim_f, rim_b=rim_b,
                       slope_f=np.where(inward, np.maximum(zf_q - zf_p, 0.0) / length, 0.0),
                       slope_b=np.where(inward, np.maximum(zb_p - zb_q, 0.0) / length, 0.0))
 

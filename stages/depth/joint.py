@@ -1,0 +1,203 @@
+"""Front and back integrated together, tied along the silhouette (as ECON's d-BiNI couples them).
+
+Integrated one at a time (:mod:`stages.depth.bini`), each map is right up to a free offset and a
+shape error that grows towards the silhouette, where the normals turn away from the camera and
+a small error of the predicted normal is a large error of the slope. Yet both surfaces must meet
+there. This module minimises the two maps' energies (paper eq. 3, with their priors) plus a rim
+term, in one linear system per IRLS iteration::
+
+    E = E_front(z_f) + E_back(z_b) + rim_weight * sum_p sigma^2 (z_f(p) - z_b(p) - t_f(p) - t_b(p))^2
+
+over the contour pixels p of the common mask. A contour pixel lies a distance d_p (pixels) inside
+the rim, where the surface turns vertical; near it the height behaves like ``z0 +- c sqrt(d)``
+(:mod:`stages.stitch.align`), so the surface at p stands ``t = 2 d_p * slope(p)`` off the rim, and
+the slope towards the rim is known from the *given* normal at p (o the outward contour normal in
+the image, (u right, v down); s the pixel size)::
+
+    t(p) = 2 d_p s max(n_x o_u - n_y o_v, 0) / |n_z|
+
+The targets are constants, so the rim term only adds front-back edges to the graph Laplacian of
+the two maps: the joint matrix stays one and the AMG preconditioner works as for one map. (A
+first version extrapolated from the unknowns, ``(1 + k) z(p) - k z(q)``, as stitch does: its
+``-k`` entries made the AMG stall, 10 iterations took 277 s on p00_skirt; lagging that
+extrapolation by one iteration instead was unstable at rim weights >= 1.)
+
+The unknowns are those of the single-map integration (orthographic camera-frame z; perspective
+-log of the distance), the back map integrated by negation on the front grid
+(:func:`stages.depth.views.integrate_back`, view "negate"), so both live on the same rays and
+meet where they are equal. A contour pixel where either given normal still faces the camera
+(``|n_z| > rim_nz``: a sole, a hem seen edge-on, a wall) is no rim and is not coupled.
+
+Free offsets: front and back of a coupled piece move together; each connected piece of the
+joint graph (front components, back components, the rim terms between them) with no active
+prior is shifted to zero mean of its unknowns (both maps' pixels).
+"""
+from __future__ import annotations
+
+import numpy as np
+import scipy.sparse as sp
+
+from .bini import BilateralIntegrator, IntegrationResult, _Problem
+from .solvers import make_solver
+
+
+def rim_coupling(valid_f: np.ndarray, valid_b: np.ndarray, normals_f: np.ndarray, normals_b: np.ndarray,
+                 rim_nz: float = 0.5, pixel: float = 1.0,
+                 clamp_nz: float = 0.1) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The rim terms of two maps on one grid (module docstring).
+
+    Parameters
+    ----------
+    valid_f, valid_b : (H, W) bool     pixels with an unknown in each map (unknowns in row-major order)
+    normals_f, normals_b : (H, W, 3)   the given normals (front: n_z > 0, back: n_z < 0)
+    rim_nz : float                     a contour pixel whose |n_z| exceeds this in either map is a wall
+    pixel : float                      the unknown's change per unit of slope and pixel (orthographic:
+                                       the pixel size; perspective, on -log d: 1 / fx)
+    clamp_nz : float                   |n_z| below this counts as this (a grazing normal's slope is unbounded)
+
+    Returns
+    -------
+    fp, bp : (m,) int64    unknown indices of the coupled pixels in the front and in the back map
+    gap : (m,) float64     the target ``z_f(p) - z_b(p) = t_f(p) + t_b(p)`` (>= 0)
+    """
+    from stages.stitch.align import rim_geometry
+
+    valid_f, valid_b = np.asarray(valid_f, bool), np.asarray(valid_b, bool)
+    common = valid_f & valid_b
+    idx_f = np.full(common.size, -1, np.int64)
+    idx_f[valid_f.ravel()] = np.arange(int(valid_f.sum()))
+    idx_b = np.full(common.size, -1, np.int64)
+    idx_b[valid_b.ravel()] = np.arange(int(valid_b.sum()))
+    r = rim_geometry(common)
+    o_v, o_u = -r.inward[:, 0], -r.inward[:, 1]
+    t, rim = np.zeros(len(r.pix)), np.ones(len(r.pix), bool)
+    for nm in (normals_f, normals_b):
+        n = np.asarray(nm, np.float64).reshape(-1, 3)[r.pix]
+        nz = np.abs(n[:, 2])
+        rim &= nz <= rim_nz
+        t += 2 * r.dist * pixel * np.maximum(n[:, 0] * o_u - n[:, 1] * o_v, 0.0) / np.maximum(nz, clamp_nz)
+    p = r.pix[rim]
+    return idx_f[p], idx_b[p], t[rim]
+
+
+def _coupling_matrix(fp, bp, nf: int, nb: int, scale: float) -> sp.csr_matrix:
+    """``scale * A^T A`` for the residuals ``z_f(p) - z_b(p)`` (x = [z_f; z_b]): front-back edges of
+    a graph Laplacian."""
+    i, j = fp, nf + bp
+    w = np.full(len(fp), scale)
+    rows = np.concatenate([i, j, i, j])
+    cols = np.concatenate([i, j, j, i])
+    vals = np.concatenate([w, w, -w, -w])
+    return sp.csr_matrix((vals, (rows, cols)), shape=(nf + nb, nf + nb))
+
+
+def _joint_shift(prob_f: _Problem, prob_b: _Problem, fp, bp) -> tuple[np.ndarray, np.ndarray]:
+    """Per-unknown shifts that put every unheld joint piece at zero mean (module docstring)."""
+    from scipy.sparse.csgraph import connected_components
+
+    lf, lb = prob_f.g.labels, prob_b.g.labels
+    cf, cb = prob_f.g.n_components, prob_b.g.n_components
+    links = sp.coo_matrix((np.ones(len(fp)), (lf[fp], cf + lb[bp])), shape=(cf + cb, cf + cb))
+    _, piece = connected_components(links, directed=False)
+    pf, pb = piece[lf], piece[cf + lb]
+    n_piece = int(piece.max()) + 1
+    allp = np.concatenate([pf, pb])
+    z = np.concatenate([prob_f.z, prob_b.z])
+    held = np.bincount(allp, np.concatenate([prob_f.gamma, prob_b.gamma]) > 0, n_piece) > 0
+    mean = np.bincount(allp, z, n_piece) / np.maximum(np.bincount(allp, minlength=n_piece), 1)
+    shift = np.where(held, 0.0, mean)
+    return shift[pf], shift[pb]
+
+
+def integrate_pair(normals_front: np.ndarray, normals_back: np.ndarray, mask_front: np.ndarray,
+                   mask_back: np.ndarray, *, pixel_size: float = 1.0, K: np.ndarray | None = None,
+                   rim_weight: float = 1.0, rim_nz: float = 0.5, prior_front=None, prior_back=None,
+                   bounds_front=None, bounds_back=None, prior_weight: float = 0.0, k: float = 2.0,
+                   max_iter: int = 100, tol: float = 1e-4, solver: str = "amg", rtol: float = 1e-3,
+                   nonpositive: str = "raise", clamp_nz: float = 0.1, perspective: str = "bini",
+                   rim_tol: float = 0.05) -> tuple[IntegrationResult, IntegrationResult, dict]:
+    """Integrate a front and a back normal map jointly, tied at the silhouette (module docstring).
+
+    Parameters
+    ----------
+    normals_front, normals_back : (H, W, 3) float   camera-frame normals (the back map's n_z < 0)
+    mask_front, mask_back : (H, W) bool
+    rim_weight : float >= 0     weight of the rim term (residual in pixels, as the prior's); 0 gives
+                                the two single-map integrations
+    rim_nz : float              contour pixels with |n_z| above this in either map are walls, uncoupled
+    prior_front, prior_back, bounds_front, bounds_back, prior_weight :
+                                the prior of each map, as ``prior`` / ``prior_bounds`` of
+                                :func:`stages.depth.bini.bilateral_integration` (front camera convention)
+    other parameters            as :func:`stages.depth.bini.bilateral_integration`
+
+    Returns
+    -------
+    front, back : IntegrationResult   the back's depth in the front camera frame
+    info : dict                       rim pixels coupled, median |rim_f - rim_b| at the end (unknown's units),
+                                      iterations
+    """
+    if not (np.isfinite(rim_weight) and rim_weight >= 0):
+        raise ValueError(f"rim_weight must be a number >= 0, got {rim_weight!r}")
+    mf, mb = np.asarray(mask_front, bool), np.asarray(mask_back, bool)
+    if mf.shape != mb.shape:
+        raise ValueError(f"front and back masks must have one shape, got {mf.shape} and {mb.shape}")
+    lin = make_solver(solver, rtol=rtol) if isinstance(solver, str) else solver
+    kw = dict(k=k, max_iter=max_iter, tol=tol, solver=lin, rtol=rtol, prior_weight=prior_weight,
+              nonpositive=nonpositive, clamp_nz=clamp_nz, z0=None, perspective=perspective, coarse_to_fine=0,
+              rim_tol=rim_tol, setup_only=True)
+    integ_f = BilateralIntegrator(mf, pixel_size=pixel_size, K=K)
+    integ_b = integ_f if np.array_equal(mf, mb) else BilateralIntegrator(mb, pixel_size=pixel_size, K=K)
+    nf_map, nb_map = np.asarray(normals_front), np.asarray(normals_back)
+    pf, _ = integ_f._integrate(nf_map, prior=prior_front, prior_bounds=bounds_front, **kw)
+    pb, _ = integ_b._integrate(-np.asarray(nb_map, dtype=np.float64), prior=prior_back, prior_bounds=bounds_back, **kw)
+    nf, nb = pf.g.n, pb.g.n
+    if K is not None:
+        sigma2, pixel = K[0, 0] * K[1, 1], 1.0 / np.sqrt(K[0, 0] * K[1, 1])
+    else:
+        sigma2, pixel = 1.0 / pixel_size ** 2, pixel_size
+    fp, bp, gap = rim_coupling(pf.valid, pb.valid, nf_map, nb_map, rim_nz, pixel=pixel, clamp_nz=clamp_nz)
+    scale = rim_weight * sigma2
+    C = _coupling_matrix(fp, bp, nf, nb, scale) if rim_weight > 0 and len(fp) else None
+    c_rhs = np.zeros(nf + nb)
+    np.add.at(c_rhs, fp, scale * gap)
+    np.add.at(c_rhs, nf + bp, -scale * gap)
+
+    def rim_gap(zf, zb):
+        r = zf[fp] - zb[bp] - gap
+        return float(np.median(np.abs(r))) if len(r) else 0.0
+
+    def rim_energy(zf, zb):
+        return float(scale * ((zf[fp] - zb[bp] - gap) ** 2).sum()) if C is not None else 0.0
+
+    s_prev = pf.stop_energies[-1] + pb.stop_energies[-1] + rim_energy(pf.z, pb.z)
+    converged = False
+    for it in range(max_iter):
+        Lf, rf = pf.system.assemble(pf.weights())
+        Lb, rb = pb.system.assemble(pb.weights())
+        J = sp.block_diag((Lf, Lb), format="csr")
+        rhs = np.concatenate([rf, rb])
+        if C is not None:
+            J = (J + C).tocsr()
+            J.sort_indices()
+            rhs += c_rhs
+        x, its = lin.solve(J, rhs, np.concatenate([pf.z, pb.z]))
+        pf.lin_its.append(int(its))
+        pb.lin_its.append(int(its))
+        pf.update(x[:nf])
+        pb.update(x[nf:])
+        if C is not None and k > 0:     # (k = 0: plain least squares, no jumps to guard against)
+            pf.hold_to_inside(fp)
+            pb.hold_to_inside(bp)
+        s_new = pf.stop_energies[-1] + pb.stop_energies[-1] + rim_energy(pf.z, pb.z)
+        if s_new == 0.0 or abs(s_new - s_prev) / max(s_prev, 1e-300) < tol:
+            converged = True
+            break
+        s_prev = s_new
+    pf.converged = pb.converged = converged
+    sf, sb = _joint_shift(pf, pb, fp, bp)
+    res_f, _ = integ_f._finish(pf, lin.name, int(lin.setups), shift=sf)
+    res_b, _ = integ_b._finish(pb, lin.name, int(lin.setups), shift=sb)
+    info = {"rim_pixels": int(len(fp)), "rim_gap_target_median": float(np.median(gap)) if len(gap) else 0.0, "rim_weight": rim_weight, "rim_nz": rim_nz,
+            "rim_gap_median": rim_gap(pf.z, pb.z), "iterations": it + 1,
+            "converged": converged}
+    return res_f, res_b, info
