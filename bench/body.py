@@ -24,7 +24,8 @@ The baselines in the same run are the fit's initialisation (zero iterations: the
 scaled and placed on the keypoints) and the fit as it was before the landmark calibration
 (``before``: ``calibrate=0``, mediapipe's landmarks as they come with hand-set trusts,
 ``w_world=0.5``, ``w_depth=0``).
-``--pictures DIR`` writes each person's front and side silhouettes (true body grey, fit in red). Targets (issue 16): joint <= 3 cm, front IoU >= 0.9, side
+With ``--keypoints truth`` the fit runs with ``calibrate=0`` (the landmarks are the model's own;
+the calibration maps mediapipe's onto them). ``--pictures DIR`` writes each person's front and side silhouettes (true body grey, fit in red). Targets (issue 16): joint <= 3 cm, front IoU >= 0.9, side
 IoU >= 0.7, <= 10 s.
 
 Run: ``.venv/bin/python -m bench.body [--keypoints mediapipe|truth] [--people p00_skirt,...]
@@ -134,6 +135,8 @@ def main() -> None:
     for kv in args.set:
         k, v = kv.split("=", 1)
         over[k] = type(getattr(BodyFitParams(), k))(v)
+    if source == "truth" and "calibrate" not in over:
+        over["calibrate"] = 0.0      # the true landmarks are the model's own: nothing to move
     fit_params = BodyFitParams(**over)
     joints = np.array(sorted(BLAZEPOSE.index(b) for b in COCO_TO_BLAZEPOSE.values()))
     paths = sorted(p for p in glob.glob(os.path.join(ROOT, "data", "synthetic", "meshes", "*.ply"))
