@@ -15,6 +15,8 @@ Three parts, each optional:
              ``complete.variants=ours``, previews off), fresh cache: the wall time of the
              command, base and new alternating; and how far the new ``ours`` mesh is from the
              base's (``chamfer_vs_base_cm``: symmetric vertex-to-surface Chamfer, ``max_move_cm``).
+             ``--new-set KEY=VALUE`` passes a parameter to the new side only: a default the new
+             code changed while params.yaml (which the runs read) still holds the old one.
 ``complete`` the ``complete`` stage alone on that person's interpolated mesh (built once by the
              new code, ``--until interpolate``), in a fresh process per run with each side's
              code and its *defaults* (the stage's dataclass, not params.yaml, which the lead
@@ -185,7 +187,8 @@ def part_run(trees: dict[str, Path], repeat: int, jobs: int, tmp: Path, timeout:
     return rec, {"runs": runs, "accuracy": acc}
 
 
-def part_person(trees: dict[str, Path], person: str, repeat: int, tmp: Path, timeout: float) -> list:
+def part_person(trees: dict[str, Path], person: str, repeat: int, tmp: Path, timeout: float,
+                new_set: tuple[str, ...] = ()) -> list:
     args = ["synthetic", "--only", person, "--until", "complete", "-j", "1", "--set", "normals.source=render",
             "--set", "complete.variants=ours", "--set", "complete.preview=false", "--set", "stitch.preview=false",
             "--set", "interpolate.preview=false"]
@@ -196,7 +199,8 @@ def part_person(trees: dict[str, Path], person: str, repeat: int, tmp: Path, tim
     for r in range(repeat):
         for side, tree in trees.items():
             d = tmp / f"person_{side}_{r}"
-            res = pipeline(tree, args, d / "cache", d / "reports", timeout)
+            extra = [a for kv in new_set for a in ("--set", kv)] if side == "new" else []
+            res = pipeline(tree, args + extra, d / "cache", d / "reports", timeout)
             arts = artifacts(d / "cache")
             times = stage_times(arts)
             if side not in meshes:
@@ -362,6 +366,9 @@ def main() -> None:
     ap.add_argument("--sizes", default="256,512,1024")
     ap.add_argument("--timeout", type=float, default=3600.0)
     ap.add_argument("--name", default="pipeline")
+    ap.add_argument("--new-set", action="append", default=[], metavar="KEY=VALUE",
+                    help="person part: a parameter for the new side only (a default changed in the code "
+                         "before params.yaml is regenerated), repeatable")
     args = ap.parse_args()
     parts = set(args.parts.split(","))
     tmp = Path(tempfile.mkdtemp(prefix="bench_pipeline_"))
@@ -384,7 +391,7 @@ def main() -> None:
             for k, v in info["accuracy"].items():
                 print(f"  {k}: {v['max_abs_diff']:.3g} at {v['at']} ({v['pairs']} pairs)", flush=True)
         if "person" in parts:
-            r = part_person(trees, args.person, args.person_repeat, tmp, args.timeout)
+            r = part_person(trees, args.person, args.person_repeat, tmp, args.timeout, tuple(args.new_set))
             rec += r
             print_table(r, ("case", "stage", "base_s", "new_s", "ratio", "chamfer_vs_base_cm", "max_move_cm"),
                         title=f"one person, image -> completed mesh (ours only, no evaluation, no previews), 512^2, "
