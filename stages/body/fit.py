@@ -108,9 +108,9 @@ class BodyFitParams:
                                       # mediapipe landmarks with the hand-set trusts KP_TRUST); 1
                                       # because the offsets are medians over ~200 generated people
     leg_starts: float = 0.0           # hip swing (radians) of two extra stride starts (the start of
-                                      # lowest loss is kept); off: on p02 / p05 (walking) and 40
-                                      # generated people all starts ended in the same basin (equal
-                                      # losses), so they only tripled the time
+                                      # lowest loss is kept); off: the starts end in the same basin
+                                      # or one no better (p02 / p05 walking; at 0.35 on 54 held-out
+                                      # generated people joint 5.68 cm against 5.69), at 3x the time
 
     def __post_init__(self) -> None:
         for k in ("iters_global", "iters_pose", "iters_shape", "silhouette_vertices", "coverage_pixels"):
