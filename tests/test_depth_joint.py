@@ -101,7 +101,8 @@ def test_k0_matches_stacked_least_squares():
     nf /= np.linalg.norm(nf, axis=-1, keepdims=True)
     nb /= np.linalg.norm(nb, axis=-1, keepdims=True)
     lam = 0.5
-    rf, rb, _ = integrate_pair(nf, nb, mask, mask, pixel_size=s, rim_weight=lam, k=0.0, nonpositive="clamp",
+    rf, rb, _ = integrate_pair(nf, nb, mask, mask, pixel_size=s, rim_weight=lam, rim_huber=0.0, k=0.0,
+                               nonpositive="clamp",
                                clamp_nz=0.05, solver="direct", tol=1e-14, max_iter=3, rim_tol=0.0)
     n = int(mask.sum())
     idx = -np.ones(mask.shape, int)

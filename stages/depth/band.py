@@ -33,19 +33,23 @@ import numpy as np
 class BandParams:
     """Shape of the band (lengths in the depth units of the camera: metres for the bundled data).
 
-    base : thickness every garment may have (a tight top: ~1 cm; 3 cm leaves room for the body
-           prior's own error)
-    loose : factor on the local sideways stand-off of the clothed silhouette (1: as far towards the
-            camera as sideways)
-    radius : neighbourhood in which the sideways stand-off counts (a skirt's flare reaches the
-             middle of the legs it covers: ~ half a torso width)
+    base : thickness every garment may have
+    loose : factor on the local sideways stand-off of the clothed silhouette
+    radius : neighbourhood in which the sideways stand-off counts
     tol : how far inside the body the clothed surface may go (the body prior's error, skin under
           tight clothes)
+
+    The defaults were chosen on 40 generated people (``cache/train_people2``, every 10th; not the
+    bundled benchmark people), rendered as ``prepare`` renders: the true clothed surface is
+    inside the body by more than 1 cm nowhere, and beyond the band on 0.26 % of the body's pixels
+    (90th percentile over the maps 0.45 %; 12 % with base 3 cm, loose 1, radius 15 cm). Loose
+    garments stand off far towards the camera, so the upper edge is generous (median 23 cm) and
+    the lower edge, no clothing inside the body, carries most of the information.
     """
 
-    base: float = 0.03
-    loose: float = 1.0
-    radius: float = 0.15
+    base: float = 0.05
+    loose: float = 3.0
+    radius: float = 0.3
     tol: float = 0.01
 
     def __post_init__(self) -> None:

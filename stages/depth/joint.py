@@ -6,9 +6,10 @@ a small error of the predicted normal is a large error of the slope. Yet both su
 there. This module minimises the two maps' energies (paper eq. 3, with their priors) plus a rim
 term, in one linear system per IRLS iteration::
 
-    E = E_front(z_f) + E_back(z_b) + rim_weight * sum_p sigma^2 (z_f(p) - z_b(p) - t_f(p) - t_b(p))^2
+    E = E_front(z_f) + E_back(z_b) + rim_weight * sum_p sigma^2 rho(z_f(p) - z_b(p) - t_f(p) - t_b(p))
 
-over the contour pixels p of the common mask. A contour pixel lies a distance d_p (pixels) inside
+over the contour pixels p of the common mask, rho a Huber loss (``rim_huber``; IRLS weights
+updated with the bilateral ones). A contour pixel lies a distance d_p (pixels) inside
 the rim, where the surface turns vertical; near it the height behaves like ``z0 +- c sqrt(d)``
 (:mod:`stages.stitch.align`), so the surface at p stands ``t = 2 d_p * slope(p)`` off the rim, and
 the slope towards the rim is known from the *given* normal at p (o the outward contour normal in
@@ -80,11 +81,10 @@ def rim_coupling(valid_f: np.ndarray, valid_b: np.ndarray, normals_f: np.ndarray
     return idx_f[p], idx_b[p], t[rim]
 
 
-def _coupling_matrix(fp, bp, nf: int, nb: int, scale: float) -> sp.csr_matrix:
-    """``scale * A^T A`` for the residuals ``z_f(p) - z_b(p)`` (x = [z_f; z_b]): front-back edges of
+def _coupling_matrix(fp, bp, nf: int, nb: int, w: np.ndarray) -> sp.csr_matrix:
+    """``A^T diag(w) A`` for the residuals ``z_f(p) - z_b(p)`` (x = [z_f; z_b]): front-back edges of
     a graph Laplacian."""
     i, j = fp, nf + bp
-    w = np.full(len(fp), scale)
     rows = np.concatenate([i, j, i, j])
     cols = np.concatenate([i, j, j, i])
     vals = np.concatenate([w, w, -w, -w])
@@ -111,7 +111,7 @@ def _joint_shift(prob_f: _Problem, prob_b: _Problem, fp, bp) -> tuple[np.ndarray
 
 def integrate_pair(normals_front: np.ndarray, normals_back: np.ndarray, mask_front: np.ndarray,
                    mask_back: np.ndarray, *, pixel_size: float = 1.0, K: np.ndarray | None = None,
-                   rim_weight: float = 1.0, rim_nz: float = 0.5, prior_front=None, prior_back=None,
+                   rim_weight: float = 1.0, rim_nz: float = 0.5, rim_huber: float = 3.0, prior_front=None, prior_back=None,
                    bounds_front=None, bounds_back=None, prior_weight: float = 0.0, k: float = 2.0,
                    max_iter: int = 100, tol: float = 1e-4, solver: str = "amg", rtol: float = 1e-3,
                    nonpositive: str = "raise", clamp_nz: float = 0.1, perspective: str = "bini",
@@ -125,6 +125,10 @@ def integrate_pair(normals_front: np.ndarray, normals_back: np.ndarray, mask_fro
     rim_weight : float >= 0     weight of the rim term (residual in pixels, as the prior's); 0 gives
                                 the two single-map integrations
     rim_nz : float              contour pixels with |n_z| above this in either map are walls, uncoupled
+    rim_huber : float >= 0      the rim term is a Huber loss, quadratic up to this many pixel sizes of
+                                residual and linear beyond (0: quadratic): the gap model is right in
+                                the median but 5-10 % of contour pixels (soles, hems, occlusions) have
+                                true gaps of 15-50 cm, which a quadratic term would close
     prior_front, prior_back, bounds_front, bounds_back, prior_weight :
                                 the prior of each map, as ``prior`` / ``prior_bounds`` of
                                 :func:`stages.depth.bini.bilateral_integration` (front camera convention)
@@ -157,17 +161,25 @@ def integrate_pair(normals_front: np.ndarray, normals_back: np.ndarray, mask_fro
         sigma2, pixel = 1.0 / pixel_size ** 2, pixel_size
     fp, bp, gap = rim_coupling(pf.valid, pb.valid, nf_map, nb_map, rim_nz, pixel=pixel, clamp_nz=clamp_nz)
     scale = rim_weight * sigma2
-    C = _coupling_matrix(fp, bp, nf, nb, scale) if rim_weight > 0 and len(fp) else None
-    c_rhs = np.zeros(nf + nb)
-    np.add.at(c_rhs, fp, scale * gap)
-    np.add.at(c_rhs, nf + bp, -scale * gap)
+    coupled = rim_weight > 0 and len(fp) > 0
+    delta = rim_huber * pixel
+
+    def rim_residual(zf, zb):
+        return zf[fp] - zb[bp] - gap
 
     def rim_gap(zf, zb):
-        r = zf[fp] - zb[bp] - gap
+        r = rim_residual(zf, zb)
         return float(np.median(np.abs(r))) if len(r) else 0.0
 
-    def rim_energy(zf, zb):
-        return float(scale * ((zf[fp] - zb[bp] - gap) ** 2).sum()) if C is not None else 0.0
+    def huber(r):
+        """(IRLS weights, energy) of the Huber loss with scale delta (quadratic inside, linear outside)."""
+        a = np.abs(r)
+        w = np.where(a <= delta, 1.0, delta / np.maximum(a, 1e-300)) if delta > 0 else np.ones_like(a)
+        e = np.where(a <= delta, r * r, 2 * delta * a - delta * delta) if delta > 0 else r * r
+        return scale * w, float(scale * e.sum())
+
+    w_rim = np.full(len(fp), scale)           # the first solve: plain least squares on the rim
+    rim_energy = (lambda zf, zb: huber(rim_residual(zf, zb))[1]) if coupled else (lambda zf, zb: 0.0)
 
     s_prev = pf.stop_energies[-1] + pb.stop_energies[-1] + rim_energy(pf.z, pb.z)
     converged = False
@@ -176,18 +188,21 @@ def integrate_pair(normals_front: np.ndarray, normals_back: np.ndarray, mask_fro
         Lb, rb = pb.system.assemble(pb.weights())
         J = sp.block_diag((Lf, Lb), format="csr")
         rhs = np.concatenate([rf, rb])
-        if C is not None:
-            J = (J + C).tocsr()
+        if coupled:
+            J = (J + _coupling_matrix(fp, bp, nf, nb, w_rim)).tocsr()
             J.sort_indices()
-            rhs += c_rhs
+            np.add.at(rhs, fp, w_rim * gap)
+            np.add.at(rhs, nf + bp, -w_rim * gap)
         x, its = lin.solve(J, rhs, np.concatenate([pf.z, pb.z]))
         pf.lin_its.append(int(its))
         pb.lin_its.append(int(its))
         pf.update(x[:nf])
         pb.update(x[nf:])
-        if C is not None and k > 0:     # (k = 0: plain least squares, no jumps to guard against)
-            pf.hold_to_inside(fp)
-            pb.hold_to_inside(bp)
+        if coupled:
+            w_rim = huber(rim_residual(pf.z, pb.z))[0]
+            if k > 0:     # (k = 0: plain least squares, no jumps to guard against)
+                pf.hold_to_inside(fp)
+                pb.hold_to_inside(bp)
         s_new = pf.stop_energies[-1] + pb.stop_energies[-1] + rim_energy(pf.z, pb.z)
         if s_new == 0.0 or abs(s_new - s_prev) / max(s_prev, 1e-300) < tol:
             converged = True
@@ -197,7 +212,7 @@ def integrate_pair(normals_front: np.ndarray, normals_back: np.ndarray, mask_fro
     sf, sb = _joint_shift(pf, pb, fp, bp)
     res_f, _ = integ_f._finish(pf, lin.name, int(lin.setups), shift=sf)
     res_b, _ = integ_b._finish(pb, lin.name, int(lin.setups), shift=sb)
-    info = {"rim_pixels": int(len(fp)), "rim_gap_target_median": float(np.median(gap)) if len(gap) else 0.0, "rim_weight": rim_weight, "rim_nz": rim_nz,
+    info = {"rim_huber": rim_huber, "rim_pixels": int(len(fp)), "rim_gap_target_median": float(np.median(gap)) if len(gap) else 0.0, "rim_weight": rim_weight, "rim_nz": rim_nz,
             "rim_gap_median": rim_gap(pf.z, pb.z), "iterations": it + 1,
             "converged": converged}
     return res_f, res_b, info

@@ -70,6 +70,7 @@ class DepthParams:
                  (:mod:`stages.depth.joint`, ECON's d-BiNI coupling); 0 integrates them one at a time
                  (coarse_to_fine applies to that case only)
     rim_nz : contour pixels whose normal faces the camera more than this (|n_z|) are walls, not rims
+    rim_huber : the rim term is quadratic up to this many pixel sizes of residual, linear beyond
     nonpositive : "clamp" normals that face away from the camera (counted in log.json) or "raise"
     clamp_nz : the facing component a clamped normal gets
     perspective : perspective coefficients, "bini" (the reference implementation's) or "exact"
@@ -88,12 +89,13 @@ class DepthParams:
     rtol: float = 1e-3
     prior_weight: float = 0.0
     prior_band: bool = False
-    band_base: float = 0.03
-    band_loose: float = 1.0
-    band_radius: float = 0.15
+    band_base: float = 0.05
+    band_loose: float = 3.0
+    band_radius: float = 0.3
     band_tol: float = 0.01
     rim_weight: float = 0.0
     rim_nz: float = 0.5
+    rim_huber: float = 3.0
     nonpositive: Literal["clamp", "raise"] = "clamp"
     clamp_nz: float = 0.1
     perspective: Literal["bini", "exact"] = "bini"
@@ -193,8 +195,9 @@ def run(inputs: Inputs, params: DepthParams, out: Path) -> None:
         try:
             results["front"], results["back"], log["joint"] = integrate_pair(
                 maps["front"][0], maps["back"][0], maps["front"][1], maps["back"][1], pixel_size=cam.pixel_size,
-                K=K, rim_weight=params.rim_weight, rim_nz=params.rim_nz, prior_front=priors["front"][0],
-                prior_back=priors["back"][0], bounds_front=priors["front"][1], bounds_back=priors["back"][1], **kw)
+                K=K, rim_weight=params.rim_weight, rim_nz=params.rim_nz, rim_huber=params.rim_huber,
+                prior_front=priors["front"][0], prior_back=priors["back"][0], bounds_front=priors["front"][1],
+                bounds_back=priors["back"][1], **kw)
         except ValueError as exc:
             raise InputError(d / "normal_front.exr", f"front + back integration: {exc}") from None
         seconds["front"] = seconds["back"] = time.perf_counter() - t0
