@@ -50,8 +50,14 @@ stage (bulge fix and untangling included) against the exact k = 1000 ``ours``:
     0.25     26       0.0022           0.0082           0.0010        0.60       2.99
 
 (CPU of :func:`complete_variants` for ``ours``, load 7-8; 7 untangling rounds in every row; at
-0.2 the stage's mesh has 0 self-intersecting faces, watertight, one component); 0.2 is the widest that keeps the mesh within 1e-3 cm of the 0.1
-default it replaced, and 5x inside the 0.01 cm bound;
+0.2 the stage's mesh has 0 self-intersecting faces, watertight, one component); 0.2 is the
+widest that keeps this mesh within 1e-3 cm of the 0.1 default it replaced, and 5x inside the
+0.01 cm bound. On all 8 bundled people (the whole run, the same upstream artifacts, 0.1 against
+0.2): every variant 0 self-intersecting faces, watertight, one piece; ``ours`` 0.0009 cm mean
+(max 0.0015) vertex-to-surface Chamfer from the 0.1 mesh, ``direct`` 0.0017 (0.0022); the
+evaluation's Chamfer to the scan (1000 samples) moves by up to 0.0053 cm per person for
+``ours`` (mean over the 8: 0.2459 -> 0.2461 cm) and 0.0095 for ``direct`` (0.2444 -> 0.2464);
+the largest vertex move per person 0.08-0.9 cm (``ours``);
 ``rows`` = "p" -- the square system; the paper's over-determined "ring" rows keep the linear
 crease of the anchors' delta coordinates and were worse than ``linear`` on the band-cut sphere.
 """
