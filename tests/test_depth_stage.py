@@ -12,10 +12,13 @@ from stages.depth.stage import DepthParams, run
 from tests.test_depth import sphere_ortho
 
 
-def write_normals_folder(d, empty_back=False):
+def write_normals_folder(d, empty_back=False, source="render"):
+    """A sphere cut at 95 % of its radius (front and back do not meet: no rim), exact normals."""
     nf, mask, zf, s = sphere_ortho(40, 48, cap=0.95)
     nb, _, zb, _ = sphere_ortho(40, 48, cap=0.95, back=True)
     d.mkdir(parents=True, exist_ok=True)
+    if source:
+        io.write_json(d / "normals.json", {"source": source})
     io.write_exr(d / "normal_front.exr", {"RGB": nf.astype(np.float32)})
     io.write_exr(d / "normal_back.exr", {"RGB": nb.astype(np.float32)})
     io.write_mask(d / "mask_front.png", mask)
@@ -50,6 +53,38 @@ def test_stage_writes_depth_maps(tmp_path):
         s = log["sides"][side]
         assert s["iterations"] == len(s["energies"]) - 1 and s["pixels"] == int(mask.sum())
     assert io.read_json(out / "camera.json") == io.read_json(tmp_path / "normals" / "camera.json")
+
+
+def test_predicted_normals_are_integrated_together_and_meet(tmp_path):
+    """Normals from a network (normals.json) take the joint front + back integration: the two maps of
+    a closed ellipsoid meet at the silhouette, so their thickness comes out (one map at a time it is a
+    free offset); rendered normals of the same ellipsoid take the plain path."""
+    from tests.test_depth_joint import ellipsoid
+
+    s = 0.01
+    nf, nb, mask, z = ellipsoid(64, 0.28, 0.3, 0.15, s)
+    for source in ("network", "render"):
+        d = tmp_path / source
+        d.mkdir()
+        io.write_exr(d / "normal_front.exr", {"RGB": nf.astype(np.float32)})
+        io.write_exr(d / "normal_back.exr", {"RGB": nb.astype(np.float32)})
+        io.write_mask(d / "mask_front.png", mask)
+        io.write_mask(d / "mask_back.png", mask)
+        io.write_json(d / "camera.json", Camera(width=64, height=64, pixel_size=s).to_json())
+        io.write_json(d / "normals.json", {"source": source})
+        out = tmp_path / f"out_{source}"
+        out.mkdir()
+        run(Inputs(Sample("test", "ellipsoid"), {"normals": d}), DepthParams(), out)
+        log = io.read_json(out / "log.json")
+        df = io.read_exr_channel(out / "depth_front.exr", "Z")
+        db = io.read_exr_channel(out / "depth_back.exr", "Z")
+        c = (32, 32)
+        if source == "network":
+            assert log["rim_weight"] > 0 and log["joint"]["rim_pixels"] > 50
+            assert df[c] - db[c] == pytest.approx(2 * z[c], rel=0.05)
+        else:
+            assert log["rim_weight"] == 0 and "joint" not in log
+            assert abs((df[c] - db[c]) - 2 * z[c]) > 0.5 * z[c]      # zero mean each: the thickness is lost
 
 
 def test_stage_reports_bad_input_with_the_file(tmp_path):

@@ -61,16 +61,21 @@ class DepthParams:
                    BiNI's offsets across occlusions (p05_walk_skirt 1.67 -> 0.78 cm at 3e-6) but
                    pulls well-integrated people onto the body (p01_dress 0.21 -> 0.39 cm), the
                    curve is not monotone, and the medians barely move, so it is not a default
-    prior_band : with ``prior_weight > 0``, the prior term penalises only a depth outside the
-                 clothing band (:mod:`stages.depth.band`: on or outside the body, at most
-                 ``band_base + band_loose * (local sideways stand-off of the clothed silhouette)``
-                 off it, at most ``band_tol`` inside it) instead of any distance to the naked body
+    band_weight : > 0 (and a body prior): the prior term, at this weight, penalises only a depth
+                 outside the clothing band (:mod:`stages.depth.band`: on or outside the body, at
+                 most ``band_base + band_loose * (local sideways stand-off of the clothed
+                 silhouette)`` off it, at most ``band_tol`` inside it) instead of any distance to
+                 the naked body; it replaces ``prior_weight``'s two-sided prior
     band_base, band_loose, band_radius, band_tol : the band's shape (:class:`stages.depth.band.BandParams`)
     rim_weight : > 0 integrates front and back together, tied along the silhouette with this weight
                  (:mod:`stages.depth.joint`, ECON's d-BiNI coupling); 0 integrates them one at a time
                  (coarse_to_fine applies to that case only)
     rim_nz : contour pixels whose normal faces the camera more than this (|n_z|) are walls, not rims
     rim_huber : the rim term is quadratic up to this many pixel sizes of residual, linear beyond
+    trust_rendered : normals rendered from the scan (``normals.source: render``, the ablation) are
+                 integrated one map at a time without the band (the rim term and the band are
+                 priors against the errors of predicted normals; on exact normals they only bend
+                 the surface)
     nonpositive : "clamp" normals that face away from the camera (counted in log.json) or "raise"
     clamp_nz : the facing component a clamped normal gets
     perspective : perspective coefficients, "bini" (the reference implementation's) or "exact"
@@ -88,14 +93,15 @@ class DepthParams:
     solver: Literal["amg", "cg-jacobi", "cg-jacobi-c", "amg-jacobi", "direct"] = DEFAULT_SOLVER
     rtol: float = 1e-3
     prior_weight: float = 0.0
-    prior_band: bool = False
+    band_weight: float = 1e-3
     band_base: float = 0.05
     band_loose: float = 3.0
     band_radius: float = 0.3
     band_tol: float = 0.01
-    rim_weight: float = 0.0
+    rim_weight: float = 1.0
     rim_nz: float = 0.5
     rim_huber: float = 3.0
+    trust_rendered: bool = True
     nonpositive: Literal["clamp", "raise"] = "clamp"
     clamp_nz: float = 0.1
     perspective: Literal["bini", "exact"] = "bini"
@@ -118,6 +124,17 @@ def _read_side(d: Path, side: str, cam: Camera) -> tuple[np.ndarray, np.ndarray]
     if not np.all(np.isfinite(inside)) or np.any(np.linalg.norm(inside, axis=1) < 1e-6):
         raise InputError(npath, "normals must be finite and non-zero inside the mask, got NaN/inf or zero vectors")
     return normals, mask
+
+
+def _normals_source(d: Path) -> str:
+    """The normals stage's ``source`` (normals.json), "unknown" when the file is absent."""
+    p = d / "normals.json"
+    if not p.is_file():
+        return "unknown"
+    try:
+        return str(io.read_json(p).get("source", "unknown"))
+    except (OSError, ValueError, AttributeError):
+        return "unknown"
 
 
 def _band_bounds(prior: np.ndarray, mask: np.ndarray, side: str, cam: Camera, params: DepthParams):
@@ -166,36 +183,43 @@ def run(inputs: Inputs, params: DepthParams, out: Path) -> None:
            "rtol": params.rtol, "projection": cam.projection, "offset_rule": OFFSET_RULE,
            "back_map": "negated normals integrated on the front camera's grid (same rays, far surface; the "
                        "front map's pixel graph is reused when the masks agree)",
-           "prior_weight": params.prior_weight, "prior_band": params.prior_band, "perspective": params.perspective,
-           "coarse_to_fine": params.coarse_to_fine, "rim_tol": params.rim_tol,
-           "rim_weight": params.rim_weight,
+           "perspective": params.perspective, "coarse_to_fine": params.coarse_to_fine, "rim_tol": params.rim_tol,
            "stop_rule": "relative change of the stacked-system energy < tol (BiNI reference); 'energies' is eq. 3",
            "sides": {}}
     total = time.perf_counter()
+    # normals rendered from the scan are exact up to rasterisation: the rim term and the band (priors
+    # against the errors of predicted normals) only bend them (module docstring of DepthParams)
+    source = _normals_source(d)
+    exact = params.trust_rendered and source == "render"
+    rim_weight = 0.0 if exact else params.rim_weight
+    band = params.band_weight > 0 and not exact and all((d / f"prior_{s}.exr").is_file() for s in ("front", "back"))
+    weight = params.band_weight if band else params.prior_weight
+    log.update({"normals_source": source, "rim_weight": rim_weight, "band_weight": params.band_weight if band else 0.0,
+                "prior_weight": 0.0 if band else params.prior_weight})
     maps, priors = {}, {}
     for side in ("front", "back"):
         maps[side] = _read_side(d, side, cam)
         prior = bounds = None
-        if params.prior_weight > 0:
+        if weight > 0:
             prior = io.read_exr_channel(d / f"prior_{side}.exr", "Z")
             if prior.shape != maps[side][1].shape:
                 raise InputError(d / f"prior_{side}.exr",
                                  f"prior must be {maps[side][1].shape} like the mask, got {prior.shape}")
-            if params.prior_band:
+            if band:
                 bounds, log_band = _band_bounds(prior, maps[side][1], side, cam, params)
                 log.setdefault("band", {})[side] = log_band
                 prior = None
         priors[side] = (prior, bounds)
     kw = dict(k=params.k, max_iter=params.max_iter, tol=params.tol, solver=params.solver, rtol=params.rtol,
-              prior_weight=params.prior_weight, nonpositive=params.nonpositive, clamp_nz=params.clamp_nz,
+              prior_weight=weight, nonpositive=params.nonpositive, clamp_nz=params.clamp_nz,
               perspective=params.perspective, rim_tol=params.rim_tol)
     results, seconds = {}, {}
-    if params.rim_weight > 0:
+    if rim_weight > 0:
         t0 = time.perf_counter()
         try:
             results["front"], results["back"], log["joint"] = integrate_pair(
                 maps["front"][0], maps["back"][0], maps["front"][1], maps["back"][1], pixel_size=cam.pixel_size,
-                K=K, rim_weight=params.rim_weight, rim_nz=params.rim_nz, rim_huber=params.rim_huber,
+                K=K, rim_weight=rim_weight, rim_nz=params.rim_nz, rim_huber=params.rim_huber,
                 prior_front=priors["front"][0], prior_back=priors["back"][0], bounds_front=priors["front"][1],
                 bounds_back=priors["back"][1], **kw)
         except ValueError as exc:
