@@ -40,12 +40,14 @@ stages:
     - pipeline/stage.py
     - stages/__init__.py
     - stages/body/__init__.py
+    - stages/body/calibration.py
     - stages/body/detect.py
     - stages/body/fit.py
     - stages/body/model.py
     - stages/body/stage.py
     - stages/body/weights/README.md
     - stages/body/weights/body_model.npz
+    - stages/body/weights/landmark_calibration.json
     - stages/common/__init__.py
     - stages/common/meshcheck.py
     - stages/common/native.py
@@ -105,9 +107,11 @@ stages:
     - stages/common/__init__.py
     - stages/common/native.py
     - stages/depth/__init__.py
+    - stages/depth/band.py
     - stages/depth/bini.py
     - stages/depth/grid.py
     - stages/depth/jacobi_pcg.c
+    - stages/depth/joint.py
     - stages/depth/native.py
     - stages/depth/reference.py
     - stages/depth/rim.py
@@ -115,6 +119,8 @@ stages:
     - stages/depth/stage.py
     - stages/depth/system.py
     - stages/depth/views.py
+    - stages/stitch/__init__.py
+    - stages/stitch/align.py
     - dvc/normals.json
     params:
     - depth
@@ -192,6 +198,8 @@ stages:
     - stages/complete/editing.py
     - stages/complete/factor.py
     - stages/complete/harmonics.py
+    - stages/complete/intersect.c
+    - stages/complete/intersect.py
     - stages/complete/laplacian.py
     - stages/complete/lu_solve.c
     - stages/complete/poisson.py

@@ -18,18 +18,21 @@ body:
   iters_shape: 80
   lr: 0.03
   w_keypoints: 1.0
-  w_world: 0.5
+  w_world: 0.0
   w_inside: 1.0
   w_coverage: 0.0
   w_pose_prior: 0.05
   w_joint_limits: 5.0
   w_shape_prior: 0.02
+  w_depth: 0.05
   w_upright: 1.0
   robust_sigma: 0.01
   coverage_trunc: 0.03
   min_visibility: 0.3
   silhouette_vertices: 1500
   coverage_pixels: 800
+  calibrate: 1.0
+  leg_starts: 0.0
 normals:
   source: network
   resolution: 512
@@ -44,6 +47,15 @@ depth:
   solver: amg
   rtol: 0.001
   prior_weight: 0.0
+  band_weight: 0.001
+  band_base: 0.05
+  band_loose: 3.0
+  band_radius: 0.3
+  band_tol: 0.01
+  rim_weight: 1.0
+  rim_nz: 0.5
+  rim_huber: 3.0
+  trust_rendered: true
   nonpositive: clamp
   clamp_nz: 0.1
   perspective: bini
@@ -85,7 +97,7 @@ complete:
   k: 1000
   mode: fast
   band: 200
-  fast_rel_width: 0.1
+  fast_rel_width: 0.2
   fast_damping: lanczos
   rows: p
   bulge_threshold: 0.5
