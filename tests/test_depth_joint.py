@@ -146,3 +146,92 @@ def test_bad_input():
         integrate_pair(nf, nb, mask, mask, rim_weight=-1.0)
     with pytest.raises(ValueError, match="one shape"):
         integrate_pair(nf, nb, mask, mask[:-1], rim_weight=1.0)
+
+
+def _laplacian_blocks(rng, sizes):
+    """Random symmetric 5-point-like CSR blocks (a path graph plus a few random edges each)."""
+    import scipy.sparse as sp
+
+    blocks = []
+    for n in sizes:
+        i = np.concatenate([np.arange(n - 1), rng.integers(0, n, 3)])
+        j = np.concatenate([np.arange(1, n), rng.integers(0, n, 3)])
+        keep = i != j
+        w = rng.uniform(0.1, 1.0, keep.sum())
+        A = sp.coo_matrix((w, (i[keep], j[keep])), shape=(n, n)).tocsr()
+        A = A + A.T
+        L = (sp.diags(np.asarray(A.sum(1)).ravel() + rng.uniform(0, 0.1, n)) - A).tocsr()
+        L.sort_indices()
+        blocks.append(L)
+    return blocks
+
+
+def test_block_coupled_pattern_equals_block_diag_plus_coupling():
+    """The fixed-pattern assembly is block_diag + the coupling Laplacian, value for value, with new
+    data and weights written into the same object (and the old path's _coupling_matrix as reference)."""
+    import scipy.sparse as sp
+
+    from stages.depth.system import BlockCoupledPattern
+
+    rng = np.random.default_rng(3)
+    Lf, Lb = _laplacian_blocks(rng, (9, 7))
+    for fp, bp, exact in ((np.array([0, 3, 8, 5]), np.array([6, 0, 2, 1]), True),    # one edge per unknown (the rim's)
+                          (np.array([0, 3, 8, 5]), np.array([6, 0, 2, 2]), False)):  # back unknown 2 twice
+        _check_pattern(rng, Lf, Lb, fp, bp, exact)
+    # no edges: the block diagonal itself
+    J = BlockCoupledPattern((Lf, Lb), np.zeros(0, int), np.zeros(0, int)).assemble((Lf.data, Lb.data), np.zeros(0))
+    assert np.array_equal(J.toarray(), sp.block_diag((Lf, Lb)).toarray())
+
+
+def _check_pattern(rng, Lf, Lb, fp, bp, exact):
+    import scipy.sparse as sp
+
+    from stages.depth.joint import _coupling_matrix
+    from stages.depth.system import BlockCoupledPattern
+
+    pat = BlockCoupledPattern((Lf, Lb), fp, 9 + bp)
+    J0 = None
+    for _ in range(3):
+        Lf.data[:] = rng.uniform(-1, 1, Lf.nnz)
+        Lb.data[:] = rng.uniform(-1, 1, Lb.nnz)
+        w = rng.uniform(0, 2, len(fp))
+        J = pat.assemble((Lf.data, Lb.data), w)
+        ref = (sp.block_diag((Lf, Lb), format="csr") + _coupling_matrix(fp, bp, 9, 7, w)).tocsr()
+        assert J0 is None or J is J0
+        J0 = J
+        assert J.has_sorted_indices and np.all(np.diff(J.indices[J.indptr[0]:J.indptr[1]]) > 0)
+        if exact:     # each slot sums at most one block entry and one edge term: the same rounding
+            assert np.array_equal(J.toarray(), ref.toarray())
+        else:         # an unknown in two edges: summed in another order
+            assert np.allclose(J.toarray(), ref.toarray(), rtol=1e-14, atol=1e-14)
+            assert np.abs(J.toarray() - ref.toarray()).max() < 1e-14
+
+
+def test_block_coupled_pattern_bad_input():
+    from stages.depth.system import BlockCoupledPattern
+
+    Lf, Lb = _laplacian_blocks(np.random.default_rng(0), (5, 4))
+    with pytest.raises(ValueError, match="distinct unknowns"):
+        BlockCoupledPattern((Lf, Lb), np.array([0]), np.array([9]))
+    with pytest.raises(ValueError, match="distinct unknowns"):
+        BlockCoupledPattern((Lf, Lb), np.array([2]), np.array([2]))
+    pat = BlockCoupledPattern((Lf, Lb), np.array([0]), np.array([6]))
+    with pytest.raises(ValueError, match="weights"):
+        pat.assemble((Lf.data, Lb.data), np.ones(2))
+
+
+def test_amg_damping_options_solve_and_validate():
+    """Both prolongation dampings give a preconditioner with which CG reaches the tolerance."""
+    import scipy.sparse as sp
+
+    from stages.depth.solvers import AMGCG
+
+    n = 30
+    L1 = sp.diags([-np.ones(n - 1), 2 * np.ones(n), -np.ones(n - 1)], [-1, 0, 1])
+    L = (sp.kronsum(L1, L1) + 1e-3 * sp.identity(n * n)).tocsr()
+    b = np.random.default_rng(0).standard_normal(n * n)
+    for damping in ("arnoldi", "gershgorin"):
+        x, its = AMGCG(rtol=1e-8, maxiter=200, damping=damping).solve(L, b, np.zeros(n * n))
+        assert np.linalg.norm(L @ x - b) <= 1e-8 * np.linalg.norm(b) and its < 60
+    with pytest.raises(ValueError, match="damping"):
+        AMGCG(damping="none").solve(L, b, np.zeros(n * n))

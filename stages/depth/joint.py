@@ -40,6 +40,7 @@ import scipy.sparse as sp
 
 from .bini import BilateralIntegrator, IntegrationResult, _Problem
 from .solvers import make_solver
+from .system import BlockCoupledPattern
 
 
 def rim_coupling(valid_f: np.ndarray, valid_b: np.ndarray, normals_f: np.ndarray, normals_b: np.ndarray,
@@ -181,16 +182,18 @@ def integrate_pair(normals_front: np.ndarray, normals_back: np.ndarray, mask_fro
     w_rim = np.full(len(fp), scale)           # the first solve: plain least squares on the rim
     rim_energy = (lambda zf, zb: huber(rim_residual(zf, zb))[1]) if coupled else (lambda zf, zb: 0.0)
 
+    # one CSR pattern for every iteration: the two maps' blocks and the rim edges (BlockCoupledPattern)
+    pattern = BlockCoupledPattern((pf.system.L, pb.system.L), fp, nf + bp) if coupled else \
+        BlockCoupledPattern((pf.system.L, pb.system.L), np.zeros(0, np.int64), np.zeros(0, np.int64))
+    no_edges = np.zeros(0)
     s_prev = pf.stop_energies[-1] + pb.stop_energies[-1] + rim_energy(pf.z, pb.z)
     converged = False
     for it in range(max_iter):
         Lf, rf = pf.system.assemble(pf.weights())
         Lb, rb = pb.system.assemble(pb.weights())
-        J = sp.block_diag((Lf, Lb), format="csr")
+        J = pattern.assemble((Lf.data, Lb.data), w_rim if coupled else no_edges)
         rhs = np.concatenate([rf, rb])
         if coupled:
-            J = (J + _coupling_matrix(fp, bp, nf, nb, w_rim)).tocsr()
-            J.sort_indices()
             np.add.at(rhs, fp, w_rim * gap)
             np.add.at(rhs, nf + bp, -w_rim * gap)
         x, its = lin.solve(J, rhs, np.concatenate([pf.z, pb.z]))

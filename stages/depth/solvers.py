@@ -262,6 +262,15 @@ class AMGCG:
                              solve rebuilds the whole hierarchy
     max_coarse : int         size of the coarsest level
     sweeps : 1 or 2          Gauss-Seidel sweeps before and after each coarse correction
+    damping : "arnoldi" or "gershgorin"
+        How the prolongation smoother ``P = (I - omega D^-1 L) T`` (``omega = 4/3 / rho``) bounds
+        the spectral radius ``rho`` of ``D^-1 L``: pyamg's restarted Arnoldi estimate (default,
+        the numbers every benchmark of the single-map integration was measured with), or each
+        row's Gershgorin bound ``sum_j |L_ij| / L_ii`` (pyamg's ``weighting='local'``: no
+        eigen-iteration; for a graph Laplacian it is 2, which the Arnoldi estimate approaches
+        on a large grid). The Arnoldi estimate is a Python loop over the fine matrix and was
+        ~60 % of the joint front + back integration's time on p00_skirt at 512^2
+        (:mod:`stages.depth.joint`, which uses the Gershgorin bound).
     """
 
     rtol: float = 1e-3
@@ -270,6 +279,7 @@ class AMGCG:
     rebuild_after: int = 12
     max_coarse: int = 100
     sweeps: int = 2
+    damping: str = "arnoldi"
     name: str = "amg"
     setups: int = 0
     refreshes: int = 0
@@ -281,6 +291,9 @@ class AMGCG:
     def _setup(self, L: sp.csr_matrix) -> None:
         import pyamg
 
+        if self.damping not in ("arnoldi", "gershgorin"):
+            raise ValueError(f"damping must be 'arnoldi' or 'gershgorin', got {self.damping!r}")
+        weighting = "diagonal" if self.damping == "arnoldi" else "local"
         # pyamg estimates spectral radii from random vectors (numpy's global generator): seed it
         # for the set-up, so that a run is reproducible, and give the caller its state back
         state = np.random.get_state()
@@ -288,7 +301,8 @@ class AMGCG:
         try:
             ml = pyamg.smoothed_aggregation_solver(
                 L, B=np.ones((L.shape[0], 1)), symmetry="hermitian", strength="symmetric",
-                max_coarse=self.max_coarse, coarse_solver="pinv", keep=False)
+                max_coarse=self.max_coarse, coarse_solver="pinv", keep=False,
+                smooth=("jacobi", {"omega": 4.0 / 3.0, "weighting": weighting}))
         finally:
             np.random.set_state(state)
         self._P = [sp.csr_matrix(lvl.P) for lvl in ml.levels[:-1]]

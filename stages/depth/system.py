@@ -108,3 +108,66 @@ class IRLSSystem:
             e += ep
             stacked += ep
         return e, stacked
+
+
+class BlockCoupledPattern:
+    """Square CSR blocks on the diagonal plus symmetric pair couplings, on one fixed CSR pattern.
+
+    The joint front + back system (:mod:`stages.depth.joint`) is ``block_diag(L_1, L_2, ...) + C``
+    with ``C`` the graph Laplacian of coupling edges ``(i_e, j_e)`` (global indices) of weights
+    ``w_e``: ``C[i, i] += w``, ``C[j, j] += w``, ``C[i, j] = C[j, i] -= w``. The blocks keep their
+    patterns (each :class:`IRLSSystem` fills its own in place) and the edges stay, only the weights
+    change, so the slot of every block entry and edge term in the joint matrix is computed once
+    and an assembly is one ``bincount`` into the joint matrix's data, in place (building the sum
+    with ``sp.block_diag`` + ``+`` + ``tocsr`` + ``sort_indices`` each IRLS iteration costs a few
+    tenths of a second at 200k unknowns). Entries that fall on one slot are summed in the order
+    block, then edges, so where each unknown is in at most one edge (the rim's: one per contour
+    pixel) the values are those of scipy's sum bit for bit; otherwise up to rounding.
+
+    Parameters
+    ----------
+    blocks : sequence of (n_k, n_k) CSR matrices     their patterns (the values are not read)
+    i, j : (m,) int     the coupled unknowns (global: block k's unknowns follow blocks 0..k-1), i != j
+    """
+
+    def __init__(self, blocks, i: np.ndarray, j: np.ndarray):
+        i, j = np.asarray(i, np.int64), np.asarray(j, np.int64)
+        if i.shape != j.shape or i.ndim != 1:
+            raise ValueError(f"expected two (m,) index arrays, got {i.shape} and {j.shape}")
+        sizes = [b.shape[0] for b in blocks]
+        for b in blocks:
+            if b.shape[0] != b.shape[1] or b.format != "csr":
+                raise ValueError(f"expected square CSR blocks, got {b.format} {b.shape}")
+        n = int(sum(sizes))
+        if len(i) and (min(i.min(), j.min()) < 0 or max(i.max(), j.max()) >= n or np.any(i == j)):
+            raise ValueError(f"expected coupled pairs of distinct unknowns in [0, {n}), got out of range or i == j")
+        offsets = np.concatenate([[0], np.cumsum(sizes)]).astype(np.int64)
+        rows, cols = [], []
+        for b, off in zip(blocks, offsets):
+            rows.append(off + np.repeat(np.arange(b.shape[0], dtype=np.int64), np.diff(b.indptr)))
+            cols.append(off + b.indices.astype(np.int64))
+        rows += [i, j, i, j]
+        cols += [i, j, j, i]
+        key = np.concatenate(rows) * n + np.concatenate(cols)
+        uniq, self.slot = np.unique(key, return_inverse=True)     # sorted by row, then column
+        urow = uniq // n
+        indptr = np.zeros(n + 1, np.int64)
+        np.cumsum(np.bincount(urow, minlength=n), out=indptr[1:])
+        idx_dtype = np.int32 if max(n, len(uniq)) < 2 ** 31 else np.int64
+        self.matrix = sp.csr_matrix((np.zeros(len(uniq)), (uniq % n).astype(idx_dtype), indptr.astype(idx_dtype)),
+                                    shape=(n, n))
+        self.matrix.has_sorted_indices = True
+        self.nnz_blocks = [b.nnz for b in blocks]
+        self.n, self.m = n, len(i)
+
+    def assemble(self, block_data, w: np.ndarray) -> sp.csr_matrix:
+        """The blocks' data arrays (each (nnz_k,), in their CSR order) and (m,) edge weights -> the
+        joint matrix (updated in place, same object)."""
+        block_data = [np.asarray(d, np.float64) for d in block_data]
+        if [len(d) for d in block_data] != self.nnz_blocks or np.shape(w) != (self.m,):
+            raise ValueError(f"expected block data of {self.nnz_blocks} entries and ({self.m},) weights, got "
+                             f"{[len(d) for d in block_data]} and {np.shape(w)}")
+        w = np.asarray(w, np.float64)
+        vals = np.concatenate(block_data + [w, w, -w, -w])
+        self.matrix.data[:] = np.bincount(self.slot, vals, minlength=len(self.matrix.data))
+        return self.matrix
