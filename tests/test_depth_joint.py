@@ -235,3 +235,46 @@ def test_amg_damping_options_solve_and_validate():
         assert np.linalg.norm(L @ x - b) <= 1e-8 * np.linalg.norm(b) and its < 60
     with pytest.raises(ValueError, match="damping"):
         AMGCG(damping="none").solve(L, b, np.zeros(n * n))
+
+
+def test_arnoldi_radius_is_pyamgs_estimate():
+    """The faster Arnoldi gives pyamg's approximate_spectral_radius (its reference) to rounding, from
+    the same start, on a nonsymmetric D^-1 L with a prior diagonal (and on a 3 x 3 breakdown case)."""
+    import scipy.sparse as sp
+    from pyamg.util.linalg import approximate_spectral_radius
+
+    from stages.depth.solvers import arnoldi_spectral_radius
+
+    rng = np.random.default_rng(2)
+    n = 25
+    L1 = sp.diags([-np.ones(n - 1), 2 * np.ones(n), -np.ones(n - 1)], [-1, 0, 1])
+    L = (sp.kronsum(L1, L1) + sp.diags(rng.uniform(0, 0.5, n * n))).tocsr()
+    S = sp.diags(1.0 / L.diagonal()) @ L
+    for A in (S.tocsr(), np.diag([3.0, 1.0, 2.0])):
+        v0 = rng.random((A.shape[0], 1))
+        ref = approximate_spectral_radius(A, initial_guess=v0.copy())
+        got = arnoldi_spectral_radius(A, v0.copy())
+        assert got == pytest.approx(ref, rel=1e-12)
+    assert arnoldi_spectral_radius(np.diag([3.0, 1.0, 2.0]), np.ones(3)) == pytest.approx(3.0, rel=1e-2)
+
+
+def test_amg_setup_with_the_fast_radius_is_pyamgs():
+    """The hierarchy built with the fast estimate is the one pyamg's own loop builds (same
+    prolongators to rounding), and pyamg's function is put back afterwards."""
+    import pyamg.aggregation.smooth as smooth
+    import scipy.sparse as sp
+
+    from stages.depth.solvers import AMGCG
+
+    n = 40
+    L1 = sp.diags([-np.ones(n - 1), 2 * np.ones(n), -np.ones(n - 1)], [-1, 0, 1])
+    L = (sp.kronsum(L1, L1) + 1e-4 * sp.identity(n * n)).tocsr()
+    orig = smooth.approximate_spectral_radius
+    fast, ref = AMGCG(damping="arnoldi", max_coarse=20), AMGCG(damping="arnoldi-pyamg", max_coarse=20)
+    fast._setup(L)
+    ref._setup(L)
+    assert smooth.approximate_spectral_radius is orig
+    assert len(fast._P) == len(ref._P) >= 2
+    for a, b in zip(fast._P, ref._P):
+        # (to 2e-10 on the 34-row coarse level, where 15 Arnoldi steps lose orthogonality differently)
+        assert a.shape == b.shape and abs(a - b).max() < 1e-9 * abs(b).max()

@@ -85,6 +85,7 @@ Solvers (``make_solver(name)``):
 """
 from __future__ import annotations
 
+import contextlib
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -262,15 +263,19 @@ class AMGCG:
                              solve rebuilds the whole hierarchy
     max_coarse : int         size of the coarsest level
     sweeps : 1 or 2          Gauss-Seidel sweeps before and after each coarse correction
-    damping : "arnoldi" or "gershgorin"
-        How the prolongation smoother ``P = (I - omega D^-1 L) T`` (``omega = 4/3 / rho``) bounds
-        the spectral radius ``rho`` of ``D^-1 L``: pyamg's restarted Arnoldi estimate (default,
-        the numbers every benchmark of the single-map integration was measured with), or each
-        row's Gershgorin bound ``sum_j |L_ij| / L_ii`` (pyamg's ``weighting='local'``: no
-        eigen-iteration; for a graph Laplacian it is 2, which the Arnoldi estimate approaches
-        on a large grid). The Arnoldi estimate is a Python loop over the fine matrix and was
-        ~60 % of the joint front + back integration's time on p00_skirt at 512^2
-        (:mod:`stages.depth.joint`, which uses the Gershgorin bound).
+    damping : "arnoldi", "arnoldi-pyamg" or "gershgorin"
+        How the prolongation smoother ``P = (I - omega / rho D^-1 L) T`` (``omega = 4/3``) gets
+        the spectral radius ``rho`` of ``D^-1 L``. ``"arnoldi"`` (default): pyamg's restarted
+        Arnoldi estimate, computed by :func:`arnoldi_spectral_radius` (the same estimate to
+        rounding, ~3x faster: pyamg's loop was ~60 % of the joint front + back integration's
+        time on p00_skirt at 512^2). ``"arnoldi-pyamg"``: pyamg's own loop (the reference, and
+        the numbers the single-map benchmarks were first measured with). ``"gershgorin"``: each
+        row's Gershgorin bound ``sum_j |L_ij| / L_ii`` (pyamg's ``weighting='local'``, no
+        eigen-iteration; 2 for a graph Laplacian, where Arnoldi gives 1.996 at level 0 but
+        1.74 / 1.58 on the coarse levels of p00_skirt). Not the default: it moves the joint
+        integration's result by 4 / 14 / 5 cm on p00_skirt / p01_dress / p04_hips (shape error
+        against the true depth 0.431 -> 0.434 and 0.809 -> 0.825 cm on p00_skirt, better on the
+        other two); the IRLS answers the estimate's relative change e with ~0.3 m * e.
     """
 
     rtol: float = 1e-3
@@ -291,18 +296,20 @@ class AMGCG:
     def _setup(self, L: sp.csr_matrix) -> None:
         import pyamg
 
-        if self.damping not in ("arnoldi", "gershgorin"):
-            raise ValueError(f"damping must be 'arnoldi' or 'gershgorin', got {self.damping!r}")
-        weighting = "diagonal" if self.damping == "arnoldi" else "local"
+        if self.damping not in ("arnoldi", "arnoldi-pyamg", "gershgorin"):
+            raise ValueError(f"damping must be 'arnoldi', 'arnoldi-pyamg' or 'gershgorin', got {self.damping!r}")
+        weighting = "local" if self.damping == "gershgorin" else "diagonal"
+        fast = _fast_pyamg_radius() if self.damping == "arnoldi" else contextlib.nullcontext()
         # pyamg estimates spectral radii from random vectors (numpy's global generator): seed it
         # for the set-up, so that a run is reproducible, and give the caller its state back
         state = np.random.get_state()
         np.random.seed(0)
         try:
-            ml = pyamg.smoothed_aggregation_solver(
-                L, B=np.ones((L.shape[0], 1)), symmetry="hermitian", strength="symmetric",
-                max_coarse=self.max_coarse, coarse_solver="pinv", keep=False,
-                smooth=("jacobi", {"omega": 4.0 / 3.0, "weighting": weighting}))
+            with fast:
+                ml = pyamg.smoothed_aggregation_solver(
+                    L, B=np.ones((L.shape[0], 1)), symmetry="hermitian", strength="symmetric",
+                    max_coarse=self.max_coarse, coarse_solver="pinv", keep=False,
+                    smooth=("jacobi", {"omega": 4.0 / 3.0, "weighting": weighting}))
         finally:
             np.random.set_state(state)
         self._P = [sp.csr_matrix(lvl.P) for lvl in ml.levels[:-1]]
@@ -358,6 +365,94 @@ class AMGCG:
             x, it = pcg(L, rhs, x, self._vcycle, self.rtol, min(self.maxiter - total, 4 * self.rebuild_after))
             total += it
         return x, total
+
+
+def arnoldi_spectral_radius(A, v0: np.ndarray, maxiter: int = 15, restart: int = 5, tol: float = 0.01) -> float:
+    """The spectral radius estimate of pyamg's ``approximate_spectral_radius`` (its defaults), faster.
+
+    Restarted Arnoldi in the Euclidean inner product: ``maxiter`` steps from ``v0``, the Ritz value
+    of largest modulus of the Hessenberg matrix, restarted from its Ritz vector at most ``restart``
+    times until the residual estimate ``|H[m, m-1] y_m| / |theta| < tol``. The Krylov spaces and so
+    the Ritz values are pyamg's; only the Gram-Schmidt is done as two classical passes over the
+    stored basis (two matrix-vector products with a (j, n) array per step) instead of the modified
+    one vector by vector, so the estimate agrees to rounding (1e-15 relative at 200k rows, 2e-10 on a
+    34-row coarse level where 15 steps lose orthogonality: tested). Why: pyamg's
+    loop (a copy and two temporaries per basis vector and step) was ~60 % of the joint front + back
+    integration's time at 512^2 (:mod:`stages.depth.joint`), and the IRLS result moves by about
+    0.3 m times the relative change of the estimate, so a cheaper, different bound is not the same
+    integration.
+
+    Parameters
+    ----------
+    A : (n, n) sparse or dense, real
+    v0 : (n,) start vector (pyamg draws ``np.random.rand(n, 1)``)
+    maxiter, restart, tol : pyamg's parameters, its defaults
+
+    Returns
+    -------
+    rho : float
+    """
+    n = A.shape[0]
+    if A.shape != (n, n):
+        raise ValueError(f"expected a square matrix, got {A.shape}")
+    m = min(n, maxiter)
+    breakdown_tol = 1e6 * np.finfo(np.float64).eps       # pyamg's (set_tol) for float64
+    v = np.asarray(v0).ravel()
+    v = v / np.linalg.norm(v)
+    for _ in range(restart + 1):
+        V = np.zeros((m + 1, n), dtype=np.result_type(v.dtype, A.dtype))
+        H = np.zeros((m + 1, m), dtype=V.dtype)
+        V[0] = v
+        broke = False
+        k = 0
+        for k in range(m):
+            w = A @ V[k]
+            h = V[:k + 1].conj() @ w
+            w -= h @ V[:k + 1]
+            h2 = V[:k + 1].conj() @ w              # the second pass: orthogonal to rounding
+            w -= h2 @ V[:k + 1]
+            H[:k + 1, k] = h + h2
+            beta = np.linalg.norm(w)
+            H[k + 1, k] = beta
+            if beta < breakdown_tol:
+                broke = True
+                V[k + 1] = w / beta if beta != 0.0 else w
+                break
+            V[k + 1] = w / beta
+        from scipy.linalg import eig
+
+        ev, vec = eig(H[:k + 1, :k + 1], left=False, right=True)
+        nv = len(ev)
+        top = int(np.abs(ev).argmax())
+        error = H[nv, nv - 1] * vec[-1, top]
+        v = vec[:, top] @ V[:nv]
+        if np.abs(error) / np.abs(ev[top]) < tol or broke:
+            break
+    return float(np.abs(ev[top]))
+
+
+class _fast_pyamg_radius:
+    """Within it, pyamg's Jacobi prolongation smoother bounds the spectral radius with
+    :func:`arnoldi_spectral_radius` (the same estimate, drawing the same random start)."""
+
+    def __enter__(self):
+        import pyamg.aggregation.smooth as smooth
+
+        self._mod, self._orig = smooth, getattr(smooth, "approximate_spectral_radius", None)
+
+        def radius(A, *args, **kwargs):
+            if args or kwargs:            # a call this module does not know: pyamg's own
+                return self._orig(A, *args, **kwargs)
+            return arnoldi_spectral_radius(A, np.random.rand(A.shape[1], 1))
+
+        if self._orig is not None:
+            smooth.approximate_spectral_radius = radius
+        return self
+
+    def __exit__(self, *exc):
+        if self._orig is not None:
+            self._mod.approximate_spectral_radius = self._orig
+        return False
 
 
 def _int32(L: sp.csr_matrix) -> sp.csr_matrix:
