@@ -278,3 +278,21 @@ def test_amg_setup_with_the_fast_radius_is_pyamgs():
     for a, b in zip(fast._P, ref._P):
         # (to 2e-10 on the 34-row coarse level, where 15 Arnoldi steps lose orthogonality differently)
         assert a.shape == b.shape and abs(a - b).max() < 1e-9 * abs(b).max()
+
+
+def test_pcg_with_loop_dot_is_the_blas_iteration():
+    """CG with the einsum inner product takes the BLAS one's steps (same count, same x to rounding)."""
+    import scipy.sparse as sp
+
+    from stages.depth.solvers import loop_dot, pcg
+
+    n = 20
+    L1 = sp.diags([-np.ones(n - 1), 2 * np.ones(n), -np.ones(n - 1)], [-1, 0, 1])
+    L = (sp.kronsum(L1, L1) + 1e-2 * sp.identity(n * n)).tocsr()
+    b = np.random.default_rng(4).standard_normal(n * n)
+    d = 1.0 / L.diagonal()
+    x1, i1 = pcg(L, b, np.zeros(n * n), lambda r: d * r, 1e-6, 500)
+    x2, i2 = pcg(L, b, np.zeros(n * n), lambda r: d * r, 1e-6, 500, dot=loop_dot)
+    assert i1 == i2 > 10 and np.abs(x1 - x2).max() < 1e-9 * np.abs(x1).max()
+    assert np.linalg.norm(L @ x2 - b) <= 1e-6 * np.linalg.norm(b)
+    assert loop_dot(np.arange(4.0), np.ones(4)) == 6.0

@@ -95,7 +95,24 @@ SOLVERS = ("amg", "cg-jacobi", "cg-jacobi-c", "amg-jacobi", "direct")
 DEFAULT_SOLVER = "amg"
 
 
-def pcg(A: sp.csr_matrix, b: np.ndarray, x0: np.ndarray, precond, rtol: float, maxiter: int) -> tuple[np.ndarray, int]:
+def loop_dot(a: np.ndarray, b: np.ndarray) -> float:
+    """``a . b`` of two (n,) arrays summed by numpy's own loop (einsum), not by BLAS.
+
+    Why: OpenBLAS splits a level-1 call over all cores, and on the loaded 2-core machine the
+    half given to a busy core waits: a 200k-element dot took 0.08-8 ms (0.13 ms on one
+    thread, einsum 0.13-0.26 ms), and the joint front + back integration of p00_skirt 2.8-3.3 s
+    against 0.9 s with ``OPENBLAS_NUM_THREADS=1``. The sum's order differs from BLAS's: the
+    result moves by rounding only.
+    """
+    return float(np.einsum("i,i->", a, b))
+
+
+def _blas_dot(a: np.ndarray, b: np.ndarray) -> float:
+    return float(a @ b)
+
+
+def pcg(A: sp.csr_matrix, b: np.ndarray, x0: np.ndarray, precond, rtol: float, maxiter: int,
+        dot=None) -> tuple[np.ndarray, int]:
     """Preconditioned conjugate gradients, stopped at ``||b - A x|| <= rtol ||b||``.
 
     Parameters
@@ -106,33 +123,40 @@ def pcg(A: sp.csr_matrix, b: np.ndarray, x0: np.ndarray, precond, rtol: float, m
     precond : callable ``r -> M r`` (symmetric positive definite) or None
     rtol : float
     maxiter : int
+    dot : callable ``(a, b) -> float`` or None
+        the inner product; None: BLAS (``a @ b``, norms by ``np.linalg.norm``), the published
+        baseline's arithmetic; :func:`loop_dot` avoids BLAS's threads (its docstring)
 
     Returns
     -------
     x : (n,) float64
     iterations : int
     """
+    if dot is None:
+        dot, norm = _blas_dot, (lambda v: float(np.linalg.norm(v)))
+    else:
+        norm = (lambda v: float(np.sqrt(dot(v, v))))
     x = np.array(x0, dtype=np.float64, copy=True)
     r = b - A @ x
-    thr = rtol * float(np.linalg.norm(b))
-    if float(np.linalg.norm(r)) <= thr:
+    thr = rtol * norm(b)
+    if norm(r) <= thr:
         return x, 0
     z = precond(r) if precond is not None else r.copy()
     p = z.copy()
-    rz = float(r @ z)
+    rz = dot(r, z)
     it = 0
     for it in range(1, maxiter + 1):
         Ap = A @ p
-        pAp = float(p @ Ap)
+        pAp = dot(p, Ap)
         if pAp <= 0.0:
             break
         alpha = rz / pAp
         x += alpha * p
         r -= alpha * Ap
-        if float(np.linalg.norm(r)) <= thr:
+        if norm(r) <= thr:
             break
         z = precond(r) if precond is not None else r
-        rz_new = float(r @ z)
+        rz_new = dot(r, z)
         if rz_new <= 0.0:        # a preconditioner that is no longer positive definite: stop here
             break
         p *= rz_new / rz
@@ -353,16 +377,17 @@ class AMGCG:
             self._galerkin(L)
         else:
             self._A[0] = L
-        x, it = pcg(L, rhs, x0, self._vcycle, self.rtol, min(self.rebuild_after, self.maxiter))
+        x, it = pcg(L, rhs, x0, self._vcycle, self.rtol, min(self.rebuild_after, self.maxiter), dot=loop_dot)
         total = it
         stalls = 0
-        while it >= self.rebuild_after and total < self.maxiter and not _done(L, rhs, x, self.rtol):
+        while it >= self.rebuild_after and total < self.maxiter and not _done(L, rhs, x, self.rtol, loop_dot):
             stalls += 1
             if stalls == 1:
                 self._galerkin(L)
             else:
                 self._setup(L)
-            x, it = pcg(L, rhs, x, self._vcycle, self.rtol, min(self.maxiter - total, 4 * self.rebuild_after))
+            x, it = pcg(L, rhs, x, self._vcycle, self.rtol, min(self.maxiter - total, 4 * self.rebuild_after),
+                        dot=loop_dot)
             total += it
         return x, total
 
@@ -406,13 +431,15 @@ def arnoldi_spectral_radius(A, v0: np.ndarray, maxiter: int = 15, restart: int =
         broke = False
         k = 0
         for k in range(m):
-            w = A @ V[k]
-            h = V[:k + 1].conj() @ w
-            w -= h @ V[:k + 1]
-            h2 = V[:k + 1].conj() @ w              # the second pass: orthogonal to rounding
-            w -= h2 @ V[:k + 1]
+            w = A @ V[k]                           # (einsum, not BLAS: see loop_dot)
+            Vk = V[:k + 1]
+            Vc = Vk.conj() if np.iscomplexobj(Vk) else Vk
+            h = np.einsum("ij,j->i", Vc, w)
+            w -= np.einsum("i,ij->j", h, Vk)
+            h2 = np.einsum("ij,j->i", Vc, w)       # the second pass: orthogonal to rounding
+            w -= np.einsum("i,ij->j", h2, Vk)
             H[:k + 1, k] = h + h2
-            beta = np.linalg.norm(w)
+            beta = float(np.sqrt(np.einsum("i,i->", w.conj(), w).real))
             H[k + 1, k] = beta
             if beta < breakdown_tol:
                 broke = True
@@ -461,8 +488,11 @@ def _int32(L: sp.csr_matrix) -> sp.csr_matrix:
     return L
 
 
-def _done(A: sp.csr_matrix, b: np.ndarray, x: np.ndarray, rtol: float) -> bool:
-    return float(np.linalg.norm(b - A @ x)) <= rtol * float(np.linalg.norm(b))
+def _done(A: sp.csr_matrix, b: np.ndarray, x: np.ndarray, rtol: float, dot=None) -> bool:
+    if dot is None:
+        return float(np.linalg.norm(b - A @ x)) <= rtol * float(np.linalg.norm(b))
+    r = b - A @ x
+    return dot(r, r) <= rtol * rtol * dot(b, b)
 
 
 def make_solver(name: str, rtol: float = 1e-3, **options):

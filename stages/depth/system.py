@@ -101,10 +101,11 @@ class IRLSSystem:
         a, b, c, d = Az
         ru, rv = self.g_u, self.g_v
         t = (wu * (a - ru) ** 2, (1.0 - wu) * (b - ru) ** 2, wv * (c - rv) ** 2, (1.0 - wv) * (d - rv) ** 2)
-        e = sum(float(h @ x) for h, x in zip(self.has, t))
+        # (inner products by einsum, not BLAS: see stages.depth.solvers.loop_dot)
+        e = sum(float(np.einsum("i,i->", h, x)) for h, x in zip(self.has, t))
         stacked = sum(float(x.sum()) for x in t)
         if self.gamma.any():
-            ep = float(self.gamma @ (z - self.zp) ** 2)
+            ep = float(np.einsum("i,i->", self.gamma, (z - self.zp) ** 2))
             e += ep
             stacked += ep
         return e, stacked
