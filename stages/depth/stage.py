@@ -65,11 +65,14 @@ class DepthParams:
                  outside the clothing band (:mod:`stages.depth.band`: on or outside the body, at
                  most ``band_base + band_loose * (local sideways stand-off of the clothed
                  silhouette)`` off it, at most ``band_tol`` inside it) instead of any distance to
-                 the naked body; it replaces ``prior_weight``'s two-sided prior
+                 the naked body; it replaces ``prior_weight``'s two-sided prior. 1e-3: with network
+                 normals and the rim term the stitched mesh is 1.08 cm from the scan at 1e-3 and
+                 1.33 at 1e-2 (the narrower band first tried; ``bench/depth_priors.py``)
     band_base, band_loose, band_radius, band_tol : the band's shape (:class:`stages.depth.band.BandParams`)
     rim_weight : > 0 integrates front and back together, tied along the silhouette with this weight
                  (:mod:`stages.depth.joint`, ECON's d-BiNI coupling); 0 integrates them one at a time
-                 (coarse_to_fine applies to that case only)
+                 (coarse_to_fine applies to that case only). 1 (a rim residual of one pixel costs
+                 what a unit slope error does) was the first value measured and is not swept
     rim_nz : contour pixels whose normal faces the camera more than this (|n_z|) are walls, not rims
     rim_huber : the rim term is quadratic up to this many pixel sizes of residual, linear beyond
     trust_rendered : normals rendered from the scan (``normals.source: render``, the ablation) are
