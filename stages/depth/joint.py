@@ -29,6 +29,13 @@ The unknowns are those of the single-map integration (orthographic camera-frame 
 meet where they are equal. A contour pixel where either given normal still faces the camera
 (``|n_z| > rim_nz``: a sole, a hem seen edge-on, a wall) is no rim and is not coupled.
 
+Speed (issue 15): the joint matrix is filled on a pattern built once
+(:class:`stages.depth.system.BlockCoupledPattern`), and the AMG set-up and CG use the faster
+spectral-radius estimate and non-BLAS inner products of :mod:`stages.depth.solvers`: with the
+stage's rim term and band, against a628734 (``bench/joint_speed.py``, best of 2, load 3.6-4.0),
+p00_skirt 3.27 -> 1.00 s, p01_dress 17.6 -> 4.1 s, p04_hips 13.9 -> 3.7 s, the same IRLS and CG
+iteration counts and depth maps within 2e-12 m.
+
 Free offsets: front and back of a coupled piece move together; each connected piece of the
 joint graph (front components, back components, the rim terms between them) with no active
 prior is shifted to zero mean of its unknowns (both maps' pixels).

@@ -44,7 +44,9 @@ Solvers (``make_solver(name)``):
     (``rebuild_after`` CG iterations without reaching the tolerance) are the Galerkin coarse
     operators ``P^T L P`` recomputed through the kept prolongators, and CG goes on; a second
     stall rebuilds the hierarchy. Warm started from the previous iterate, same ``rtol``
-    semantics as the baseline (``||r|| <= rtol ||rhs||``).
+    semantics as the baseline (``||r|| <= rtol ||rhs||``). The set-up's spectral-radius
+    estimate is pyamg's, computed faster (:func:`arnoldi_spectral_radius`), and the inner
+    products avoid BLAS's threads (:func:`loop_dot`); both move results by rounding only.
 
     Accuracy: a solve to the same tolerance with a different preconditioner leaves a different
     error, and BiNI's IRLS is sensitive to it. On the synthetic person (orthographic) amg lands
@@ -86,6 +88,7 @@ Solvers (``make_solver(name)``):
 from __future__ import annotations
 
 import contextlib
+import threading
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -417,14 +420,18 @@ def arnoldi_spectral_radius(A, v0: np.ndarray, maxiter: int = 15, restart: int =
     -------
     rho : float
     """
+    from scipy.linalg import eig
+
     n = A.shape[0]
     if A.shape != (n, n):
         raise ValueError(f"expected a square matrix, got {A.shape}")
+    if np.shape(v0) not in ((n,), (n, 1)):
+        raise ValueError(f"expected a ({n},) start vector, got {np.shape(v0)}")
     m = min(n, maxiter)
     breakdown_tol = 1e6 * np.finfo(np.float64).eps       # pyamg's (set_tol) for float64
     v = np.asarray(v0).ravel()
-    v = v / np.linalg.norm(v)
     for _ in range(restart + 1):
+        v = v / np.linalg.norm(v)                        # (each start normalised, as pyamg's)
         V = np.zeros((m + 1, n), dtype=np.result_type(v.dtype, A.dtype))
         H = np.zeros((m + 1, m), dtype=V.dtype)
         V[0] = v
@@ -446,8 +453,6 @@ def arnoldi_spectral_radius(A, v0: np.ndarray, maxiter: int = 15, restart: int =
                 V[k + 1] = w / beta if beta != 0.0 else w
                 break
             V[k + 1] = w / beta
-        from scipy.linalg import eig
-
         ev, vec = eig(H[:k + 1, :k + 1], left=False, right=True)
         nv = len(ev)
         top = int(np.abs(ev).argmax())
@@ -458,12 +463,19 @@ def arnoldi_spectral_radius(A, v0: np.ndarray, maxiter: int = 15, restart: int =
     return float(np.abs(ev[top]))
 
 
+_PATCH_LOCK = threading.Lock()
+
+
 class _fast_pyamg_radius:
     """Within it, pyamg's Jacobi prolongation smoother bounds the spectral radius with
-    :func:`arnoldi_spectral_radius` (the same estimate, drawing the same random start)."""
+    :func:`arnoldi_spectral_radius` (the same estimate, drawing the same random start). pyamg has
+    no option to pass the estimate in, so its module's name is rebound for the set-up and put back
+    after (a lock keeps set-ups in several threads from restoring each other's binding)."""
 
     def __enter__(self):
         import pyamg.aggregation.smooth as smooth
+
+        _PATCH_LOCK.acquire()
 
         self._mod, self._orig = smooth, getattr(smooth, "approximate_spectral_radius", None)
 
@@ -477,8 +489,11 @@ class _fast_pyamg_radius:
         return self
 
     def __exit__(self, *exc):
-        if self._orig is not None:
-            self._mod.approximate_spectral_radius = self._orig
+        try:
+            if self._orig is not None:
+                self._mod.approximate_spectral_radius = self._orig
+        finally:
+            _PATCH_LOCK.release()
         return False
 
 

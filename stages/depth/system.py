@@ -119,9 +119,9 @@ class BlockCoupledPattern:
     ``w_e``: ``C[i, i] += w``, ``C[j, j] += w``, ``C[i, j] = C[j, i] -= w``. The blocks keep their
     patterns (each :class:`IRLSSystem` fills its own in place) and the edges stay, only the weights
     change, so the slot of every block entry and edge term in the joint matrix is computed once
-    and an assembly is one ``bincount`` into the joint matrix's data, in place (building the sum
-    with ``sp.block_diag`` + ``+`` + ``tocsr`` + ``sort_indices`` each IRLS iteration costs a few
-    tenths of a second at 200k unknowns). Entries that fall on one slot are summed in the order
+    and an assembly is one ``bincount`` into the joint matrix's data, in place (p00_skirt at 512^2,
+    85k unknowns, 424k entries: 1.5-1.9 ms against 5.7-6.3 ms for ``sp.block_diag`` + ``+`` +
+    ``tocsr`` + ``sort_indices``, the same matrix; the pattern is built in 31 ms). Entries that fall on one slot are summed in the order
     block, then edges, so where each unknown is in at most one edge (the rim's: one per contour
     pixel) the values are those of scipy's sum bit for bit; otherwise up to rounding.
 
