@@ -5,7 +5,8 @@ For each person: the network normal maps of a pipeline cache's ``normals`` stage
 depth stage integrates them (params.yaml's depth section: rim term and clothing band, or ``--no-band``)
 by the base commit's ``stages/depth`` package (extracted with ``git archive`` into a temporary
 folder and imported under another name) and by the working tree's, alternating, best of
-``--repeat`` wall times. Printed per person: both times and their ratio, the IRLS and CG iteration
+``--repeat`` wall times (and the worst: the base's time depends on whether BLAS's second thread
+finds a free core). Printed per person: both times and their ratio, the IRLS and CG iteration
 counts, the largest difference of the two results' depth (the unknown's units: metres here,
 orthographic) and each result's mean |error| against the scan's true depth after removing its
 median offset (cm, "shape", as ``bench/depth_priors.py``). Writes ``bench/results/<name>.json``.
@@ -105,15 +106,17 @@ def main() -> None:
         for sample in args.samples.split(","):
             person = load_person(cache, sample, not args.no_band)
             (nf, mf), (nb, mb) = person["maps"]["front"], person["maps"]["back"]
-            best, out = {"base": np.inf, "new": np.inf}, {}
+            times, out = {"base": [], "new": []}, {}
             for _ in range(args.repeat):
                 for which, fn in (("base", base_pair), ("new", new_pair)):
                     t0 = time.perf_counter()
                     out[which] = fn(nf, nb, mf, mb, **person["kw"])
-                    best[which] = min(best[which], time.perf_counter() - t0)
+                    times[which].append(time.perf_counter() - t0)
             tf, tb, tmask = true_depth(cache, person)
+            best = {k: min(v) for k, v in times.items()}
             rec = {"sample": sample, "load": os.getloadavg()[0], "base_s": best["base"], "new_s": best["new"],
-                   "speedup": best["base"] / best["new"]}
+                   "speedup": best["base"] / best["new"], "base_max_s": max(times["base"]),
+                   "new_max_s": max(times["new"]), "base_all_s": times["base"], "new_all_s": times["new"]}
             for which in ("base", "new"):
                 rf, rb, info = out[which]
                 rec[f"{which}_irls"] = info["iterations"]
@@ -130,11 +133,14 @@ def main() -> None:
             rec["max_depth_diff"] = diff
             records.append(rec)
             print(json.dumps(rec), flush=True)
-    cols = ["sample", "load", "base_s", "new_s", "speedup", "base_irls", "new_irls", "base_cg", "new_cg",
+    cols = ["sample", "load", "base_s", "new_s", "speedup", "base_max_s", "new_max_s", "base_irls", "new_irls", "base_cg", "new_cg",
             "max_depth_diff", "base_front_cm", "new_front_cm", "base_back_cm", "new_back_cm"]
-    print_table(records, cols, title=f"integrate_pair: {args.base} (base) vs working tree (new), best of {args.repeat}"
-                                     f"{', no band' if args.no_band else ', rim + band'}")
-    write_results(args.name, records, {"base": args.base, "repeat": args.repeat, "band": not args.no_band})
+    blas = os.environ.get("OPENBLAS_NUM_THREADS", "unset")
+    print_table(records, cols, title=f"integrate_pair: {args.base} (base) vs working tree (new), best (and worst) of "
+                                     f"{args.repeat}{', no band' if args.no_band else ', rim + band'}, "
+                                     f"OPENBLAS_NUM_THREADS={blas}")
+    write_results(args.name, records, {"base": args.base, "repeat": args.repeat, "band": not args.no_band,
+                                       "openblas_num_threads": blas})
 
 
 if __name__ == "__main__":
