@@ -34,7 +34,10 @@ Speed (issue 15): the joint matrix is filled on a pattern built once
 spectral-radius estimate and non-BLAS inner products of :mod:`stages.depth.solvers`: with the
 stage's rim term and band, against a628734 (``bench/joint_speed.py``, best of 2, load 3.6-4.0),
 p00_skirt 3.27 -> 1.00 s, p01_dress 17.6 -> 4.1 s, p04_hips 13.9 -> 3.7 s, the same IRLS and CG
-iteration counts and depth maps within 2e-12 m.
+iteration counts and depth maps within 2e-12 m. Most of that is BLAS's second thread waiting for a
+busy core: with ``OPENBLAS_NUM_THREADS=1`` (or an idle second core) the old code takes 0.63 / 3.35
+/ 3.32 s and the new 0.58 / 3.16 / 2.97 s (1.06-1.12x, load 1.6-1.9); the old code's times spread
+over 3.2-19 s on p01_dress within one run, the new 2.9-3.9 s.
 
 Free offsets: front and back of a coupled piece move together; each connected piece of the
 joint graph (front components, back components, the rim terms between them) with no active
