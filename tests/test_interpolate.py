@@ -365,3 +365,28 @@ def test_closed_manifold_report_counts_open_and_repeated_edges():
     flipped[0] = flipped[0, ::-1]
     rep = closed_manifold_report(flipped)
     assert rep["unpaired"] == 6 and rep["repeated"] == 3
+
+
+def test_first_clean_tries_tents_until_no_self_intersection():
+    from stages.interpolate.stage import first_clean
+
+    counts = {0.2: 14, 0.1: 0, 0.0: 0}
+    calls = []
+
+    def close(tent):
+        calls.append(tent)
+        return f"mesh@{tent}", {"self_intersecting_faces": counts[tent]}
+
+    (mesh, rep), tried = first_clean(close, (0.2, 0.1, 0.0))
+    assert mesh == "mesh@0.1" and rep["self_intersecting_faces"] == 0 and calls == [0.2, 0.1]
+    assert tried == [{"tent": 0.2, "self_intersecting_faces": 14}, {"tent": 0.1, "self_intersecting_faces": 0}]
+    # none clean: the fewest faces (the first on ties) is kept, every try recorded
+    counts.update({0.2: 5, 0.1: 3, 0.0: 3})
+    calls.clear()
+    (mesh, rep), tried = first_clean(close, (0.2, 0.1, 0.0))
+    assert mesh == "mesh@0.1" and len(tried) == 3 and calls == [0.2, 0.1, 0.0]
+    # a clean first try closes once
+    counts[0.2] = 0
+    calls.clear()
+    (mesh, _), tried = first_clean(close, (0.2, 0.1, 0.0))
+    assert mesh == "mesh@0.2" and calls == [0.2]

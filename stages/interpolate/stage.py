@@ -111,7 +111,10 @@ class InterpolateParams:
         max(|n_x|, |n_y|) of the contour normal (0.5 = the middle of where the rim can be; kept
         just below so that two contours one background pixel apart cannot meet); 0 = straight.
     pinch_shift : pinch copies of a pixel move this fraction of the way to their fan's centroid.
-    tent : a torn triangle's fan apex leaves its plane by this many edge lengths, outwards.
+    tent : a torn triangle's fan apex leaves its plane by this many edge lengths, outwards. Where
+        the closed mesh then has self-intersecting faces, the stage closes it again with the
+        tents of ``TENT_RETRIES`` (0.1, then 0) and keeps the first clean result (all tries in
+        interpolate.json's ``tent_tried``).
     fill_holes : holes of the silhouette mask with at most this many pixels (a pixel missing
         on both maps) are filled; each would be a handle of its own. 4 keeps every hole a limb
         can leave (the smallest arm-body gap of the bundled people is 19 pixels at 512^2).
@@ -137,6 +140,38 @@ class InterpolateParams:
     preview: bool = True
 
 
+# Smaller tents tried, in order, when the closed mesh has self-intersecting faces: a torn
+# triangle's fan next to a depth jump can fold through its neighbours at the default height
+# (photo-alone runs at 8d77edb: 7 faces on p03_across, 14 and 19 on p05_walk_skirt at 0.2 edge
+# lengths; 0 on all three at 0.1 and at 0; 3957-4753 at 0.4).
+TENT_RETRIES = (0.1, 0.0)
+
+
+def first_clean(close, tents):
+    """Close with each tent in turn until a result has no self-intersecting face.
+
+    Parameters
+    ----------
+    close : callable tent -> (closed, surface report with "self_intersecting_faces")
+    tents : sequence of float, the first the configured one
+
+    Returns
+    -------
+    ((closed, report) of the first clean try, or of the try with the fewest such faces (the first
+    on ties), [{"tent", "self_intersecting_faces"} of every try]).
+    """
+    best, tried = None, []
+    for tent in tents:
+        res = close(tent)
+        n = res[1]["self_intersecting_faces"]
+        tried.append({"tent": tent, "self_intersecting_faces": n})
+        if best is None or (n is not None and n < best[1]["self_intersecting_faces"]):
+            best = res
+        if not n:
+            break
+    return best, tried
+
+
 @stage(name="interpolate", after=("stitch",), params=InterpolateParams,
        outputs=("interpolated.ply", "interpolate.json", "camera.json"))
 def run(inputs: Inputs, params: InterpolateParams, out: Path) -> None:
@@ -152,11 +187,19 @@ def run(inputs: Inputs, params: InterpolateParams, out: Path) -> None:
     try:
         maps = holed_to_maps(holed.V, holed.F, holed.vertex["side"], holed.vertex["pix_v"], holed.vertex["pix_u"],
                              (camera.height, camera.width))
-        closed = close_holed(maps.height_front, maps.height_back, maps.faces_front, maps.faces_back, camera,
-                             ratio=params.ratio, max_rows=params.max_rows, tear=params.tear,
-                             min_faces=params.min_faces, min_gap=params.min_gap, rim=params.rim,
-                             pinch_shift=params.pinch_shift, tent=params.tent,
-                             fill_holes=params.fill_holes, cut_handles=params.cut_handles)
+
+        def close(tent):
+            c = close_holed(maps.height_front, maps.height_back, maps.faces_front, maps.faces_back, camera,
+                            ratio=params.ratio, max_rows=params.max_rows, tear=params.tear,
+                            min_faces=params.min_faces, min_gap=params.min_gap, rim=params.rim,
+                            pinch_shift=params.pinch_shift, tent=tent,
+                            fill_holes=params.fill_holes, cut_handles=params.cut_handles)
+            # counted on the float32 positions the file will hold
+            return c, surface_report(c.V.astype(np.float32), c.F, params.self_intersections)
+
+        tents = (params.tent,) + tuple(t for t in TENT_RETRIES if t != params.tent) if params.self_intersections \
+            else (params.tent,)
+        (closed, surface), tried = first_clean(close, tents)
     except ValueError as exc:
         raise InputError(path, f"cannot close the holed body: {exc}") from None
     W = camera.width
@@ -168,7 +211,7 @@ def run(inputs: Inputs, params: InterpolateParams, out: Path) -> None:
     shutil.copyfile(d / "camera.json", out / "camera.json")
     write_json(out / "interpolate.json", {**closed.stats, "holed_vertices": int(len(holed.V)),
                                           "interpolated_vertices": int(closed.interpolated.sum()),
-                                          "surface": surface_report(closed.V, closed.F, params.self_intersections),
+                                          "surface": surface, "tent_tried": tried,
                                           "params": vars(params)})
     if params.preview:
         from stages.common.preview import render_views
