@@ -97,10 +97,10 @@ class DepthParams:
     rtol: float = 1e-3
     prior_weight: float = 0.0
     band_weight: float = 1e-3
-    band_base: float = 0.05
-    band_loose: float = 3.0
-    band_radius: float = 0.3
-    band_tol: float = 0.01
+    band_base: float = BandParams.base        # the band's shape: one set of defaults, BandParams'
+    band_loose: float = BandParams.loose
+    band_radius: float = BandParams.radius
+    band_tol: float = BandParams.tol
     rim_weight: float = 1.0
     rim_nz: float = 0.5
     rim_huber: float = 3.0
