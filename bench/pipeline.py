@@ -10,7 +10,9 @@ Three parts, each optional:
              of each artifact's ``meta.json`` ``wall_s`` (best round), the run's wall time, the
              ratio base / new; and the accuracy: the largest difference of every metric of
              every sample and variant between the two codes (Chamfer, P2S in cm, Normal).
-``person``   one person (``--person``, default p00_skirt) from image to completed mesh at 512^2,
+``person``   one person (``--person``, default p00_skirt) from image to completed mesh at 512^2
+             (network normals; ``--person-normals render`` for the oracle path, which the
+             numbers of this part before 2026-12-15 11:30 were),
              ``ours`` only, no evaluation, no previews (``--until complete`` with
              ``complete.variants=ours``, previews off), fresh cache: the wall time of the
              command, base and new alternating; and how far the new ``ours`` mesh is from the
@@ -188,8 +190,10 @@ def part_run(trees: dict[str, Path], repeat: int, jobs: int, tmp: Path, timeout:
 
 
 def part_person(trees: dict[str, Path], person: str, repeat: int, tmp: Path, timeout: float,
-                new_set: tuple[str, ...] = ()) -> list:
-    args = ["synthetic", "--only", person, "--until", "complete", "-j", "1", "--set", "normals.source=render",
+                new_set: tuple[str, ...] = (), normals: str = "network") -> list:
+    # the image path (issue 15: "image to completed mesh"): each side's own shipped network and
+    # integration; --person-normals render times the oracle path instead
+    args = ["synthetic", "--only", person, "--until", "complete", "-j", "1", "--set", f"normals.source={normals}",
             "--set", "complete.variants=ours", "--set", "complete.preview=false", "--set", "stitch.preview=false",
             "--set", "interpolate.preview=false"]
     rec = []
@@ -219,7 +223,7 @@ def part_person(trees: dict[str, Path], person: str, repeat: int, tmp: Path, tim
             shutil.rmtree(d, ignore_errors=True)
     if "base" in best and "new" in best:
         acc = mesh_difference(meshes.get("base"), meshes.get("new"))
-        rec.append({"case": f"person {person} 512^2 image -> ours", "stage": "wall", "base_s": best["base"],
+        rec.append({"case": f"person {person} 512^2 {normals} normals -> ours", "stage": "wall", "base_s": best["base"],
                     "new_s": best["new"], "ratio": best["base"] / best["new"], "load": loads, **acc})
         for st in STAGES[:-1]:
             b, n = best["base_stages"].get(st), best["new_stages"].get(st)
@@ -362,6 +366,8 @@ def main() -> None:
     ap.add_argument("--person-repeat", type=int, default=2)
     ap.add_argument("--jobs", type=int, default=2)
     ap.add_argument("--person", default="p00_skirt")
+    ap.add_argument("--person-normals", default="network", choices=("network", "render"),
+                    help="normals of the person part: the image path (network) or the oracle (render)")
     ap.add_argument("--complete-variants", default="ours", help="the complete part's variants ('all': every one, previews)")
     ap.add_argument("--sizes", default="256,512,1024")
     ap.add_argument("--timeout", type=float, default=3600.0)
@@ -391,7 +397,8 @@ def main() -> None:
             for k, v in info["accuracy"].items():
                 print(f"  {k}: {v['max_abs_diff']:.3g} at {v['at']} ({v['pairs']} pairs)", flush=True)
         if "person" in parts:
-            r = part_person(trees, args.person, args.person_repeat, tmp, args.timeout, tuple(args.new_set))
+            r = part_person(trees, args.person, args.person_repeat, tmp, args.timeout, tuple(args.new_set),
+                            args.person_normals)
             rec += r
             print_table(r, ("case", "stage", "base_s", "new_s", "ratio", "chamfer_vs_base_cm", "max_move_cm"),
                         title=f"one person, image -> completed mesh (ours only, no evaluation, no previews), 512^2, "
