@@ -267,8 +267,12 @@ class _Problem:
         self.wv[idx] = np.where(d_miss & ~u_miss, 0.0, np.where(u_miss & ~d_miss, 1.0, self.wv[idx]))
 
     def stopped(self, tol: float) -> bool:
-        s_new, s_old = self.stop_energies[-1], self.stop_energies[-2]
-        return s_new == 0.0 or abs(s_new - s_old) / max(s_old, 1e-300) < tol
+        return energy_settled(self.stop_energies[-1], self.stop_energies[-2], tol)
+
+
+def energy_settled(s_new: float, s_old: float, tol: float) -> bool:
+    """The stopping rule (module docstring): the watched energy is 0 or changed by less than tol, relatively."""
+    return s_new == 0.0 or abs(s_new - s_old) / max(s_old, 1e-300) < tol
 
 
 

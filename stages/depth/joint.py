@@ -48,7 +48,7 @@ from __future__ import annotations
 import numpy as np
 import scipy.sparse as sp
 
-from .bini import BilateralIntegrator, IntegrationResult, _Problem
+from .bini import BilateralIntegrator, IntegrationResult, _Problem, energy_settled
 from .solvers import make_solver
 from .system import BlockCoupledPattern
 
@@ -122,8 +122,8 @@ def _joint_shift(prob_f: _Problem, prob_b: _Problem, fp, bp) -> tuple[np.ndarray
 
 def integrate_pair(normals_front: np.ndarray, normals_back: np.ndarray, mask_front: np.ndarray,
                    mask_back: np.ndarray, *, pixel_size: float = 1.0, K: np.ndarray | None = None,
-                   rim_weight: float = 1.0, rim_nz: float = 0.5, rim_huber: float = 3.0, prior_front=None, prior_back=None,
-                   bounds_front=None, bounds_back=None, prior_weight: float = 0.0, k: float = 2.0,
+                   rim_weight: float = 1.0, rim_nz: float = 0.5, rim_huber: float = 3.0, prior_front=None,
+                   prior_back=None, bounds_front=None, bounds_back=None, prior_weight: float = 0.0, k: float = 2.0,
                    max_iter: int = 100, tol: float = 1e-4, solver: str = "amg", rtol: float = 1e-3,
                    nonpositive: str = "raise", clamp_nz: float = 0.1, perspective: str = "bini",
                    rim_tol: float = 0.05) -> tuple[IntegrationResult, IntegrationResult, dict]:
@@ -189,35 +189,36 @@ def integrate_pair(normals_front: np.ndarray, normals_back: np.ndarray, mask_fro
         e = np.where(a <= delta, r * r, 2 * delta * a - delta * delta) if delta > 0 else r * r
         return scale * w, float(scale * e.sum())
 
-    w_rim = np.full(len(fp), scale)           # the first solve: plain least squares on the rim
-    rim_energy = (lambda zf, zb: huber(rim_residual(zf, zb))[1]) if coupled else (lambda zf, zb: 0.0)
+    # the rim edges of the system (none when uncoupled: the two maps' blocks side by side)
+    ef, eb, eg = (fp, bp, gap) if coupled else (np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros(0))
 
+    def rim_terms(zf, zb):
+        """(IRLS weights of the next solve, energy) of the rim term at the current unknowns."""
+        return huber(rim_residual(zf, zb)) if coupled else (np.zeros(0), 0.0)
+
+    w_rim = np.full(len(ef), scale)           # the first solve: plain least squares on the rim
     # one CSR pattern for every iteration: the two maps' blocks and the rim edges (BlockCoupledPattern)
-    pattern = BlockCoupledPattern((pf.system.L, pb.system.L), fp, nf + bp) if coupled else \
-        BlockCoupledPattern((pf.system.L, pb.system.L), np.zeros(0, np.int64), np.zeros(0, np.int64))
-    no_edges = np.zeros(0)
-    s_prev = pf.stop_energies[-1] + pb.stop_energies[-1] + rim_energy(pf.z, pb.z)
+    pattern = BlockCoupledPattern((pf.system.L, pb.system.L), ef, nf + eb)
+    s_prev = pf.stop_energies[-1] + pb.stop_energies[-1] + rim_terms(pf.z, pb.z)[1]
     converged = False
     for it in range(max_iter):
         Lf, rf = pf.system.assemble(pf.weights())
         Lb, rb = pb.system.assemble(pb.weights())
-        J = pattern.assemble((Lf.data, Lb.data), w_rim if coupled else no_edges)
+        J = pattern.assemble((Lf.data, Lb.data), w_rim)
         rhs = np.concatenate([rf, rb])
-        if coupled:
-            np.add.at(rhs, fp, w_rim * gap)
-            np.add.at(rhs, nf + bp, -w_rim * gap)
+        np.add.at(rhs, ef, w_rim * eg)
+        np.add.at(rhs, nf + eb, -w_rim * eg)
         x, its = lin.solve(J, rhs, np.concatenate([pf.z, pb.z]))
         pf.lin_its.append(int(its))
         pb.lin_its.append(int(its))
         pf.update(x[:nf])
         pb.update(x[nf:])
-        if coupled:
-            w_rim = huber(rim_residual(pf.z, pb.z))[0]
-            if k > 0:     # (k = 0: plain least squares, no jumps to guard against)
-                pf.hold_to_inside(fp)
-                pb.hold_to_inside(bp)
-        s_new = pf.stop_energies[-1] + pb.stop_energies[-1] + rim_energy(pf.z, pb.z)
-        if s_new == 0.0 or abs(s_new - s_prev) / max(s_prev, 1e-300) < tol:
+        w_rim, e_rim = rim_terms(pf.z, pb.z)
+        if coupled and k > 0:     # (k = 0: plain least squares, no jumps to guard against)
+            pf.hold_to_inside(fp)
+            pb.hold_to_inside(bp)
+        s_new = pf.stop_energies[-1] + pb.stop_energies[-1] + e_rim
+        if energy_settled(s_new, s_prev, tol):
             converged = True
             break
         s_prev = s_new
@@ -225,7 +226,7 @@ def integrate_pair(normals_front: np.ndarray, normals_back: np.ndarray, mask_fro
     sf, sb = _joint_shift(pf, pb, fp, bp)
     res_f, _ = integ_f._finish(pf, lin.name, int(lin.setups), shift=sf)
     res_b, _ = integ_b._finish(pb, lin.name, int(lin.setups), shift=sb)
-    info = {"rim_huber": rim_huber, "rim_pixels": int(len(fp)), "rim_gap_target_median": float(np.median(gap)) if len(gap) else 0.0, "rim_weight": rim_weight, "rim_nz": rim_nz,
-            "rim_gap_median": rim_gap(pf.z, pb.z), "iterations": it + 1,
-            "converged": converged}
+    info = {"rim_huber": rim_huber, "rim_pixels": int(len(fp)),
+            "rim_gap_target_median": float(np.median(gap)) if len(gap) else 0.0, "rim_weight": rim_weight,
+            "rim_nz": rim_nz, "rim_gap_median": rim_gap(pf.z, pb.z), "iterations": it + 1, "converged": converged}
     return res_f, res_b, info
