@@ -163,7 +163,9 @@ stages:
     - pipeline/stage.py
     - stages/__init__.py
     - stages/common/__init__.py
+    - stages/common/intersect.py
     - stages/common/keysets.py
+    - stages/common/native.py
     - stages/common/preview.py
     - stages/interpolate/__init__.py
     - stages/interpolate/bridge.py
@@ -189,6 +191,7 @@ stages:
     - pipeline/stage.py
     - stages/__init__.py
     - stages/common/__init__.py
+    - stages/common/intersect.py
     - stages/common/keysets.py
     - stages/common/meshcheck.py
     - stages/common/native.py
@@ -198,8 +201,6 @@ stages:
     - stages/complete/editing.py
     - stages/complete/factor.py
     - stages/complete/harmonics.py
-    - stages/complete/intersect.c
-    - stages/complete/intersect.py
     - stages/complete/laplacian.py
     - stages/complete/lu_solve.c
     - stages/complete/poisson.py

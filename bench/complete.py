@@ -43,7 +43,7 @@ reset                 vertices reset by the bulge test
 
 ``--intersections`` times the self-intersection check alone (issue 15) on that interpolated
 mesh, in this process: pymeshlab on the whole mesh (the reference) against the compiled
-prefilter + pymeshlab on its candidates (:mod:`stages.complete.intersect`, 1 and 2 threads),
+prefilter + pymeshlab on its candidates (:mod:`stages.common.intersect`, 1 and 2 threads),
 on the clean mesh and on the ``ours`` edit before the repair (moved faces active), and the
 whole repair (:func:`stages.complete.untangle.untangle`) with each check; best of
 ``--repeat``, the selections / repaired meshes compared (``same``). Writes
@@ -266,7 +266,7 @@ def bench_intersections(ply: Path, repeat: int) -> list[dict]:
 
     from pipeline.io import read_ply
     from stages.complete.editing import complete_region
-    from stages.complete.intersect import self_intersections
+    from stages.common.intersect import self_intersections
     from stages.complete.laplacian import cotan_laplacian, mean_edge_length, surface_area
     from stages.complete.stage import CompleteParams, band_limit
     from stages.complete.untangle import untangle

@@ -385,7 +385,7 @@ def _pair_faces(pairs, m):
 def test_candidate_pairs_on_analytic_triangles():
     """Crossing triangles are candidates, triangles 1e-3 apart are not, touching ones (within
     eps) are; a shared edge never is, a shared vertex only when a face folds through the other."""
-    from stages.complete.intersect import candidate_faces, candidate_pairs_reference
+    from stages.common.intersect import candidate_faces, candidate_pairs_reference
 
     T = np.array([[0.0, 0, 0], [1, 0, 0], [0, 1, 0]])
     F = np.array([[0, 1, 2], [3, 4, 5]])
@@ -417,7 +417,7 @@ def test_candidate_pairs_on_analytic_triangles():
 def test_candidate_kernel_matches_numpy_reference(blend):
     """The compiled grid + separating-axis prefilter flags the faces of the numpy brute force's
     pairs and counts as many, on the whole mesh and with only the moved faces active."""
-    from stages.complete.intersect import candidate_faces, candidate_pairs_reference
+    from stages.common.intersect import candidate_faces, candidate_pairs_reference
 
     V0, V, F = _tangled(blend)
     moved = np.any(V != V0, axis=1)[F].any(axis=1)
@@ -433,7 +433,7 @@ def test_self_intersections_equal_pymeshlab_whole_mesh():
     """The prefiltered check (pymeshlab on the candidates' faces) selects exactly pymeshlab's
     whole-mesh faces: on the fold at several blends, with and without the moved faces as the
     active set, on a clean sphere (no candidate at all) and on a noisy one."""
-    from stages.complete.intersect import candidate_faces, self_intersections
+    from stages.common.intersect import candidate_faces, self_intersections
     from stages.interpolate.quality import self_intersecting_faces
 
     for blend in (1.0, 0.95, 0.9, 0.8):

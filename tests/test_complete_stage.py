@@ -130,3 +130,21 @@ def test_stage_surface_counts_equal_a_fresh_check(tmp_path):
         m = read_ply(out / name / "complete.ply")
         assert log["variants"][name]["surface"] == surface_report(m.V, m.F, True), name
         assert log["variants"][name]["watertight_manifold"] == is_watertight_manifold(m.F, len(m.V))
+
+
+def test_stage_reads_the_input_surface_from_interpolate_json(tmp_path):
+    """interpolate.json's surface of the very mesh (same vertex and face counts) is taken as
+    linear's report, not recounted (a planted count shows it); one of another size is ignored."""
+    from stages.interpolate.quality import surface_report
+
+    c = band_sphere(48, 24, 0.4)
+    for case, (nv, planted) in {"same": (len(c.V), 7), "other": (len(c.V) + 1, 7)}.items():
+        inputs, out = _inputs(tmp_path / case if (tmp_path / case).mkdir() is None else None, c)
+        surf = dict(surface_report(c.V.astype(np.float32), c.F, True), self_intersecting_faces=planted)
+        (inputs["interpolate"] / "interpolate.json").write_text(
+            json.dumps({"vertices": nv, "faces": len(c.F), "surface": surf}))
+        run(inputs, CompleteParams(variants=("linear",), preview=False), out)
+        got = json.loads((out / "complete.json").read_text())["variants"]["linear"]["surface"]
+        assert got["self_intersecting_faces"] == (planted if case == "same" else 0), case
+        assert {k: got[k] for k in ("watertight", "components", "euler", "genus")} == \
+            {k: surf[k] for k in ("watertight", "components", "euler", "genus")}

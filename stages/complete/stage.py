@@ -71,13 +71,13 @@ from typing import Literal, Optional
 import numpy as np
 
 from pipeline.errors import InputError
-from pipeline.io import read_ply, write_json, write_ply, write_png
+from pipeline.io import read_json, read_ply, write_json, write_ply, write_png
 from pipeline.stage import Inputs, stage
+from stages.common.intersect import self_intersections
 from stages.interpolate.quality import surface_report
 
 from . import harmonics as H
 from .editing import complete_region
-from .intersect import self_intersections
 from .laplacian import check_mesh, cotan_laplacian, is_watertight_manifold, mean_edge_length, surface_area, vertex_normals
 from .poisson import oriented_points, screened_poisson
 from .untangle import untangle
@@ -292,6 +292,24 @@ def _colors(var: Variant, ref_points: np.ndarray, spacing: float) -> np.ndarray:
     return c
 
 
+def _input_surface(path: Path, mesh) -> tuple[dict | None, int | None]:
+    """(topology counts without ``self_intersecting_faces``, that count) of the interpolated mesh
+    from ``interpolate.json`` when it reports them for a mesh of this size; (None, None) (or a
+    None count) when it does not, and the caller counts them."""
+    if not path.is_file():
+        return None, None
+    try:
+        info = read_json(path)
+        surf = info["surface"]
+        if (int(info["vertices"]), int(info["faces"])) != (len(mesh.V), len(mesh.F)):
+            return None, None
+        shared = {"self_intersecting_faces": None, **{k: surf[k] for k in ("watertight", "components", "euler", "genus")}}
+        n = surf.get("self_intersecting_faces")
+        return shared, (int(n) if n is not None else None)
+    except (InputError, OSError, ValueError, KeyError, TypeError):
+        return None, None
+
+
 @stage(name="complete", after=("stitch", "interpolate"), params=CompleteParams,
        outputs=("spectral.npz", "complete.json"))
 def run(inputs: Inputs, params: CompleteParams, out: Path) -> None:
@@ -322,10 +340,13 @@ def run(inputs: Inputs, params: CompleteParams, out: Path) -> None:
         if not edit.any():
             edit = region
     # the surface counts every variant needs: the topology of the shared faces once, the
-    # self-intersections of the interpolated mesh once (linear's, and the repair's premise)
-    shared = surface_report(mesh.V, mesh.F, intersections=False)
-    base_sel = None
-    if params.self_intersections or (params.untangle and {"ours", "direct"} & set(params.variants)):
+    # self-intersections of the interpolated mesh once (linear's, and the repair's premise);
+    # interpolate.json holds both for exactly this mesh (counted on the float32 coordinates
+    # the PLY stores), so they are read, not recounted, when it has them
+    shared, base_sel = _input_surface(inputs["interpolate"] / "interpolate.json", mesh)
+    if shared is None:
+        shared = surface_report(mesh.V, mesh.F, intersections=False)
+    if base_sel is None and (params.self_intersections or (params.untangle and {"ours", "direct"} & set(params.variants))):
         base_sel = int(self_intersections(mesh.V, mesh.F).sum())
     spacing = mean_edge_length(mesh.V, mesh.F)
     variants, spec = complete_variants(mesh.V, mesh.F, edit, params, holed,

@@ -17,7 +17,7 @@ touched, how far they went back) is returned for complete.json.
 
 Where the check looks. The base mesh is clean, so a face pair can only intersect if one of
 its faces moved. The first check therefore looks only at the pairs with a face that is not at its
-base place (:func:`stages.complete.intersect.self_intersections` with those faces active: a
+base place (:func:`stages.common.intersect.self_intersections` with those faces active: a
 compiled grid + separating-axis prefilter, then pymeshlab on the few candidate faces), every
 later one at the pairs with a face that moved since the last check or that it selected (a pair
 of two other faces is the last check's clean pair, unchanged); ~0.1 s for the first and ~20 ms
@@ -40,7 +40,7 @@ import numpy as np
 
 from scipy.spatial import cKDTree
 
-from .intersect import native_available, selection_on, self_intersections
+from stages.common.intersect import native_available, selection_on, self_intersections
 
 
 @dataclass(frozen=True)

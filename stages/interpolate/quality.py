@@ -3,7 +3,9 @@ watertight, and of a known number of components and genus.
 
 Self-intersections are counted the way the issue tracker and downstream tools count them,
 with pymeshlab (MeshLab's ``compute_selection_by_self_intersections_per_face``: every face
-that crosses or touches a face it shares no edge with). Its triangle-triangle test (Moeller's)
+that crosses or touches a face it shares no edge with), run on the faces a compiled prefilter
+finds near another face (:func:`stages.common.intersect.self_intersections`: the same
+selection as the whole-mesh call, ~3x faster on a person). Its triangle-triangle test (Moeller's)
 is unreliable for exactly coplanar faces that share no vertex, which is why the strip and the
 torn triangles are built without such pairs (:mod:`stages.interpolate.strip`,
 :func:`stages.interpolate.bridge._subdivide`).
@@ -14,33 +16,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from stages.common.intersect import self_intersecting_faces, self_intersections  # noqa: F401  (one implementation)
 from stages.common.keysets import unique_keys
-
-
-def self_intersecting_faces(V: np.ndarray, F: np.ndarray) -> np.ndarray:
-    """Faces that intersect another face they share no edge with (pymeshlab's test).
-
-    Parameters
-    ----------
-    V : (n, 3) float
-    F : (m, 3) int
-
-    Returns
-    -------
-    (m,) bool
-    """
-    import pymeshlab
-
-    V = np.asarray(V, np.float64)
-    F = np.asarray(F)
-    if V.ndim != 2 or V.shape[1] != 3 or F.ndim != 2 or F.shape[1] != 3:
-        raise ValueError(f"expected V (n, 3) and F (m, 3), got {V.shape} and {F.shape}")
-    if len(F) == 0:
-        return np.zeros(0, bool)
-    ms = pymeshlab.MeshSet()
-    ms.add_mesh(pymeshlab.Mesh(vertex_matrix=V, face_matrix=F.astype(np.int32)))
-    ms.compute_selection_by_self_intersections_per_face()
-    return np.asarray(ms.current_mesh().face_selection_array(), bool)
 
 
 def component_labels(F: np.ndarray, n: int) -> tuple[int, np.ndarray]:
@@ -73,6 +50,6 @@ def surface_report(V: np.ndarray, F: np.ndarray, intersections: bool = True) -> 
     euler = int(len(used) - ne + len(F))
     c, lab = component_labels(F, n)
     comps = int(len(unique_keys(lab[used])))
-    return {"self_intersecting_faces": int(self_intersecting_faces(V, F).sum()) if intersections else None,
+    return {"self_intersecting_faces": int(self_intersections(V, F).sum()) if intersections else None,
             "watertight": watertight, "components": comps, "euler": euler,
             "genus": int((2 * comps - euler) // 2)}

@@ -1,6 +1,6 @@
 """pymeshlab's self-intersecting faces, checked only where a face can intersect.
 
-pymeshlab (:func:`stages.interpolate.quality.self_intersecting_faces`, MeshLab's
+pymeshlab (:func:`self_intersecting_faces`, MeshLab's
 ``compute_selection_by_self_intersections_per_face``) stays the judge of which faces
 intersect. On a 230 k-face person it takes ~0.4 s per call, almost all of it on pairs that are
 millimetres apart. A compiled prefilter (``intersect.c``) finds the faces of every pair that
@@ -31,7 +31,6 @@ from pathlib import Path
 import numpy as np
 
 from stages.common.native import load_library
-from stages.interpolate.quality import self_intersecting_faces
 
 SOURCE = Path(__file__).with_name("intersect.c")
 # tolerance of the candidate test, relative to the mesh's box diagonal: far above the rounding
@@ -52,6 +51,32 @@ def _kernel():
             fn.restype = ctypes.c_int64
         _state["fn"] = fn
     return _state["fn"]
+
+
+def self_intersecting_faces(V: np.ndarray, F: np.ndarray) -> np.ndarray:
+    """Faces that intersect another face they share no edge with (pymeshlab's test).
+
+    Parameters
+    ----------
+    V : (n, 3) float
+    F : (m, 3) int
+
+    Returns
+    -------
+    (m,) bool
+    """
+    import pymeshlab
+
+    V = np.asarray(V, np.float64)
+    F = np.asarray(F)
+    if V.ndim != 2 or V.shape[1] != 3 or F.ndim != 2 or F.shape[1] != 3:
+        raise ValueError(f"expected V (n, 3) and F (m, 3), got {V.shape} and {F.shape}")
+    if len(F) == 0:
+        return np.zeros(0, bool)
+    ms = pymeshlab.MeshSet()
+    ms.add_mesh(pymeshlab.Mesh(vertex_matrix=V, face_matrix=F.astype(np.int32)))
+    ms.compute_selection_by_self_intersections_per_face()
+    return np.asarray(ms.current_mesh().face_selection_array(), bool)
 
 
 def native_available() -> bool:
