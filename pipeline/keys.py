@@ -17,7 +17,7 @@ import hashlib
 import sys
 from functools import lru_cache
 from pathlib import Path
-from typing import Any, Mapping
+from typing import Any, Iterator, Mapping
 
 from . import CACHE_VERSION
 from .config import canonical_json, params_dict
@@ -63,15 +63,37 @@ def _module_file(mod: str) -> Path | None:
 
 
 def _imports_of(path: Path, module: str) -> set[str]:
-    """Absolute names of every module ``path`` imports (anywhere in the file, lazy imports too)."""
+    """Absolute names of every module ``path`` imports (anywhere in the file, lazy imports too),
+    memoised on (path, mtime, size) within a process: every stage's closure shares most files."""
+    st = path.stat()
+    return set(_parsed_imports(str(path), module, st.st_mtime_ns, st.st_size))
+
+
+def _statements(nodes: list) -> Iterator[ast.stmt]:
+    """Every statement of a module, nested ones included (function, class, if, try, with, for,
+    while and match bodies): an import is a statement, so the expressions (most of the tree) need
+    no visit."""
+    stack = list(nodes)
+    while stack:
+        node = stack.pop()
+        yield node
+        for field in ("body", "orelse", "finalbody", "handlers", "cases"):
+            sub = getattr(node, field, None)
+            if isinstance(sub, list):
+                stack.extend(sub)
+
+
+@lru_cache(maxsize=None)
+def _parsed_imports(file: str, module: str, mtime_ns: int, size: int) -> frozenset[str]:
+    path = Path(file)
     try:
         tree = ast.parse(path.read_text(), str(path))
     except SyntaxError:
-        return set()
+        return frozenset()
     is_pkg = path.name == "__init__.py"
     package = module if is_pkg else module.rsplit(".", 1)[0]
     out: set[str] = set()
-    for node in ast.walk(tree):
+    for node in _statements(tree.body):
         if isinstance(node, ast.Import):
             out.update(a.name for a in node.names)
         elif isinstance(node, ast.ImportFrom):
@@ -87,7 +109,7 @@ def _imports_of(path: Path, module: str) -> set[str]:
     for name in list(out):
         parts = name.split(".")
         out.update(".".join(parts[:i]) for i in range(1, len(parts)))
-    return out
+    return frozenset(out)
 
 
 def code_files(stage: Stage) -> list[Path]:

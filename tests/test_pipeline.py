@@ -175,6 +175,51 @@ def test_code_change_makes_stage_stale(tmp_path, monkeypatch):
     assert code_hash(st) != h1
 
 
+def test_imports_found_in_every_statement_body(tmp_path):
+    """The code hash's import scan visits statements only: imports nested in functions,
+    classes, if / try / except / finally / with / for / while / match bodies are all found, the
+    same set a walk of the whole tree finds."""
+    import ast
+
+    from pipeline.keys import _imports_of
+
+    src = textwrap.dedent("""
+        import a0
+        def f():
+            import a1
+            class C:
+                def g(self):
+                    from pkg import a2
+        if x:
+            import a3
+        else:
+            import a4
+        try:
+            import a5
+        except ImportError:
+            import a6
+        finally:
+            import a7
+        with open(p):
+            import a8
+        for i in y:
+            import a9
+        while z:
+            from . import a10
+        match v:
+            case 1:
+                import a11
+        lam = (lambda: 0) if w else None
+    """)
+    path = tmp_path / "m.py"
+    path.write_text(src)
+    found = _imports_of(path, "top.m")
+    want = {f"a{i}" for i in (0, 1, 3, 4, 5, 6, 7, 8, 9, 11)} | {"pkg", "pkg.a2", "top", "top.a10"}
+    assert found == want
+    n_walk = sum(isinstance(n, (ast.Import, ast.ImportFrom)) for n in ast.walk(ast.parse(src)))
+    assert n_walk == 12
+
+
 def test_gc_drops_unreferenced(tmp_path):
     toy(tmp_path, samples=("s1",))
     toy(tmp_path, samples=("s1",), overrides=["b.times=5"])  # refs now point at the new b and c
