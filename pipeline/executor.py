@@ -33,6 +33,7 @@ the same child in a process on a Dask worker.
 """
 from __future__ import annotations
 
+import importlib
 import multiprocessing as mp
 import os
 import platform
@@ -182,6 +183,17 @@ def _die_with_parent(parent_pid: int) -> None:
         os.kill(os.getpid(), signal.SIGTERM)
 
 
+def _resident_mb() -> float | None:
+    """This process's resident size now (Linux /proc; None elsewhere). At a task's start it is
+    what the forked process shares with the runner (its imported modules), which the peak
+    (``peak_mb``, the process's maximum resident size) includes."""
+    try:
+        with open("/proc/self/statm") as f:
+            return int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE") / 2**20
+    except (OSError, ValueError, IndexError):
+        return None
+
+
 def _build(stage: Stage, params: Any, task: Any, dirs: Mapping[str, Path], cache: Cache, dataset: str,
            log_path: str) -> tuple[str, dict]:
     """The task proper, under its key lock; returns the message for the parent."""
@@ -197,6 +209,7 @@ def _build(stage: Stage, params: Any, task: Any, dirs: Mapping[str, Path], cache
             _say(f"removed {n} partial folder(s) left by an interrupted attempt")
         tmp = cache.tmp_dir(stage.name, key)
         tmp.mkdir(parents=True)
+        start_mb = _resident_mb()
         t0 = time.perf_counter()
         stage.run(Inputs(sample, dict(dirs)), params, tmp)
         wall = time.perf_counter() - t0
@@ -208,6 +221,7 @@ def _build(stage: Stage, params: Any, task: Any, dirs: Mapping[str, Path], cache
                 "key_parts": task.parts, "params": params_dict(params),
                 "inputs": {k: str(v) for k, v in dirs.items()}, "libraries": library_versions(),
                 "wall_s": round(wall, 4), "peak_mb": round(peak_mb, 1),
+                "start_mb": None if start_mb is None else round(start_mb, 1),
                 "finished": time.strftime("%Y-%m-%dT%H:%M:%S"), "host": platform.node(),
                 "worker": os.environ.get(WORKER_ENV, "local")}
         _say(f"done in {wall:.2f} s, peak {peak_mb:.0f} MB")
@@ -418,6 +432,7 @@ def execute_tasks(plan: Any, stages: Mapping[str, Stage], params: Mapping[str, A
         t.wall_s = time.perf_counter() - t.started
         record_outcome(plan, t, msg, f"worker process died (exit code {p.exitcode})")
 
+    preloads = _preload_queue(todo, stages, params)
     try:
         while True:
             progressed = dispatch(todo, by_id, plan, lambda: len(running) < jobs, start, progress)
@@ -425,6 +440,8 @@ def execute_tasks(plan: Any, stages: Mapping[str, Stage], params: Mapping[str, A
                 if progressed:
                     continue
                 break
+            if preloads:                    # the workers run: import what a later task needs
+                _preload(preloads.pop(0))
             ended = wait(list(running), timeout=tick_s)
             if not ended and progress:
                 progress(plan, None)
@@ -440,6 +457,26 @@ def execute_tasks(plan: Any, stages: Mapping[str, Stage], params: Mapping[str, A
             exc.detail = stopped_detail(stopped, ran)
         raise
     return ran
+
+
+def _preload_queue(todo: list[Any], stages: Mapping[str, Stage], params: Mapping[str, Any]) -> list[str]:
+    """The modules the stale tasks' stages ask to preload (in task order, each once) that this
+    process has not imported."""
+    out: list[str] = []
+    for t in todo:
+        for m in stages[t.stage].modules_to_preload(params[t.stage]):
+            if m not in out and m not in sys.modules:
+                out.append(m)
+    return out
+
+
+def _preload(module: str) -> None:
+    """Import ``module`` here, in the runner, so that the tasks forked afterwards share it; a
+    failure is left to the task that needs it to report (in its own log)."""
+    try:
+        importlib.import_module(module)
+    except Exception:  # noqa: BLE001  (an optional speed-up: the task imports it again and says why)
+        pass
 
 
 def stopped_detail(stopped: list[Any], ran: list[Any]) -> str:

@@ -89,14 +89,23 @@ class Stage:
     module: str
     package: str
     description: str = ""
+    preload: Callable[[Any], tuple[str, ...]] | None = None
+
+    def modules_to_preload(self, params: Any) -> tuple[str, ...]:
+        """Heavy modules a task of this stage imports with these params (``preload``), which the
+        local executor imports in its own process while other tasks run, so that the task's
+        forked process finds them loaded (torch: ~1 s per task)."""
+        return tuple(self.preload(params)) if self.preload is not None else ()
 
 
 _REGISTRY: dict[str, Stage] = {}
 
 
 def stage(*, name: str, after: tuple[str, ...] = (), params: type, outputs: tuple[str, ...],
-          description: str = "") -> Callable:
-    """Declare a stage; decorates its ``run(inputs, params, out_dir)`` function."""
+          description: str = "", preload: Callable[[Any], tuple[str, ...]] | None = None) -> Callable:
+    """Declare a stage; decorates its ``run(inputs, params, out_dir)`` function. ``preload(params)``,
+    a module-level function (a stage travels by pickle to Dask workers), names modules its tasks
+    import that the runner may import ahead (:meth:`Stage.modules_to_preload`)."""
     if not dataclasses.is_dataclass(params) or not params.__dataclass_params__.frozen:
         raise TypeError(f"stage {name!r}: params must be a frozen dataclass, got {params!r}")
 
@@ -106,7 +115,7 @@ def stage(*, name: str, after: tuple[str, ...] = (), params: type, outputs: tupl
         doc = description or (fn.__doc__ or "").strip().splitlines()[0:1]
         _REGISTRY[name] = Stage(name=name, after=tuple(after), params=params, outputs=tuple(outputs),
                                 run=fn, module=module, package=package,
-                                description=doc if isinstance(doc, str) else "".join(doc))
+                                description=doc if isinstance(doc, str) else "".join(doc), preload=preload)
         return fn
 
     return register

@@ -128,6 +128,31 @@ def test_meta_json_records_key_parts_and_resources(tmp_path):
     assert (Cache(tmp_path).artifact("b", t.key) / "log.txt").is_file()
 
 
+@pytest.mark.parametrize("preload", [True, False])
+def test_runner_preloads_a_stage_module_while_other_tasks_run(tmp_path, monkeypatch, preload):
+    """A stage's ``preload`` modules are imported by the runner while the upstream task runs,
+    so its forked task finds them loaded; without the declaration the task imports them itself.
+    meta.json records the task's resident size at its start (what it shares with the runner)."""
+    import sys
+
+    from pipeline.config import load_config
+    from pipeline.runner import make_plan, run_plan
+    from pipeline.stage import Sample, load_stages
+
+    sys.modules.pop("tests.toy_stages.heavy", None)
+    stages = load_stages(("tests.toy_stages.stage_a", "tests.toy_stages.stage_pre"))
+    params = load_config(stages, None, [f"pre.preload={str(preload).lower()}"])
+    cache = Cache(tmp_path)
+    plan = make_plan(stages, params, [Sample("toy", "s1")], cache, "toy")
+    assert run_plan(plan, stages, params, cache, jobs=1).ok
+    art = cache.artifact("pre", plan.tasks[("s1", "pre")].key)
+    assert (art / "pre.txt").read_text() == ("loaded" if preload else "not loaded")
+    assert ("tests.toy_stages.heavy" in sys.modules) == preload     # imported here, in the runner
+    meta = json.loads((art / "meta.json").read_text())
+    assert 1 < meta["start_mb"] <= meta["peak_mb"] + 1.0      # (the kernel updates the peak lazily)
+    sys.modules.pop("tests.toy_stages.heavy", None)
+
+
 def test_failure_is_isolated_and_reported(tmp_path):
     plan, res = toy(tmp_path, samples=("s1", "bad1", "s2"), jobs=2)
     assert not res.ok

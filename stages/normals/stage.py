@@ -239,10 +239,16 @@ def preview_pair(front: np.ndarray, back: np.ndarray, mask_front: np.ndarray, ma
     return np.concatenate([a, sep, b], axis=1)
 
 
+def _preload(params: NormalsParams) -> tuple[str, ...]:
+    """The network's library, which the runner imports while earlier tasks run (~1 s a task)."""
+    return ("torch",) if params.source == "network" else ()
+
+
 @stage(name="normals", after=("prepare", "body"), params=NormalsParams,
        outputs=("normal_front.exr", "normal_back.exr", "mask_front.png", "mask_back.png", "normal_front.png",
                 "normal_back.png", "camera.json", "preview.png", "normals.json", "prior_front.exr?",
-                "prior_back.exr?"))
+                "prior_back.exr?"),
+       preload=_preload)
 def run(inputs: Inputs, params: NormalsParams, out: Path) -> None:
     """Front and back normal maps from the oracle render, the sample's files, or a network."""
     prep = inputs["prepare"]
