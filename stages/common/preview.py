@@ -1,4 +1,4 @@
-"""Off-screen previews of a mesh from the front, side and back (pyvista / VTK, Mesa EGL).
+"""Previews of a mesh from the front, side and back, ray-cast with the project's renderer.
 
 Meshes are in the camera frame (x right, y up, z towards the viewer)::
 
@@ -6,16 +6,53 @@ Meshes are in the camera frame (x right, y up, z towards the viewer)::
         side : eye on +x, looking -x        ^
         back : eye on -z, looking +z        +--> x     (z towards you)
 
-Parallel projection, up = +y, each view fitted to the mesh's bounding box.
+Parallel projection, up = +y (``top``: eye on +y, up = -z), each view fitted to the mesh's
+bounding box (the box's extent plus 10 %). Every pixel is the first hit of an orthographic ray
+(:class:`stages.common.render.Renderer`, Embree: one BVH for all the views), flat-shaded by its
+face normal under a light from the viewer's upper left, in the vertex colours interpolated at
+the hit (light grey without them), on white.
+
+(They were rendered with pyvista / VTK off-screen before: ~7 s of the ``complete`` stage's
+previews on a 127 k-vertex person, most of it importing pyvista and matplotlib and VTK's
+first render; these take ~0.1 s a picture. No number depends on them.)
 """
 from __future__ import annotations
 
-import os
-
 import numpy as np
 
-_VIEWS = {"front": (0.0, 0.0, 1.0), "side": (1.0, 0.0, 0.0), "back": (0.0, 0.0, -1.0),
-          "left": (-1.0, 0.0, 0.0), "top": (0.0, 1.0, 0.0)}
+from pipeline.camera import Camera
+
+# rows of the rotation world -> view: (right, up, towards the eye) of each view
+_VIEWS = {
+    "front": ((1, 0, 0), (0, 1, 0), (0, 0, 1)),
+    "side": ((0, 0, -1), (0, 1, 0), (1, 0, 0)),
+    "back": ((-1, 0, 0), (0, 1, 0), (0, 0, -1)),
+    "left": ((0, 0, 1), (0, 1, 0), (-1, 0, 0)),
+    "top": ((1, 0, 0), (0, 0, -1), (0, 1, 0)),
+}
+GREY = 209            # the mesh colour without vertex colours (0.82 of white)
+LIGHT = (-0.35, 0.45, 1.0)  # towards the light, in the view's frame
+AMBIENT = 0.3
+
+
+def view_camera(name: str, V: np.ndarray, size: tuple[int, int]) -> Camera:
+    """The orthographic camera of one preview view of the points ``V`` (n, 3).
+
+    The view's rotation maps the box centre to the origin; the pixel size makes the box's
+    vertical extent (or its horizontal one, when that is the larger at this aspect) fill 1/1.1
+    of the picture."""
+    if name not in _VIEWS:
+        raise ValueError(f"views must be among {sorted(_VIEWS)}, got {name!r}")
+    R = np.asarray(_VIEWS[name], np.float64)
+    w, h = int(size[0]), int(size[1])
+    center = 0.5 * (V.min(0) + V.max(0))
+    ext = np.abs(R) @ (V.max(0) - V.min(0))           # the box's extent along (right, up, depth)
+    span = 1.1 * max(float(ext[1]), float(ext[0]) * h / max(w, 1), 1e-9)
+    T = np.eye(4)
+    T[:3, :3] = R
+    T[:3, 3] = -R @ center
+    return Camera(width=w, height=h, projection="orthographic", pixel_size=span / h, center=(0.0, 0.0),
+                  world_to_camera=tuple(map(tuple, T.tolist())))
 
 
 def render_views(V: np.ndarray, F: np.ndarray, colors: np.ndarray | None = None,
@@ -36,6 +73,8 @@ def render_views(V: np.ndarray, F: np.ndarray, colors: np.ndarray | None = None,
     -------
     image : (height, width * len(views), 3) uint8
     """
+    from stages.common.render import Renderer
+
     V = np.asarray(V, np.float64)
     F = np.asarray(F, np.int64)
     if V.ndim != 2 or V.shape[1] != 3 or len(V) == 0:
@@ -49,44 +88,18 @@ def render_views(V: np.ndarray, F: np.ndarray, colors: np.ndarray | None = None,
     bad = [v for v in views if v not in _VIEWS]
     if bad:
         raise ValueError(f"views must be among {sorted(_VIEWS)}, got {bad}")
-    os.environ.setdefault("VTK_DEFAULT_OPENGL_WINDOW", "vtkEGLRenderWindow")
-    os.environ.setdefault("MESA_SHADER_CACHE_DISABLE", "true")
-    import pyvista as pv
-
-    pv.OFF_SCREEN = True
-    faces = np.hstack([np.full((len(F), 1), 3, np.int64), F]).ravel()
-    mesh = pv.PolyData(V, faces)
-    kw = {"smooth_shading": False}
-    if colors is not None:
-        mesh.point_data["rgb"] = colors.astype(np.uint8)
-        kw.update(scalars="rgb", rgb=True)
-    else:
-        kw.update(color=(0.82, 0.82, 0.82))
-    w, h = int(size[0]), int(size[1])
-    center = 0.5 * (V.min(0) + V.max(0))
-    ext = V.max(0) - V.min(0)
-    radius = float(np.linalg.norm(ext)) + 1e-9
+    used = np.zeros(len(V), bool)
+    used[F.ravel()] = True
+    renderer = Renderer(V, F)
+    light = np.asarray(LIGHT) / np.linalg.norm(LIGHT)
+    col = None if colors is None else colors.astype(np.float64)
     images = []
-    pl = pv.Plotter(off_screen=True, window_size=[w, h])
-    try:
-        pl.set_background("white")
-        pl.add_mesh(mesh, **kw)
-        pl.enable_parallel_projection()
-        pl.show(auto_close=False)            # the first show resets the camera; do it before placing it
-        for name in views:
-            d = np.asarray(_VIEWS[name])
-            up = (0.0, 0.0, -1.0) if name == "top" else (0.0, 1.0, 0.0)
-            pl.camera_position = [tuple(center + d * 3.0 * radius), tuple(center), up]
-            pl.camera.parallel_projection = True
-            # half the visible height; fit the box's extent across the screen as well
-            horiz = np.abs(np.cross(d, up))
-            across = float(ext @ horiz)
-            pl.camera.parallel_scale = 0.55 * max(float(ext[1]) if name != "top" else float(ext[2]),
-                                                  across * h / max(w, 1), 1e-9)
-            pl.reset_camera_clipping_range()
-            pl.render()
-            img = pl.screenshot(return_img=True)
-            images.append(np.asarray(img)[..., :3].astype(np.uint8))
-    finally:
-        pl.close()
+    for name in views:
+        cam = view_camera(name, V[used], size)
+        h = renderer.front_hits(cam, smooth=False)
+        shade = AMBIENT + (1.0 - AMBIENT) * np.abs(h.normal @ light)  # two-sided: an open mesh's inside shows
+        albedo = float(GREY) if col is None else np.einsum("kc,kcj->kj", h.bary, col[F[h.face]])
+        img = np.full((cam.height * cam.width, 3), 255, np.uint8)
+        img[h.pixels] = np.clip(albedo * shade[:, None] + 0.5, 0, 255).astype(np.uint8)
+        images.append(img.reshape(cam.height, cam.width, 3))
     return np.concatenate(images, axis=1)

@@ -21,7 +21,7 @@
     views.png       normal images (the ones the Normal metric compares): rows ground truth and
                     the variants, columns front / right / back / left
     error.png       the variants coloured by their distance to the scan, and the scan coloured
-                    by its distance (P2S) to each variant, front and back (pyvista off-screen)
+                    by its distance (P2S) to each variant, front and back (ray-cast, stages.evaluate.pictures)
 
 Samples without a scan (``images:`` datasets) get a ``metrics.json`` with no variants and the
 stage times only.
