@@ -1,21 +1,53 @@
 """Cotangent stiffness and mass matrices, and the small mesh helpers the completion needs.
 
 The paper (§3.3, eqs. 4-5) discretises the Laplace-Beltrami operator with the standard
-finite-element cotangent weights. We take them from ``robust_laplacian`` (Sharp & Crane 2020),
-which on a manifold mesh with good triangles equals the cotangent Laplacian and stays valid
-(non-negative intrinsic-Delaunay weights) on the stretched triangles of the interpolated strip::
+finite-element cotangent weights. We take those of the intrinsic Delaunay triangulation, as
+``robust_laplacian`` (Sharp & Crane 2020) does: on a manifold mesh with good triangles they equal
+the cotangent Laplacian, and they stay valid (non-negative weights) on the stretched triangles of
+the interpolated strip::
 
     L[i, j] = -(cot a_ij + cot b_ij) / 2        (i, j) an edge          L : (n, n) PSD, rows sum to 0
     L[i, i] = -sum_j L[i, j]                                            M : (n, n) diagonal, > 0
     generalised eigenproblem  L phi = lambda M phi,  lambda >= 0
+
+On a closed, oriented, edge-manifold mesh (what the stage passes) a compiled kernel
+(``idt.c``: mollification, intrinsic Delaunay flips, weights and lumped mass, the steps of
+``robust_laplacian`` for that case) computes them: 0.03-0.05 s instead of ~1 s on a 127 k-vertex
+person (``bench/laplacian.py``). Elsewhere, without a compiler, or with ``native=False``,
+``robust_laplacian`` itself does, the reference the tests compare the kernel with.
 """
 from __future__ import annotations
+
+import ctypes
+from pathlib import Path
 
 import numpy as np
 import scipy.sparse as sp
 
 from stages.common.keysets import unique_keys
+from stages.common.native import load_library
 from stages.common.render import vertex_normals  # noqa: F401  (one implementation, shared)
+
+SOURCE = Path(__file__).with_name("idt.c")
+# robust_laplacian's defaults: mesh_laplacian's mollify_factor, and geometry-central's
+# flipToDelaunay tolerance on (cot a + cot b) / 2 (an edge within it of Delaunay stays)
+MOLLIFY_FACTOR = 1e-5
+DELAUNAY_TOL = 1e-6
+_state: dict = {}
+
+
+def _kernel():
+    """The ctypes function ``idt_laplacian``, or None (one warning) when it cannot be built."""
+    if "fn" not in _state:
+        lib = load_library(SOURCE, "intrinsic Delaunay Laplacian")
+        fn = None
+        if lib is not None:
+            fn = lib.idt_laplacian
+            fn.argtypes = [ctypes.c_int64, ctypes.c_int64, ctypes.c_void_p, ctypes.c_void_p, ctypes.c_double,
+                           ctypes.c_double] + [ctypes.c_void_p] * 6
+            fn.restype = ctypes.c_int64
+        _state["fn"] = fn
+    return _state["fn"]
 
 
 def check_mesh(V: np.ndarray, F: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -45,24 +77,106 @@ def check_mesh(V: np.ndarray, F: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return V.astype(np.float64, copy=False), F.astype(np.int64, copy=False)
 
 
-def cotan_laplacian(V: np.ndarray, F: np.ndarray) -> tuple[sp.csr_matrix, sp.dia_matrix]:
+class NotManifold(ValueError):
+    """The mesh is not closed, oriented and edge-manifold (or a face repeats a vertex)."""
+
+
+def idt_laplacian(V: np.ndarray, F: np.ndarray, mollify_factor: float = MOLLIFY_FACTOR,
+                  tol: float = DELAUNAY_TOL) -> tuple[sp.csr_matrix, np.ndarray, dict]:
+    """The intrinsic Delaunay cotangent Laplacian of a closed oriented manifold, by the compiled kernel.
+
+    Parameters
+    ----------
+    V : (n, 3) float64
+    F : (m, 3) int64, a closed, consistently oriented, edge-manifold triangulation
+    mollify_factor : every edge grows by the least delta that gives each triangle inequality a
+        margin ``mollify_factor * mean edge length`` (robust_laplacian's default, 1e-5: no change
+        on a mesh without near-degenerate triangles)
+    tol : an edge is flipped when ``(cot a + cot b) / 2 < -tol`` (geometry-central's 1e-6: no
+        flip back and forth on co-circular quads, whose flips leave L unchanged)
+
+    Returns
+    -------
+    L : (n, n) csr_matrix, float64, sorted indices (int32)
+        Symmetric, rows summing to zero (to rounding), off-diagonals <= tol.
+    m : (n,) float64
+        Lumped mass: a third of the area of each intrinsic triangle at the vertex; sums to the
+        intrinsic area (the surface area when nothing is mollified).
+    info : dict
+        ``flips``, ``refused`` (flips not done: a vertex of degree 1 or a non-finite length),
+        ``edges``, ``mollify_delta``.
+
+    Raises
+    ------
+    ValueError
+        From :func:`check_mesh`; :class:`NotManifold` (a ValueError) when the mesh is not closed,
+        oriented and edge-manifold.
+    RuntimeError
+        When the kernel cannot be built.
+    """
+    V, F = check_mesh(V, F)
+    return _idt(V, F, mollify_factor, tol)
+
+
+def _idt(V: np.ndarray, F: np.ndarray, mollify_factor: float = MOLLIFY_FACTOR,
+         tol: float = DELAUNAY_TOL) -> tuple[sp.csr_matrix, np.ndarray, dict]:
+    """:func:`idt_laplacian` on a mesh that passed :func:`check_mesh`."""
+    fn = _kernel()
+    if fn is None:
+        raise RuntimeError("the compiled intrinsic Delaunay Laplacian is unavailable (see the warning)")
+    V = np.ascontiguousarray(V, np.float64)
+    F = np.ascontiguousarray(F, np.int64)
+    n, m = len(V), len(F)
+    cap = n + 3 * m
+    if cap >= 2 ** 31 - 1:
+        raise ValueError(f"the mesh must have n + 3 m < 2^31 - 1 (32-bit indices), got {cap}")
+    indptr = np.empty(n + 1, np.int32)
+    indices = np.empty(cap, np.int32)
+    data = np.empty(cap, np.float64)
+    mass = np.empty(n, np.float64)
+    info = np.zeros(4, np.int64)
+    delta = ctypes.c_double(0.0)
+    rc = fn(n, m, V.ctypes.data, F.ctypes.data, float(mollify_factor), float(tol), indptr.ctypes.data,
+            indices.ctypes.data, data.ctypes.data, mass.ctypes.data, info.ctypes.data, ctypes.byref(delta))
+    if rc == -1:
+        raise NotManifold("expected a closed, oriented, edge-manifold mesh without repeated face vertices")
+    if rc != 0:
+        raise MemoryError(f"idt_laplacian returned {rc}")
+    nnz = int(info[0])
+    L = sp.csr_matrix((data[:nnz], indices[:nnz], indptr), shape=(n, n), copy=False)
+    L.has_sorted_indices = True
+    return L, mass, {"flips": int(info[1]), "refused": int(info[3]), "edges": int(info[2]),
+                     "mollify_delta": float(delta.value)}
+
+
+def cotan_laplacian(V: np.ndarray, F: np.ndarray, native: bool | None = None) -> tuple[sp.csr_matrix, sp.dia_matrix]:
     """Cotangent stiffness ``L`` and lumped mass ``M`` of a triangle mesh (paper eqs. 4-5).
 
     Parameters
     ----------
     V : (n, 3) float64
     F : (m, 3) int64
+    native : None = the compiled kernel (:func:`idt_laplacian`) where it builds and the mesh is
+        a closed oriented manifold, else ``robust_laplacian``; False = ``robust_laplacian`` (the
+        reference); True = the kernel, or RuntimeError / :class:`NotManifold`
 
     Returns
     -------
     L : (n, n) scipy.sparse.csr_matrix, float64
         Symmetric positive semi-definite, rows summing to zero (the "weak" Laplacian).
     M : (n, n) scipy.sparse.dia_matrix, float64
-        Diagonal lumped (Voronoi-like) vertex areas, all > 0.
+        Diagonal lumped vertex areas (a third of each intrinsic Delaunay triangle), all > 0.
     """
+    V, F = check_mesh(V, F)
+    if native is not False and (native is True or _kernel() is not None):
+        try:
+            L, m, _ = _idt(V, F)
+            return L, sp.dia_matrix((m[None, :], [0]), shape=(len(m), len(m)))
+        except NotManifold:
+            if native is True:
+                raise
     import robust_laplacian
 
-    V, F = check_mesh(V, F)
     L, M = robust_laplacian.mesh_laplacian(np.ascontiguousarray(V), np.ascontiguousarray(F))
     L = sp.csr_matrix(L)
     L = ((L + L.T) * 0.5).tocsr()  # exact symmetry (it already is, to rounding)
