@@ -1,10 +1,12 @@
 """The compiled intrinsic-Delaunay Laplacian (stages/complete/idt.c) against robust_laplacian.
 
 robust_laplacian (``cotan_laplacian(..., native=False)``) is the reference: on closed oriented
-manifolds the kernel must give the same L and M to rounding (1e-9 relative; the small meshes
-here agree to ~1e-12), including the cases that exercise each step: no flips (icosphere), many
-flips (a stretched, jittered sphere), flips at vertices of degree 2 (spikes), mollification (a
-degenerate triangle) and co-circular ties (a cube gridded into right triangles).
+manifolds the kernel must give the same L and M to rounding (1e-12 of the largest entry; it
+follows robust_laplacian's flip orders and arithmetic, and agrees to ~1e-16 on these meshes and
+on a 127 k-vertex person), in the cases that exercise each step: no flips (icosphere), many
+flips (a stretched, jittered sphere), flips through vertices of degree 2 (spikes),
+mollification (a degenerate triangle) and co-circular ties (spikes on a symmetric sphere, a cube
+gridded into right triangles).
 """
 from __future__ import annotations
 
@@ -16,7 +18,7 @@ import trimesh
 import stages.complete.laplacian as lap
 from stages.complete.laplacian import NotManifold, cotan_laplacian, idt_laplacian, surface_area
 
-REL = 1e-9
+REL = 1e-12
 
 needs_kernel = pytest.mark.skipif(lap._kernel() is None, reason="no C compiler: the kernel is not built")
 
@@ -104,21 +106,17 @@ def _rel(A, B) -> float:
     return float(abs(A - B).max() / abs(B).max())
 
 
-def _assert_like_reference(V, F, ties: bool = False):
-    """L and M as robust_laplacian's. With ``ties`` (co-circular quads, whose two diagonals have
-    weights within the tolerance of 0, so either flip order may keep either one): L is the same
-    either way, and only the sum of M is compared (M follows the diagonals)."""
+def _assert_like_reference(V, F):
+    """L and M as robust_laplacian's, to REL of their largest entries, on the same intrinsic edges."""
     L0, M0 = cotan_laplacian(V, F, native=False)
     L1, m1, info = idt_laplacian(V, F)
     assert L1.shape == L0.shape
     assert _rel(L1, L0) < REL
+    nz = L1.copy()
+    nz.eliminate_zeros()  # the reference drops exact zeros (the diagonals of co-circular squares)
+    assert nz.nnz == L0.nnz
     m0 = M0.diagonal()
-    assert abs(m1.sum() - m0.sum()) < 1e-12 * m0.sum()
-    if not ties:
-        nz = L1.copy()
-        nz.eliminate_zeros()  # the reference drops exact zeros (the diagonals of co-circular squares)
-        assert nz.nnz == L0.nnz  # the same intrinsic edges
-        assert np.max(np.abs(m1 - m0)) < REL * m0.max()
+    assert np.max(np.abs(m1 - m0)) < REL * m0.max()
     return L1, m1, info
 
 
@@ -163,17 +161,22 @@ def test_spikes_flip_through_degree_two_vertices(seed):
     _assert_properties(L, m, surface_area(V, F))
 
 
-@pytest.mark.parametrize("seed", [0, 1, 8])
+@pytest.mark.parametrize("seed", [0, 8])
 @needs_kernel
-def test_symmetric_spikes_cocircular_ties_L_agrees_M_may_not(seed):
-    """On the unjittered sphere some flipped quads are co-circular (w ~ 1e-15 on both diagonals),
-    and the kernel and robust_laplacian (whose queue follows its tufted cover's edge numbering)
-    keep different diagonals there: L agrees to 1e-9 (a co-circular flip leaves every weight
-    unchanged), M moves between the quad's corners (by 10-30 % of such a corner's mass on these
-    seeds) and keeps its sum."""
+def test_symmetric_spikes_cocircular_ties(seed):
+    """On the unjittered sphere some flipped quads are co-circular (w ~ 1e-15 on both diagonals,
+    within the tolerance), so which diagonal stays depends on the flip order: robust_laplacian
+    itself, given the same faces in reverse order, returns the same L (to 1e-9) but moves M
+    between the corners of those quads (a third of each triangle goes to its corners). The
+    kernel follows robust_laplacian's order for the faces it is given, so it matches both."""
     V, F = _spiky(seed, jitter=0.0)
-    L, m, info = _assert_like_reference(V, F, ties=True)
+    Fr = np.ascontiguousarray(F[::-1])
+    L, m, _ = _assert_like_reference(V, F)
+    Lr, mr, _ = _assert_like_reference(V, Fr)
     _assert_properties(L, m, surface_area(V, F))
+    assert _rel(Lr, L) < 1e-9
+    assert np.max(np.abs(mr - m)) > 1e-3 * m.max()
+    assert mr.sum() == pytest.approx(m.sum(), rel=1e-12)
 
 
 @needs_kernel

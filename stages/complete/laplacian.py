@@ -11,9 +11,10 @@ the interpolated strip::
     generalised eigenproblem  L phi = lambda M phi,  lambda >= 0
 
 On a closed, oriented, edge-manifold mesh (what the stage passes) a compiled kernel
-(``idt.c``: mollification, intrinsic Delaunay flips, weights and lumped mass, the steps of
-``robust_laplacian`` for that case) computes them: 0.03-0.05 s instead of ~1 s on a 127 k-vertex
-person (``bench/laplacian.py``). Elsewhere, without a compiler, or with ``native=False``,
+(``idt.c``: mollification, intrinsic Delaunay flips of both sheets of the tufted cover in
+robust_laplacian's orders, weights and lumped mass) computes them, equal to robust_laplacian's
+to rounding (~3e-16 of max |L| on a 127 k-vertex person) in a fraction of its time
+(``bench/laplacian.py``). Elsewhere, without a compiler, or with ``native=False``,
 ``robust_laplacian`` itself does, the reference the tests compare the kernel with.
 """
 from __future__ import annotations
@@ -103,8 +104,8 @@ def idt_laplacian(V: np.ndarray, F: np.ndarray, mollify_factor: float = MOLLIFY_
         Lumped mass: a third of the area of each intrinsic triangle at the vertex; sums to the
         intrinsic area (the surface area when nothing is mollified).
     info : dict
-        ``flips``, ``refused`` (flips not done: a vertex of degree 1 or a non-finite length),
-        ``edges``, ``mollify_delta``.
+        ``flips`` (of both sheets of the cover), ``refused`` (flips not done: a vertex of degree
+        1 or a non-finite length), ``edges``, ``mollify_delta``.
 
     Raises
     ------
@@ -127,9 +128,9 @@ def _idt(V: np.ndarray, F: np.ndarray, mollify_factor: float = MOLLIFY_FACTOR,
     V = np.ascontiguousarray(V, np.float64)
     F = np.ascontiguousarray(F, np.int64)
     n, m = len(V), len(F)
-    cap = n + 3 * m
+    cap = n + 6 * m  # a diagonal per row, two entries per edge of each of the two sheets
     if cap >= 2 ** 31 - 1:
-        raise ValueError(f"the mesh must have n + 3 m < 2^31 - 1 (32-bit indices), got {cap}")
+        raise ValueError(f"the mesh must have n + 6 m < 2^31 - 1 (32-bit indices), got {cap}")
     indptr = np.empty(n + 1, np.int32)
     indices = np.empty(cap, np.int32)
     data = np.empty(cap, np.float64)
