@@ -20,10 +20,12 @@ so in the table and the JSON), the render's mask, then the fit. Scores:
   landmarks projected (the 21 joints; 0 with ``--keypoints truth``): the detector's share;
 * ``fit_s``: wall seconds of ``fit_body`` (load shown in the header).
 
-The baselines in the same run are the fit's initialisation (zero iterations: the rest pose
-scaled and placed on the keypoints) and the fit as it was before the landmark calibration
-(``before``: ``calibrate=0``, mediapipe's landmarks as they come with hand-set trusts,
-``w_world=0.5``, ``w_depth=0``).
+The fit gets the skin pixels of the render (:func:`stages.body.skin.skin_mask`, from the
+detected face's colour), as the body stage gives them. The baselines in the same run are the
+fit's initialisation (zero iterations: the rest pose scaled and placed on the keypoints), the
+fit as it was before the landmark calibration (``before``: ``calibrate=0``, mediapipe's
+landmarks as they come with hand-set trusts, ``w_world=0.5``, ``w_depth=0``, no skin term) and
+the fit as it was before the skin term (``noskin``: the given settings with ``w_skin=0``).
 With ``--keypoints truth`` the fit runs with ``calibrate=0`` (the landmarks are the model's own;
 the calibration maps mediapipe's onto them). ``--pictures DIR`` writes each person's front and side silhouettes (true body grey, fit in red). Targets (issue 16): joint <= 3 cm, front IoU >= 0.9, side
 IoU >= 0.7, <= 10 s.
@@ -119,6 +121,7 @@ def main() -> None:
     from data.export_body_model import COCO_TO_BLAZEPOSE
     from stages.body.fit import BodyFitParams, fit_body
     from stages.body.model import BLAZEPOSE, load_model
+    from stages.body.skin import skin_mask
     from stages.common.render import Renderer, shade
     from stages.prepare.stage import load_scan
 
@@ -165,15 +168,18 @@ def main() -> None:
             records.append({"person": name, "keypoints": source, "error": "mediapipe found no person"})
             continue
         kp, vis, world = got
+        skin, skin_info = skin_mask(image[..., :3], mask, kp, vis)
         true_kp = model.regressor @ Vb_cam
         true_uv = truth_landmarks(model, Vb_cam, cam)[0]
         detector_px = float(np.linalg.norm(kp[joints] - true_uv[joints], axis=1).mean())
         own = dataclasses.replace(cam, world_to_camera=EYE)
         for setting, params in (("init", BodyFitParams(iters_global=0, iters_pose=0, iters_shape=0)),
-                                ("before", dataclasses.replace(fit_params, calibrate=0.0, w_world=0.5, w_depth=0.0)),
+                                ("before", dataclasses.replace(fit_params, calibrate=0.0, w_world=0.5, w_depth=0.0,
+                                                               w_skin=0.0)),
+                                ("noskin", dataclasses.replace(fit_params, w_skin=0.0)),
                                 ("fit", fit_params)):
             t = time.perf_counter()
-            f = fit_body(kp, vis, mask, cam, world=world, params=params, model=model)
+            f = fit_body(kp, vis, mask, cam, world=world, params=params, model=model, skin=skin)
             secs = time.perf_counter() - t
             front = Renderer(f.V, f.F).render(own).mask
             Vf = f.V.copy()
@@ -191,7 +197,7 @@ def main() -> None:
                    "inside": float((front & mask).sum() / max(front.sum(), 1)),
                    "reproj_px": f.info["keypoint_reprojection_px"], "fit_s": secs,
                    "mean_visibility": float(vis.mean()), "detector_px": detector_px,
-                   "person_px": float(np.ptp(np.nonzero(mask)[0]) + 1)}
+                   "person_px": float(np.ptp(np.nonzero(mask)[0]) + 1), "skin_fraction": skin_info["fraction"]}
             records.append(rec)
             if setting == "fit":
                 rec["per_joint_cm"] = {BLAZEPOSE[j]: round(float(e), 2) for j, e in
@@ -205,7 +211,7 @@ def main() -> None:
             "reproj_px", "detector_px", "fit_s"]
     ok = [r for r in records if "error" not in r]
     summary = []
-    for setting in ("init", "before", "fit"):
+    for setting in ("init", "before", "noskin", "fit"):
         rs = [r for r in ok if r["setting"] == setting]
         if rs:
             summary.append({"person": "MEAN", "setting": setting,

@@ -4,8 +4,11 @@ Reads the detections :mod:`data.body_landmarks` cached (``cache/body_landmarks/g
 the generated people with an *odd* seed (the calibration learns from the even ones), fits each
 with :func:`stages.body.fit.fit_body` and scores it as ``bench/body.py`` scores the 8 bundled
 people: mean joint error after a similarity alignment (cm), front silhouette IoU against the
-true body, side IoU after centring the fit's depth on the true body's. The 8 bundled people
-are never read, so the fit's defaults can be chosen here and only reported there.
+true body, side IoU after centring the fit's depth on the true body's. The clothed person is
+rendered again (as :mod:`data.body_landmarks` rendered it) for the skin pixels of the fit's skin
+term (:func:`stages.body.skin.skin_mask`). The 8 bundled people are never read, so the fit's
+defaults can be chosen here and only reported there. ``--json FILE`` writes every person's
+scores and the means.
 
 Run: ``nice -n 5 .venv/bin/python -m data.body_heldout [--start 0] [--count 24] [--set KEY=VALUE ...]``
 (a few seconds per person; prints one line per person and the means).
@@ -32,13 +35,16 @@ def main() -> None:
     ap.add_argument("--start", type=int, default=0, help="first held-out person (in seed order)")
     ap.add_argument("--count", type=int, default=24)
     ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="a BodyFitParams field")
+    ap.add_argument("--json", default="", help="write the per-person scores and the means to this file")
     args = ap.parse_args()
 
     from bench.body import iou, procrustes_error
+    from data.body_landmarks import render_person
     from data.export_body_model import COCO_TO_BLAZEPOSE
     from pipeline.camera import Camera
     from stages.body.fit import BodyFitParams, fit_body
     from stages.body.model import BLAZEPOSE, load_model
+    from stages.body.skin import skin_mask
     from stages.common.render import Renderer
     from stages.prepare.stage import load_scan
 
@@ -53,7 +59,7 @@ def main() -> None:
     files = files[args.start:args.start + args.count]
     if not files:
         raise SystemExit(f"no held-out records in {args.records}: run `python -m data.body_landmarks` first")
-    rows, secs = [], []
+    rows, secs, people = [], [], []
     for f in files:
         name = os.path.basename(f)[:-4]
         with np.load(f) as z:
@@ -62,12 +68,13 @@ def main() -> None:
             H, W = (int(x) for x in z["shape"])
             mask = np.unpackbits(z["mask_bits"])[:H * W].reshape(H, W).astype(bool)
             kp, vis, world, true_kp = z["keypoints"], z["visibility"], z["world"], z["true_kp"]
-        V, _, _ = load_scan(os.path.join(args.people, name + ".ply"))
+        V, F, colors = load_scan(os.path.join(args.people, name + ".ply"))
         Vb, Fb, _ = load_scan(os.path.join(args.people, name + "_body.ply"))
-        cam = Camera.look_from_front(W, H, V.min(0), V.max(0), up="z", front="-y", margin=0.05)
+        cam, image, _ = render_person(V, F, colors, resolution=W)
         Vb_cam = cam.to_camera(Vb)
         t = time.perf_counter()
-        fit = fit_body(kp, vis, mask, cam, world=world, params=params, model=model)
+        skin = skin_mask(image[..., :3], mask, kp, vis)[0] if np.all(np.isfinite(kp)) else None
+        fit = fit_body(kp, vis, mask, cam, world=world, params=params, model=model, skin=skin)
         secs.append(time.perf_counter() - t)
         front = Renderer(fit.V, fit.F).render(dataclasses.replace(cam, world_to_camera=EYE)).mask
         Vf = fit.V.copy()
@@ -78,11 +85,18 @@ def main() -> None:
         rows.append((100 * procrustes_error(fit.joints[joints], true_kp[joints]),
                      iou(front, Renderer(Vb, Fb).render(cam).mask),
                      iou(Renderer(Vf, fit.F).render(side).mask, Renderer(Vb_cam, Fb).render(side).mask)))
+        people.append({"person": name, "pose": pose, "joint_cm": rows[-1][0], "front_iou": rows[-1][1],
+                       "side_iou": rows[-1][2], "fit_s": secs[-1]})
         print(f"{name} {pose:12s} joint {rows[-1][0]:6.2f} cm  front IoU {rows[-1][1]:.3f}  side IoU {rows[-1][2]:.3f}"
               f"  {secs[-1]:.1f} s", flush=True)
     m = np.mean(rows, axis=0)
     print(f"MEAN of {len(rows)} held-out people: joint {m[0]:.3f} cm, front IoU {m[1]:.4f}, side IoU {m[2]:.4f}, "
           f"fit {np.mean(secs):.2f} s (max {np.max(secs):.2f}), load {os.getloadavg()[0]:.1f}")
+    if args.json:
+        with open(args.json + ".tmp", "w") as fh:
+            json.dump({"params": dataclasses.asdict(params), "people": people, "mean": m.tolist(),
+                       "load": os.getloadavg()[0]}, fh, indent=1)
+        os.replace(args.json + ".tmp", args.json)
 
 
 if __name__ == "__main__":

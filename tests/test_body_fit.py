@@ -311,3 +311,129 @@ def test_depth_prior_keeps_the_limbs_in_the_image_plane(model, view):
     held = fit_body(uv, vis, mask, cam, params=BodyFitParams(**{**FAST.__dict__, "w_depth": 1.0}), model=model)
     assert depth(held) < 0.7 * depth(free)
     assert held.info["losses"]["depth"] >= 0 and "depth" not in free.info["losses"]
+
+
+# --------------------------------------------------------------------------- skin
+def _skin_reference(image, mask, kp, vis, radius, tolerance, min_brightness, min_visibility):
+    """Pixel loop of stages.body.skin.skin_mask (the slow reference)."""
+    H, W = mask.shape
+    rows = [v for v in range(H) if mask[v].any()]
+    h = rows[-1] - rows[0] + 1
+    r = max(radius * h, 1.0)
+    face = []
+    for v in range(H):
+        for u in range(W):
+            b = float(image[v, u].astype(float).sum())
+            if not mask[v, u] or b < min_brightness:
+                continue
+            if any(vis[j] >= min_visibility and (u - kp[j, 0]) ** 2 + (v - kp[j, 1]) ** 2 <= r * r for j in range(11)):
+                face.append(image[v, u, :2].astype(float) / b)
+    ref = np.median(np.array(face), axis=0)
+    out = np.zeros((H, W), bool)
+    for v in range(H):
+        for u in range(W):
+            b = float(image[v, u].astype(float).sum())
+            if mask[v, u] and b >= min_brightness:
+                out[v, u] = np.linalg.norm(image[v, u, :2].astype(float) / b - ref) <= tolerance
+    return out
+
+
+def _skin_scene():
+    """A 40x30 person: a face and an arm of one skin colour (the arm in shade), a grey garment."""
+    H, W = 40, 30
+    image = np.zeros((H, W, 3), np.uint8)
+    mask = np.zeros((H, W), bool)
+    skin = np.zeros((H, W), bool)
+    mask[2:38, 8:22] = True
+    image[mask] = (90, 90, 95)                        # garment: grey
+    skin[2:10, 10:20] = True                          # face
+    skin[12:30, 8:10] = True                          # an arm, darker: same chromaticity
+    image[2:10, 10:20] = (200, 150, 120)
+    image[12:30, 8:10] = (100, 75, 60)
+    image[20, 9] = (10, 8, 6)                         # too dark to tell
+    skin[20, 9] = False
+    kp = np.full((33, 2), 15.0)
+    kp[:11] = [[15.0, 5.0]] * 11
+    vis = np.ones(33)
+    return image, mask, kp, vis, skin
+
+
+def test_skin_mask_finds_the_face_colour_in_the_shade_and_nothing_else():
+    from stages.body.skin import skin_mask
+
+    image, mask, kp, vis, truth = _skin_scene()
+    skin, info = skin_mask(image, mask, kp, vis, radius=0.1)          # a 36 px person: a 3.6 px disc
+    assert np.array_equal(skin, truth)
+    assert info["reference"] == pytest.approx([200 / 470, 150 / 470], abs=1e-3) and info["face_pixels"] >= 20
+    ref = _skin_reference(image, mask, kp, vis, 0.1, 0.03, 60.0, 0.5)
+    assert np.array_equal(skin, ref)
+    # the face's landmarks unseen, or too few face pixels: no reference colour, no skin
+    none, info = skin_mask(image, mask, kp, np.where(np.arange(33) < 11, 0.1, 1.0), radius=0.1)
+    assert not none.any() and info["reference"] is None
+    assert skin_mask(image, mask, kp, vis, radius=0.02)[1]["reference"] is None
+    # a skin-coloured pixel outside the mask is never skin
+    image[0, 0] = (200, 150, 120)
+    assert not skin_mask(image, mask, kp, vis, radius=0.1)[0][0, 0]
+    with pytest.raises(ValueError, match="like the mask"):
+        skin_mask(image[:10], mask, kp, vis)
+    with pytest.raises(ValueError, match=r"\(33, 2\)"):
+        skin_mask(image, mask, kp[:5], vis)
+
+
+def test_skin_mask_matches_the_pixel_loop_on_a_random_scene():
+    from stages.body.skin import skin_mask
+
+    rng = np.random.default_rng(5)
+    H, W = 24, 20
+    image = rng.integers(0, 256, (H, W, 3)).astype(np.uint8)
+    image[2:8, 6:14] = rng.normal([180, 130, 100], 6, (6, 8, 3)).clip(0, 255).astype(np.uint8)
+    mask = rng.random((H, W)) < 0.8
+    mask[2:8, 6:14] = True
+    mask[[0, -1]] = False
+    kp = np.tile([10.0, 5.0], (33, 1)) + rng.normal(0, 1, (33, 2))
+    vis = rng.uniform(0.3, 1.0, 33)
+    vis[0] = 1.0
+    for radius, tol in ((0.1, 0.03), (0.2, 0.1)):
+        skin, _ = skin_mask(image, mask, kp, vis, radius=radius, tolerance=tol)
+        assert np.array_equal(skin, _skin_reference(image, mask, kp, vis, radius, tol, 60.0, 0.5))
+
+
+def test_skin_term_pulls_an_unlocated_foot_onto_its_bare_skin(model):
+    """A leg swung out sideways whose knee, ankle and foot landmarks are missing (a garment hides
+    them from the detector): only its bare foot's outline in the mask tells where it is.
+
+    Without the skin term the leg stays where the pose prior holds it (hanging down); with it
+    the foot's landmarks come near the truth. The inside term is off in both fits, so the pull
+    is the skin term's alone, and its truncation is wide enough to reach the displaced foot.
+    """
+    from stages.common.render import Renderer
+
+    V, kp, _ = _pose(model, np.zeros(model.n_shape), {"upperleg.R": [0.0, 0.4, 0.0]})
+    cam = Camera.look_from_front(120, 120, V.min(0), V.max(0), up="y", front="z")
+    kpc = cam.to_camera(kp)
+    s = cam.pixel_size
+    uv = np.stack([(kpc[:, 0] - cam.center[0]) / s + 59.5, -(kpc[:, 1] - cam.center[1]) / s + 59.5], 1)
+    uv[~model.kp_valid] = 0.0
+    mask = Renderer(V, model.faces).render(cam).mask
+    hidden = [BLAZEPOSE.index(n) for n in ("right_knee", "right_ankle", "right_heel", "right_foot_index")]
+    vis = model.kp_valid.astype(float)
+    vis[hidden] = 0.0
+    ankle = uv[BLAZEPOSE.index("right_ankle")]
+    skin = mask.copy()                                          # the right foot: below and around its ankle
+    yy, xx = np.mgrid[:120, :120]
+    skin &= (yy > ankle[1] - 2) & (np.abs(xx - ankle[0]) < 12)
+    assert skin.sum() > 10
+    base = BodyFitParams(**{**FAST.__dict__, "w_inside": 0.0, "coverage_trunc": 0.25, "w_skin": 0.0})
+    on = fit_body(uv, vis, mask, cam, params=BodyFitParams(**{**base.__dict__, "w_skin": 0.1}), model=model,
+                  skin=skin)
+    off = fit_body(uv, vis, mask, cam, params=base, model=model, skin=skin)
+
+    def foot_px(f):
+        P = f.joints[hidden[1:]]
+        p = np.stack([(P[:, 0] - cam.center[0]) / s + 59.5, -(P[:, 1] - cam.center[1]) / s + 59.5], 1)
+        return np.linalg.norm(p - uv[hidden[1:]], axis=1).mean()
+
+    assert on.info["skin_outline_pixels"] > 0 and "skin" in on.info["losses"] and "skin" not in off.info["losses"]
+    assert foot_px(off) > 5.0 and foot_px(on) < 0.5 * foot_px(off)
+    with pytest.raises(InputError, match="skin must be"):
+        fit_body(uv, vis, mask, cam, params=FAST, model=model, skin=skin[:5])

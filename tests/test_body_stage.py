@@ -100,8 +100,8 @@ class _FakeFit:
     def __init__(self):
         self.calls = []
 
-    def __call__(self, keypoints, visibility, mask, camera, world=None, params=None, source=""):
-        self.calls.append(dict(keypoints=keypoints, visibility=visibility, mask=mask, world=world))
+    def __call__(self, keypoints, visibility, mask, camera, world=None, params=None, source="", skin=None):
+        self.calls.append(dict(keypoints=keypoints, visibility=visibility, mask=mask, world=world, skin=skin))
         rows, cols = np.flatnonzero(mask.any(1)), np.flatnonzero(mask.any(0))
         s = camera.pixel_size
         x0, x1 = (cols[0] - (camera.width - 1) / 2) * s, (cols[-1] - (camera.width - 1) / 2) * s
@@ -350,6 +350,22 @@ def test_fitted_sample_writes_keypoints_overlay_mask_and_body(tmp_path, monkeypa
     info = read_json(out / "body.json")
     assert len(b.F) == 12 and info["body_mask_iou"] > 0.9
     assert info["warnings"] == ["body fit: fake fit"] and info["fit"]["fake"] is True
+
+
+def test_the_fit_gets_the_skin_of_the_face_colour(tmp_path, monkeypatch):
+    """The stage hands fit_body the mask's pixels of the face's colour, and body.json says what it found."""
+    kp = _standing()
+    img = np.full((200, 120, 3), 90, np.uint8)          # a grey garment over the whole person
+    img[20:40, 45:75] = (200, 150, 120)                 # the face (its landmarks at row 29.6)
+    img[150:181, 35:45] = (100, 75, 60)                 # a bare leg in the shade
+    fake = _fake_detector(monkeypatch, _detection(kp, prob=_person_mask().astype(np.float32)))
+    out = _run_body(_prep_folder(tmp_path / "prep", img), tmp_path / "out")
+    skin = fake.calls[0]["skin"]
+    want = np.zeros((200, 120), bool)
+    want[20:40, 45:75] = want[150:181, 35:45] = True
+    assert skin.shape == (200, 120) and np.array_equal(skin, want)
+    info = read_json(out / "body.json")["skin"]
+    assert info["reference"] == pytest.approx([200 / 470, 150 / 470], abs=1e-3) and info["fraction"] > 0
 
 
 def test_the_fit_in_the_camera_frame_is_written_in_the_cameras_world(tmp_path, monkeypatch):

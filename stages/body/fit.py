@@ -22,7 +22,12 @@ not depend on the resolution)::
     coverage    truncated squared distance from the mask's outline pixels to the nearest
                 projected vertex, weighted low: it pulls the body's outline onto the tight parts
                 (arms, legs in trousers) while the outline of loose clothing, farther than the
-                truncation, pulls nothing
+                truncation, pulls nothing (off by default)
+    skin        the same on the mask's outline pixels that are bare skin (:mod:`stages.body.skin`,
+                given as ``skin``): there the person's outline is the body's own, so the feet,
+                forearms and head are pulled onto it; the visible shape of the feet tells a
+                foot set forward (short, toes at the camera) from one behind with its heel
+                raised (long), which the keypoints alone do not
     depth       the limbs' bone directions stay in the image plane (weak): the foreshortening
                 of noisy 2D landmarks otherwise invents depth
     upright     the body's up axis does not lean towards or away from the camera (a front
@@ -100,6 +105,9 @@ class BodyFitParams:
                                   # weak, so a clear foreshortening still bends a limb (0.1: worse)
     w_upright: float = 1.0        # lean towards / away from the camera: invisible in a front view
     robust_sigma: float = 0.01    # pseudo-Huber scale, fraction of the person's height (~1.7 cm)
+    w_skin: float = 0.1           # coverage of the skin's part of the outline (fit_body's skin=): on 60
+                                  # held-out generated people joint 6.21 -> 5.56 cm, front IoU 0.836 ->
+                                  # 0.863 (0.05: 5.72, 0.15: 5.75 cm)
     coverage_trunc: float = 0.03  # mask pixels farther than this from the body pull nothing
     min_visibility: float = 0.3   # landmarks below this are ignored (mediapipe guesses them)
     silhouette_vertices: int = 1500   # vertex subsample of the silhouette terms (speed)
@@ -216,7 +224,7 @@ def _pseudo_huber(r, sigma):
 def fit_body(keypoints: np.ndarray, visibility: np.ndarray, mask: np.ndarray, camera: Camera,
              world: np.ndarray | None = None, params: BodyFitParams | None = None, *,
              model: BodyModel | None = None, source: str = "keypoints", seed: int = 0,
-             calibration: Calibration | None = None) -> BodyFit:
+             calibration: Calibration | None = None, skin: np.ndarray | None = None) -> BodyFit:
     """Fit shape, pose, scale and placement of the body model to one view.
 
     Parameters
@@ -242,6 +250,10 @@ def fit_body(keypoints: np.ndarray, visibility: np.ndarray, mask: np.ndarray, ca
         The landmark calibration (default: the committed one, when ``params.calibrate > 0``):
         the keypoints are moved by ``params.calibrate`` times its offsets, and its trusts weigh
         the keypoints and the world bones.
+    skin : (H, W) bool or None
+        The person's bare-skin pixels (:func:`stages.body.skin.skin_mask`); the skin term
+        (``params.w_skin``) pulls the body onto their part of the mask's outline. None: no
+        skin term.
 
     Returns
     -------
@@ -258,18 +270,23 @@ def fit_body(keypoints: np.ndarray, visibility: np.ndarray, mask: np.ndarray, ca
     threads = torch.get_num_threads()
     torch.set_num_threads(1)      # tiny tensors: one thread is faster, and ~4x faster on a loaded machine
     try:
-        return _fit(keypoints, visibility, mask, camera, world, params, model, source, seed, calibration)
+        return _fit(keypoints, visibility, mask, camera, world, params, model, source, seed, calibration, skin)
     finally:
         torch.set_num_threads(threads)
 
 
-def _fit(keypoints, visibility, mask, camera, world, params, model, source, seed, calibration) -> BodyFit:
+def _fit(keypoints, visibility, mask, camera, world, params, model, source, seed, calibration, skin) -> BodyFit:
     import torch
     from scipy.ndimage import distance_transform_edt
 
     t0 = time.perf_counter()
     params = params or BodyFitParams()
     kp, vis, mask, world = _validate(keypoints, visibility, mask, camera, world, source)
+    if skin is not None:
+        skin = np.asarray(skin)
+        if skin.shape != mask.shape:
+            raise InputError(source, f"skin must be {mask.shape} like the mask, got {skin.shape}")
+        skin = skin.astype(bool) & mask
     model = model or load_model()
     use = (vis >= params.min_visibility) & model.kp_valid
     if use.sum() < 4:
@@ -304,7 +321,17 @@ def _fit(keypoints, visibility, mask, camera, world, params, model, source, seed
     cy_, cx_ = np.nonzero(ring)
     rng = np.random.default_rng(seed)
     pick = rng.choice(len(cx_), size=min(params.coverage_pixels, len(cx_)), replace=False)
-    cov_px = torch.as_tensor(np.stack([cx_[pick], cy_[pick]], 1), dtype=dt)
+    targets = {}                                                 # coverage terms: name -> (weight, pixels)
+    if params.w_coverage > 0:
+        targets["coverage"] = (params.w_coverage, torch.as_tensor(np.stack([cx_[pick], cy_[pick]], 1), dtype=dt))
+    skin_px = 0
+    if skin is not None and params.w_skin > 0:
+        on = skin[cy_, cx_]                  # the mask's outline where it is bare skin
+        skin_px = int(on.sum())
+        if skin_px:
+            sx, sy = cx_[on], cy_[on]
+            pick = rng.choice(skin_px, size=min(params.coverage_pixels, skin_px), replace=False)
+            targets["skin"] = (params.w_skin, torch.as_tensor(np.stack([sx[pick], sy[pick]], 1), dtype=dt))
     wpairs = None
     if world is not None:
         wc = world * np.array([1.0, -1.0, -1.0])                  # mediapipe world -> camera axes
@@ -373,7 +400,7 @@ def _fit(keypoints, visibility, mask, camera, world, params, model, source, seed
     limb_a = torch.as_tensor([BLAZEPOSE.index(a) for a, _ in WORLD_BONES[:8]])
     limb_b = torch.as_tensor([BLAZEPOSE.index(b) for _, b in WORLD_BONES[:8]])
 
-    cache = {"step": 0, "near": None}
+    cache = {"step": 0}
 
     def losses(stage: str) -> dict:
         """Each term as a (B,) tensor: one value per start (the starts do not interact)."""
@@ -394,16 +421,17 @@ def _fit(keypoints, visibility, mask, camera, world, params, model, source, seed
             dist = torch.nn.functional.grid_sample(field.expand(B, -1, -1, -1), g[:, None], mode="bilinear",
                                                    padding_mode="border", align_corners=True)[:, 0, 0]
             out["inside"] = params.w_inside * _pseudo_huber(dist, sig).mean(-1) / sig
-            if params.w_coverage > 0:
-                if cache["step"] % 10 == 0:                      # nearest vertex of each outline pixel,
+            refresh = cache["step"] % 10 == 0 or cache.get("B") != B
+            cache["step"], cache["B"] = cache["step"] + 1, B
+            for name, (w, px) in targets.items():
+                if refresh:                                      # nearest vertex of each outline pixel,
                     with torch.no_grad():                        # refreshed every 10 steps (it moves slowly)
-                        cache["near"] = torch.cdist(cov_px[None].expand(B, -1, -1), uvs).argmin(-1)
-                cache["step"] += 1
-                near = cache["near"]
-                d2 = ((cov_px[None] - torch.gather(uvs, 1, near[..., None].expand(-1, -1, 2))) ** 2).sum(-1)
+                        cache[name] = torch.cdist(px[None].expand(B, -1, -1), uvs).argmin(-1)
+                near = cache[name]
+                d2 = ((px[None] - torch.gather(uvs, 1, near[..., None].expand(-1, -1, 2))) ** 2).sum(-1)
                 dmin = torch.sqrt(d2 + 1e-6) / h_px                 # eps: no NaN gradient at 0
                 c = params.coverage_trunc
-                out["coverage"] = params.w_coverage * (dmin.clamp(max=c) ** 2).mean(-1) / (c * c)
+                out[name] = w * (dmin.clamp(max=c) ** 2).mean(-1) / (c * c)
             aa = rot
             out["pose_prior"] = params.w_pose_prior * (prior_w * (aa ** 2).sum(-1)).sum(-1)
             if params.w_depth > 0:       # a depth the image shows only as foreshortening, noisily
@@ -483,7 +511,7 @@ def _fit(keypoints, visibility, mask, camera, world, params, model, source, seed
             "keypoint_reprojection_px": round(reproj, 3), "keypoints_used": int(use.sum()),
             "silhouette_iou": round(iou, 4), "scale": float(np.exp(log_s.item())),
             "shape_coefficients": [round(float(x), 4) for x in b], "phenotype": model.phenotype(b),
-            "world_landmarks": world is not None, "starts": len(starts), "start_kept": best,
+            "world_landmarks": world is not None, "skin_outline_pixels": skin_px, "starts": len(starts), "start_kept": best,
             "start_losses": start_loss, "person_height_px": h_px,
             "depth": "body z range centred on z = 0 (orthographic: no depth cue)" if ortho else "fitted",
             "warnings": warnings}

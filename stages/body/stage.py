@@ -18,7 +18,8 @@
           each painted out before the next): the largest is fitted, and the log says so
     framing checks (detect.framing): too small / too little visible -> an error naming why;
           parts cut off by the frame -> warnings
-    stages.body.fit.fit_body(keypoints, visibility, mask, camera, world) --> camera frame
+    skin: stages.body.skin.skin_mask(image, mask, keypoints): the mask's pixels of the face's colour
+    stages.body.fit.fit_body(keypoints, visibility, mask, camera, world, skin) --> camera frame
           --Camera.to_world--> body.ply, in the frame of a given body (the same for an images: sample,
           whose camera is the identity)
 
@@ -54,6 +55,7 @@ from pipeline.stage import Inputs, stage
 
 from .detect import (INSTALL_COMMAND, LANDMARK_NAMES, SKELETON, DetectorMissing, detect_people, detect_person,
                      framing, seen)
+from .skin import skin_mask
 
 try:  # engineer A's fit; the stage still loads (and says so when it must fit) while it is missing
     from .fit import BodyFitParams, fit_body
@@ -309,8 +311,9 @@ def run(inputs: Inputs, params, out: Path) -> None:
     if fit_body is None:
         raise InputError(Path(__file__).with_name("fit.py"), "the body fit (stages/body/fit.py) is not in this tree")
     t1 = time.perf_counter()
+    skin, skin_info = skin_mask(image, mask, det.keypoints, det.visibility)
     fit = fit_body(det.keypoints, det.visibility, mask, cam, world=det.world, params=getattr(params, "fit", None),
-                   source=str(source_image))
+                   source=str(source_image), skin=skin)
     fit_s = time.perf_counter() - t1
     V, F = np.asarray(fit.V, np.float64), np.asarray(fit.F, np.int64)
     if V.ndim != 2 or V.shape[1] != 3 or not len(F) or not np.isfinite(V).all():
@@ -333,5 +336,5 @@ def run(inputs: Inputs, params, out: Path) -> None:
     write_json(out / "body.json", {"source": "fitted", "mask": mask_from, "warnings": warnings,
                                    "landmarks_seen": int(ok.sum()), "height_px": fr.height_px,
                                    "detect_s": round(detect_s, 4), "fit_s": round(fit_s, 3),
-                                   "body_mask_iou": round(body_iou, 4), "fit": fit.info})
+                                   "body_mask_iou": round(body_iou, 4), "skin": skin_info, "fit": fit.info})
 
