@@ -184,3 +184,16 @@ def test_a_dataset_whose_every_sample_fails_still_gets_a_report_of_the_failures(
     assert "## Failed" in text and "broken" in text and "not a readable mesh" in text
     assert "Chamfer (cm)" not in text
     assert (md.parent / "index.html").is_file() and "not a readable mesh" in (md.parent / "index.html").read_text()
+
+
+def test_thread_defaults_split_the_cores_and_make_openmp_wait_passively(monkeypatch):
+    """``python -m pipeline`` sets BLAS / OpenMP threads to cores // jobs and OpenMP's waiting
+    threads to sleep (spinning ones slowed the network 3.6x with a second process on the machine)."""
+    import pipeline.__main__ as entry
+
+    monkeypatch.setattr(entry.os, "cpu_count", lambda: 8)
+    d = entry.thread_defaults(["run", "synthetic", "-j", "4"])
+    assert d["OMP_NUM_THREADS"] == d["OPENBLAS_NUM_THREADS"] == d["MKL_NUM_THREADS"] == "2"
+    assert d["OMP_WAIT_POLICY"] == "PASSIVE"
+    assert entry.thread_defaults(["run", "x", "--jobs=8"])["OMP_NUM_THREADS"] == "1"
+    assert entry.thread_defaults(["run", "x"])["OMP_NUM_THREADS"] == "8"
