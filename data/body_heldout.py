@@ -10,6 +10,11 @@ term (:func:`stages.body.skin.skin_mask`). The 8 bundled people are never read, 
 defaults can be chosen here and only reported there. ``--json FILE`` writes every person's
 scores and the means.
 
+Which leg is forward: ``stride_cm`` is the depth of the left ankle less the right one's (camera
+z, + towards the camera), true and fitted; where the true stride is over 5 cm the fit's sign is
+scored (``stride_ok``), and the summary counts the right signs (half of them is what a coin
+gives).
+
 Run: ``nice -n 5 .venv/bin/python -m data.body_heldout [--start 0] [--count 24] [--set KEY=VALUE ...]``
 (a few seconds per person; prints one line per person and the means).
 """
@@ -26,6 +31,14 @@ import numpy as np
 
 ROOT = os.path.join(os.path.dirname(os.path.abspath(__file__)), "..")
 EYE = tuple(map(tuple, np.eye(4).tolist()))
+MIN_STRIDE_CM = 5.0     # a smaller stride's sign is not scored (a standing person's feet differ by ~1-3 cm)
+
+
+def stride_cm(joints: np.ndarray) -> float:
+    """(33, 3) camera-frame landmarks (metres, z towards the camera) -> left ankle's depth less the right's, cm."""
+    from stages.body.model import BLAZEPOSE
+
+    return float(100 * (joints[BLAZEPOSE.index("left_ankle"), 2] - joints[BLAZEPOSE.index("right_ankle"), 2]))
 
 
 def main() -> None:
@@ -85,11 +98,19 @@ def main() -> None:
         rows.append((100 * procrustes_error(fit.joints[joints], true_kp[joints]),
                      iou(front, Renderer(Vb, Fb).render(cam).mask),
                      iou(Renderer(Vf, fit.F).render(side).mask, Renderer(Vb_cam, Fb).render(side).mask)))
+        st, sf = stride_cm(true_kp), stride_cm(fit.joints)
         people.append({"person": name, "pose": pose, "joint_cm": rows[-1][0], "front_iou": rows[-1][1],
-                       "side_iou": rows[-1][2], "fit_s": secs[-1]})
+                       "side_iou": rows[-1][2], "fit_s": secs[-1], "stride_cm": [round(st, 2), round(sf, 2)],
+                       "stride_ok": None if abs(st) <= MIN_STRIDE_CM else bool(np.sign(st) == np.sign(sf))})
         print(f"{name} {pose:12s} joint {rows[-1][0]:6.2f} cm  front IoU {rows[-1][1]:.3f}  side IoU {rows[-1][2]:.3f}"
-              f"  {secs[-1]:.1f} s", flush=True)
+              f"  stride {st:6.1f} / {sf:6.1f} cm  {secs[-1]:.1f} s", flush=True)
     m = np.mean(rows, axis=0)
+    for pose in sorted({p["pose"] for p in people}):
+        ps = [p for p in people if p["pose"] == pose]
+        print(f"  {pose:12s} {len(ps):3d} people: joint {np.mean([p['joint_cm'] for p in ps]):6.2f} cm, "
+              f"side IoU {np.mean([p['side_iou'] for p in ps]):.3f}")
+    scored = [p["stride_ok"] for p in people if p["stride_ok"] is not None]
+    print(f"stride sign right for {sum(scored)} of {len(scored)} people with a stride over {MIN_STRIDE_CM:g} cm")
     print(f"MEAN of {len(rows)} held-out people: joint {m[0]:.3f} cm, front IoU {m[1]:.4f}, side IoU {m[2]:.4f}, "
           f"fit {np.mean(secs):.2f} s (max {np.max(secs):.2f}), load {os.getloadavg()[0]:.1f}")
     if args.json:

@@ -45,8 +45,9 @@ def skin_mask(image: np.ndarray, mask: np.ndarray, keypoints: np.ndarray, visibi
         Disc around each face landmark, in units of the person's height: 0.02 (~3.5 cm on an
         adult) stays on the face's skin around the eyes and nose.
     tolerance : float
-        Largest chromaticity distance from the face's: 0.03 separates the bundled renders'
-        skin from their beige tops (about 0.05 away) and greys (0.09).
+        Largest chromaticity distance from the face's: on the bundled renders 99 % of the skin
+        pixels lie within 0.017 and the nearest garments (beige tops) 0.046 away, dark grey
+        trousers 0.075.
     min_brightness : float
         Darker pixels (r + g + b below this) are never skin: their chromaticity is noise.
     min_visibility : float
