@@ -437,3 +437,13 @@ def test_skin_term_pulls_an_unlocated_foot_onto_its_bare_skin(model):
     assert foot_px(off) > 5.0 and foot_px(on) < 0.5 * foot_px(off)
     with pytest.raises(InputError, match="skin must be"):
         fit_body(uv, vis, mask, cam, params=FAST, model=model, skin=skin[:5])
+
+
+def test_skin_term_with_several_starts_keeps_one(model, view):
+    """The nearest-vertex cache of the coverage terms follows the batch from three starts down to one."""
+    uv, vis, mask, cam, _, _ = view
+    p = BodyFitParams(**{**FAST.__dict__, "leg_starts": 0.3, "w_skin": 0.1, "w_coverage": 0.05,
+                         "iters_pose": 15, "iters_shape": 15})
+    f = fit_body(uv, vis, mask, cam, params=p, model=model, skin=mask)
+    assert f.info["starts"] == 3 and {"skin", "coverage"} <= set(f.info["losses"])
+    assert np.isfinite(f.V).all()
