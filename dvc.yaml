@@ -44,6 +44,7 @@ stages:
     - stages/body/detect.py
     - stages/body/fit.py
     - stages/body/model.py
+    - stages/body/skin.py
     - stages/body/stage.py
     - stages/body/weights/README.md
     - stages/body/weights/body_model.npz
@@ -138,7 +139,10 @@ stages:
     - stages/__init__.py
     - stages/common/__init__.py
     - stages/common/keysets.py
+    - stages/common/meshcheck.py
+    - stages/common/native.py
     - stages/common/preview.py
+    - stages/common/render.py
     - stages/stitch/__init__.py
     - stages/stitch/align.py
     - stages/stitch/grid_mesh.py
@@ -165,8 +169,10 @@ stages:
     - stages/common/__init__.py
     - stages/common/intersect.py
     - stages/common/keysets.py
+    - stages/common/meshcheck.py
     - stages/common/native.py
     - stages/common/preview.py
+    - stages/common/render.py
     - stages/interpolate/__init__.py
     - stages/interpolate/bridge.py
     - stages/interpolate/handles.py
@@ -201,6 +207,7 @@ stages:
     - stages/complete/editing.py
     - stages/complete/factor.py
     - stages/complete/harmonics.py
+    - stages/complete/idt.c
     - stages/complete/laplacian.py
     - stages/complete/lu_solve.c
     - stages/complete/poisson.py

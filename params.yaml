@@ -27,6 +27,7 @@ body:
   w_depth: 0.05
   w_upright: 1.0
   robust_sigma: 0.01
+  w_skin: 0.1
   coverage_trunc: 0.03
   min_visibility: 0.3
   silhouette_vertices: 1500
