@@ -25,9 +25,10 @@ not depend on the resolution)::
                 truncation, pulls nothing (off by default)
     skin        the same on the mask's outline pixels that are bare skin (:mod:`stages.body.skin`,
                 given as ``skin``): there the person's outline is the body's own, so the feet,
-                forearms and head are pulled onto it; the visible shape of the feet tells a
-                foot set forward (short, toes at the camera) from one behind with its heel
-                raised (long), which the keypoints alone do not
+                forearms and head are pulled onto it; the feet's outline (short when the toes
+                point at the camera, long when a heel is raised behind) shows a little of a
+                stride's depth that the keypoints miss (held out: the fitted stride grew from a
+                tenth to a quarter of the true one). No face seen (no skin colour): no term
     depth       the limbs' bone directions stay in the image plane (weak): the foreshortening
                 of noisy 2D landmarks otherwise invents depth
     upright     the body's up axis does not lean towards or away from the camera (a front
@@ -511,7 +512,8 @@ def _fit(keypoints, visibility, mask, camera, world, params, model, source, seed
             "keypoint_reprojection_px": round(reproj, 3), "keypoints_used": int(use.sum()),
             "silhouette_iou": round(iou, 4), "scale": float(np.exp(log_s.item())),
             "shape_coefficients": [round(float(x), 4) for x in b], "phenotype": model.phenotype(b),
-            "world_landmarks": world is not None, "skin_outline_pixels": skin_px, "starts": len(starts), "start_kept": best,
+            "world_landmarks": world is not None, "skin_outline_pixels": skin_px, "starts": len(starts),
+            "start_kept": best,
             "start_losses": start_loss, "person_height_px": h_px,
             "depth": "body z range centred on z = 0 (orthographic: no depth cue)" if ortho else "fitted",
             "warnings": warnings}
