@@ -282,7 +282,24 @@ def dask_options(args: argparse.Namespace) -> DaskOptions | None:
 
 def cmd_run(args: argparse.Namespace) -> int:
     options = dask_options(args)
-    stages, params, adapter, plan, cache = _plan(args, force=args.force)
+    stages, params, adapter, samples, cache = _setup(args)
+    with ExitStack() as stack:
+        # the local executor: the slowest imports (torch) start in a process of their own now,
+        # while the plan is made; that process runs the first task that needs them
+        warm = None
+        if options is None and not args.dry_run:
+            from .executor import start_warm
+
+            warm = start_warm(stages, params)
+            if warm is not None:
+                stack.callback(warm.close)
+        plan = make_plan(stages, params, samples, cache, adapter.name, until=args.until, force=args.force)
+        return _run_plan(args, options, stages, params, adapter, plan, cache, warm)
+
+
+def _run_plan(args: argparse.Namespace, options, stages: dict, params: dict, adapter: Any, plan: Plan, cache: Cache,
+              warm: Any) -> int:
+    """The rest of ``run`` once the plan is made (``warm``: the executor's warm process or None)."""
     check = verify_plan(plan, cache) if args.verify else None
     stale = plan.stale
     if args.dry_run:
@@ -311,7 +328,7 @@ def cmd_run(args: argparse.Namespace) -> int:
         t0 = time.perf_counter()
         try:
             result = run_plan(plan, stages, params, cache, jobs=args.jobs, progress=bar.update if bar else None,
-                              lease=lease, execute=execute)
+                              lease=lease, execute=execute, warm=warm)
         finally:
             if bar:
                 bar.close()

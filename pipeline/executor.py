@@ -394,8 +394,88 @@ def _terminate(running: Mapping[Any, tuple[Any, Any, Any]], cache: Cache) -> lis
     return stopped
 
 
+# modules slow enough to import (~1 s) that a run imports them in a process of its own, started
+# before the plan is made, which then runs the first task whose stage preloads them
+WARM_MODULES = ("torch",)
+
+
+def _warm_main(modules: tuple[str, ...], conn: Any, runner_end: Any, parent_pid: int) -> None:
+    """Body of a warm process (started with SIGINT/SIGTERM blocked): import ``modules``, then run
+    the one task the runner sends (the arguments of :func:`_child`), or exit on None / a closed
+    pipe (``runner_end``, the runner's end inherited by the fork, is closed first so that the
+    runner's close reaches here as the end of the pipe)."""
+    runner_end.close()
+    _die_with_parent(parent_pid)
+    for m in modules:
+        _preload(m)
+    try:
+        msg = conn.recv()
+    except (EOFError, OSError):
+        msg = None
+    if msg is None:
+        os._exit(0)
+    _child(*msg, conn, parent_pid)
+
+
+class WarmProcess:
+    """A forked process that imports ``modules`` while the runner plans, and then runs one task.
+
+    :meth:`take` hands it a task (True when it took it; False when it has died, and the task is
+    forked as usual); :meth:`close` ends it when no task needed it. ``used`` says whether it
+    took one."""
+
+    def __init__(self, modules: tuple[str, ...]):
+        ctx = mp.get_context("fork")
+        self.modules = frozenset(modules)
+        self.conn, child = ctx.Pipe(duplex=True)
+        self.used = False
+        with _signals_blocked():  # the process starts blocked, as task processes do
+            self.proc = ctx.Process(target=_warm_main, args=(tuple(modules), child, self.conn, os.getpid()),
+                                    daemon=False)
+            self.proc.start()
+        child.close()
+
+    def wants(self, modules: tuple[str, ...]) -> bool:
+        """Whether a task preloading ``modules`` should run here."""
+        return not self.used and bool(self.modules & set(modules)) and self.proc.is_alive()
+
+    def take(self, args: tuple) -> bool:
+        """Send one task (the arguments of :func:`_child` without the connection and the pid)."""
+        if self.used:
+            return False
+        self.used = True
+        try:
+            with _signals_blocked():
+                self.conn.send(args)
+            return True
+        except (BrokenPipeError, OSError, ValueError):
+            return False
+
+    def close(self) -> None:
+        """End the process when it took no task (it exits on the closed pipe)."""
+        if not self.used:
+            self.used = True
+            self.conn.close()
+            self.proc.join(timeout=GRACE_S)
+            if self.proc.is_alive():
+                self.proc.kill()
+                self.proc.join()
+
+
+def start_warm(stages: Mapping[str, Stage], params: Mapping[str, Any],
+               modules: tuple[str, ...] = WARM_MODULES) -> "WarmProcess | None":
+    """A :class:`WarmProcess` for those of ``modules`` that some stage preloads with these params,
+    that this process has not imported and that are installed; None when there are none."""
+    import importlib.util
+
+    want = [m for m in modules if m not in sys.modules and importlib.util.find_spec(m) is not None
+            and any(m in st.modules_to_preload(params[n]) for n, st in stages.items())]
+    return WarmProcess(tuple(want)) if want else None
+
+
 def execute_tasks(plan: Any, stages: Mapping[str, Stage], params: Mapping[str, Any], cache: Cache, jobs: int = 1,
-                  progress: Callable[[Any, Any], None] | None = None, tick_s: float = TICK_S) -> list[Any]:
+                  progress: Callable[[Any, Any], None] | None = None, tick_s: float = TICK_S,
+                  warm: WarmProcess | None = None) -> list[Any]:
     """Run every stale task of ``plan`` respecting per-sample dependencies; returns the tasks
     run. Sets ``plan.fault`` on an environment fault; re-raises :class:`Interrupted` (and
     KeyboardInterrupt) after stopping the workers. ``progress(plan, task)`` is called on every
@@ -414,6 +494,17 @@ def execute_tasks(plan: Any, stages: Mapping[str, Stage], params: Mapping[str, A
         dirs = {d: cache.artifact(d, by_id[(t.sample.name, d)].key) for d in t.deps}
         log_path = cache.log_path(plan.dataset, t.sample.name, t.stage)
         t.log = str(log_path)
+        if warm is not None and warm.wants(stages[t.stage].modules_to_preload(params[t.stage])):
+            args = (stages[t.stage], params[t.stage], t, dirs, str(cache.root), plan.dataset, str(log_path))
+            if warm.take(args):
+                t.state = "running"
+                t.started = time.perf_counter()
+                running[warm.proc.sentinel] = (warm.proc, warm.conn, t)
+                ran.append(t)
+                preloads.extend(m for m in warm.modules if m not in preloads and m not in sys.modules
+                                and any(m in stages[u.stage].modules_to_preload(params[u.stage])
+                                        for u in todo if u.state == "pending"))
+                return
         parent, child = ctx.Pipe(duplex=False)
         p = ctx.Process(target=_child, args=(stages[t.stage], params[t.stage], t, dirs, str(cache.root),
                                              plan.dataset, str(log_path), child, parent_pid), daemon=False)
@@ -432,7 +523,7 @@ def execute_tasks(plan: Any, stages: Mapping[str, Stage], params: Mapping[str, A
         t.wall_s = time.perf_counter() - t.started
         record_outcome(plan, t, msg, f"worker process died (exit code {p.exitcode})")
 
-    preloads = _preload_queue(todo, stages, params)
+    preloads = _preload_queue(todo, stages, params, skip=warm.modules if warm is not None else frozenset())
     try:
         while True:
             progressed = dispatch(todo, by_id, plan, lambda: len(running) < jobs, start, progress)
@@ -440,8 +531,10 @@ def execute_tasks(plan: Any, stages: Mapping[str, Stage], params: Mapping[str, A
                 if progressed:
                     continue
                 break
-            if preloads:                    # the workers run: import what a later task needs
-                _preload(preloads.pop(0))
+            while preloads:                 # the workers run: import what later tasks need,
+                _preload(preloads.pop(0))   # one module at a time, until one of them ends
+                if wait(list(running), timeout=0):
+                    break
             ended = wait(list(running), timeout=tick_s)
             if not ended and progress:
                 progress(plan, None)
@@ -459,13 +552,14 @@ def execute_tasks(plan: Any, stages: Mapping[str, Stage], params: Mapping[str, A
     return ran
 
 
-def _preload_queue(todo: list[Any], stages: Mapping[str, Stage], params: Mapping[str, Any]) -> list[str]:
+def _preload_queue(todo: list[Any], stages: Mapping[str, Stage], params: Mapping[str, Any],
+                   skip: frozenset = frozenset()) -> list[str]:
     """The modules the stale tasks' stages ask to preload (in task order, each once) that this
-    process has not imported."""
+    process has not imported, but those in ``skip`` (a warm process imports them)."""
     out: list[str] = []
     for t in todo:
         for m in stages[t.stage].modules_to_preload(params[t.stage]):
-            if m not in out and m not in sys.modules:
+            if m not in out and m not in sys.modules and m not in skip:
                 out.append(m)
     return out
 

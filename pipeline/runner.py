@@ -210,7 +210,7 @@ Execute = Callable[..., list]  # (plan, stages, params, cache, progress=...) -> 
 
 def run_plan(plan: Plan, stages: Mapping[str, Stage], params: Mapping[str, Any], cache: Cache, jobs: int = 1,
              progress: Callable[[Plan, Task | None], None] | None = None, lease: Lease | None = None,
-             execute: Execute | None = None) -> RunResult:
+             execute: Execute | None = None, warm: Any = None) -> RunResult:
     """Execute the stale tasks of ``plan`` (upstream first) with ``jobs`` processes.
 
     ``lease`` is the run's lease from :meth:`Cache.lease` (one is taken for the call when
@@ -219,6 +219,7 @@ def run_plan(plan: Plan, stages: Mapping[str, Stage], params: Mapping[str, Any],
     (default: the local executor with ``jobs`` processes; see
     :func:`pipeline.dask_executor.dask_execute`). Raises CacheError when the cache is not
     writable; a fault during the run (full disk) stops it and is in ``RunResult.fault``.
+    ``warm``: a :class:`pipeline.executor.WarmProcess` the local executor may run a task in.
     """
     from .executor import execute_tasks
 
@@ -227,7 +228,7 @@ def run_plan(plan: Plan, stages: Mapping[str, Stage], params: Mapping[str, Any],
             lease = stack.enter_context(cache.lease(plan.dataset))
         _hold(plan, cache, lease)
         if execute is None:
-            ran = execute_tasks(plan, stages, params, cache, jobs=jobs, progress=progress)
+            ran = execute_tasks(plan, stages, params, cache, jobs=jobs, progress=progress, warm=warm)
         else:
             ran = execute(plan, stages, params, cache, progress=progress)
     failed = [t for t in plan.tasks.values() if t.state in ("failed", "skipped")]

@@ -146,11 +146,62 @@ def test_runner_preloads_a_stage_module_while_other_tasks_run(tmp_path, monkeypa
     plan = make_plan(stages, params, [Sample("toy", "s1")], cache, "toy")
     assert run_plan(plan, stages, params, cache, jobs=1).ok
     art = cache.artifact("pre", plan.tasks[("s1", "pre")].key)
-    assert (art / "pre.txt").read_text() == ("loaded" if preload else "not loaded")
+    assert (art / "pre.txt").read_text().rsplit(" ", 1)[0] == ("loaded" if preload else "not loaded")
     assert ("tests.toy_stages.heavy" in sys.modules) == preload     # imported here, in the runner
     meta = json.loads((art / "meta.json").read_text())
     assert 1 < meta["start_mb"] <= meta["peak_mb"] + 1.0      # (the kernel updates the peak lazily)
     sys.modules.pop("tests.toy_stages.heavy", None)
+
+
+def _pre_plan(tmp_path):
+    from pipeline.config import load_config
+    from pipeline.runner import make_plan
+    from pipeline.stage import Sample, load_stages
+
+    stages = load_stages(("tests.toy_stages.stage_a", "tests.toy_stages.stage_pre"))
+    params = load_config(stages, None, [])
+    cache = Cache(tmp_path)
+    return stages, params, cache, make_plan(stages, params, [Sample("toy", "s1")], cache, "toy")
+
+
+@pytest.mark.parametrize("alive", [True, False])
+def test_warm_process_runs_the_task_that_preloads_its_modules(tmp_path, alive):
+    """A warm process started before the plan imports the slow module and runs the first task
+    that preloads it (its pid in the output; the runner itself never imports the module); when
+    it has died meanwhile the task is forked as usual and still succeeds."""
+    import sys
+
+    from pipeline.executor import start_warm
+    from pipeline.runner import run_plan
+
+    sys.modules.pop("tests.toy_stages.heavy", None)
+    stages, params, cache, plan = _pre_plan(tmp_path)
+    warm = start_warm(stages, params, modules=("tests.toy_stages.heavy", "not_a_module_anywhere"))
+    assert warm is not None and warm.modules == {"tests.toy_stages.heavy"}
+    pid = warm.proc.pid
+    if not alive:
+        warm.proc.kill()
+        warm.proc.join()
+    try:
+        assert run_plan(plan, stages, params, cache, jobs=1, warm=warm).ok
+    finally:
+        warm.close()
+    state, ran_in = (cache.artifact("pre", plan.tasks[("s1", "pre")].key) / "pre.txt").read_text().rsplit(" ", 1)
+    assert (state, int(ran_in) == pid) == (("loaded", True) if alive else ("not loaded", False))
+    assert "tests.toy_stages.heavy" not in sys.modules
+    assert not warm.proc.is_alive()
+
+
+def test_unused_warm_process_ends_on_close(tmp_path):
+    """No stage preloads the module: no warm process; one that no task took exits on close."""
+    from pipeline.executor import WarmProcess, start_warm
+
+    stages, params, _, _ = _pre_plan(tmp_path)
+    assert start_warm(stages, params, modules=("json_nowhere_preloaded",)) is None
+    w = WarmProcess(("tests.toy_stages.heavy",))
+    assert w.proc.is_alive()
+    w.close()
+    assert not w.proc.is_alive() and w.proc.exitcode == 0
 
 
 def test_failure_is_isolated_and_reported(tmp_path):

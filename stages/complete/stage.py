@@ -310,8 +310,14 @@ def _input_surface(path: Path, mesh) -> tuple[dict | None, int | None]:
         return None, None
 
 
+def _preload(params: CompleteParams) -> tuple[str, ...]:
+    """Libraries the runner may import while earlier tasks run (the self-intersection check and the Poisson baseline)."""
+    return ("pymeshlab",)
+
+
 @stage(name="complete", after=("stitch", "interpolate"), params=CompleteParams,
-       outputs=("spectral.npz", "complete.json"))
+       outputs=("spectral.npz", "complete.json"),
+       preload=_preload)
 def run(inputs: Inputs, params: CompleteParams, out: Path) -> None:
     """Manifold-harmonic completion of the interpolated body, and its baselines."""
     path = inputs["interpolate"] / "interpolated.ply"

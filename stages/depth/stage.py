@@ -173,10 +173,16 @@ def _preview_weights(wu: np.ndarray, wv: np.ndarray) -> np.ndarray:
     return img
 
 
+def _preload(params: DepthParams) -> tuple[str, ...]:
+    """Libraries the runner may import while earlier tasks run (the image codecs, the band's distance transforms and the multigrid solver)."""
+    return ("cv2", "scipy.ndimage", "pyamg", "OpenEXR")
+
+
 @stage(name="depth", after=("normals",), params=DepthParams,
        outputs=("depth_front.exr", "depth_back.exr", "weights_front.exr", "weights_back.exr",
                 "depth_front.png", "depth_back.png", "weights_front.png", "weights_back.png",
-                "camera.json", "log.json"))
+                "camera.json", "log.json"),
+       preload=_preload)
 def run(inputs: Inputs, params: DepthParams, out: Path) -> None:
     """Integrate the front and back normal maps into depth maps (bilateral normal integration)."""
     d = inputs["normals"]

@@ -133,7 +133,13 @@ def stage_times(dirs: dict[str, Path]) -> dict[str, dict[str, float]]:
     return out
 
 
-@stage(name="evaluate", after=UPSTREAM, params=EvaluateParams, outputs=("metrics.json",))
+def _preload(params: EvaluateParams) -> tuple[str, ...]:
+    """Libraries the runner may import while earlier tasks run (the pictures' codec and the ray caster)."""
+    return ("cv2", "embreex")
+
+
+@stage(name="evaluate", after=UPSTREAM, params=EvaluateParams, outputs=("metrics.json",),
+       preload=_preload)
 def run(inputs: Inputs, params: EvaluateParams, out: Path) -> None:
     """Chamfer, P2S and normal error of every variant against the scan, with pictures."""
     t0 = time.perf_counter()

@@ -172,8 +172,14 @@ def first_clean(close, tents):
     return best, tried
 
 
+def _preload(params: InterpolateParams) -> tuple[str, ...]:
+    """Libraries the runner may import while earlier tasks run (the hole filling's image filters and the self-intersection check)."""
+    return ("scipy.ndimage", "pymeshlab")
+
+
 @stage(name="interpolate", after=("stitch",), params=InterpolateParams,
-       outputs=("interpolated.ply", "interpolate.json", "camera.json"))
+       outputs=("interpolated.ply", "interpolate.json", "camera.json"),
+       preload=_preload)
 def run(inputs: Inputs, params: InterpolateParams, out: Path) -> None:
     """Close the side gap of ``holed.ply`` with regular strips of interpolated vertices."""
     d = inputs["stitch"]

@@ -240,8 +240,9 @@ def preview_pair(front: np.ndarray, back: np.ndarray, mask_front: np.ndarray, ma
 
 
 def _preload(params: NormalsParams) -> tuple[str, ...]:
-    """The network's library, which the runner imports while earlier tasks run (~1 s a task)."""
-    return ("torch",) if params.source == "network" else ()
+    """Libraries the runner may import while earlier tasks run: the network's (~1 s a task) when
+    the normals come from it, the image and EXR codecs always."""
+    return (("torch",) if params.source == "network" else ()) + ("cv2", "OpenEXR")
 
 
 @stage(name="normals", after=("prepare", "body"), params=NormalsParams,

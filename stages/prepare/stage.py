@@ -519,9 +519,15 @@ def _prepare_image(sample, out: Path) -> None:
 
 
 # --------------------------------------------------------------------------- stage
+def _preload(params: PrepareParams) -> tuple[str, ...]:
+    """Libraries the runner may import while earlier tasks run (the image codec and the ray caster)."""
+    return ("cv2", "embreex")
+
+
 @stage(name="prepare", after=(), params=PrepareParams,
        outputs=("image.png", "mask.png?", "camera.json", "sample.json?", "gt.ply?", "body.ply?",
-                "normal_front_in.exr?", "normal_back_in.exr?"))
+                "normal_front_in.exr?", "normal_back_in.exr?"),
+       preload=_preload)
 def run(inputs: Inputs, params: PrepareParams, out: Path) -> None:
     """Render or copy a sample into image.png, mask.png, camera.json (+ gt.ply, body.ply, normal maps)."""
     sample = inputs.sample

@@ -281,8 +281,14 @@ def _read_weights(path: Path):
     return ch["wu"], ch["wv"]
 
 
+def _preload(params: StitchParams) -> tuple[str, ...]:
+    """Libraries the runner may import while earlier tasks run (the contour's image filters and the EXR reader)."""
+    return ("scipy.ndimage", "OpenEXR")
+
+
 @stage(name="stitch", after=("normals", "depth"), params=StitchParams,
-       outputs=("holed.ply", "stitch.json", "camera.json"))
+       outputs=("holed.ply", "stitch.json", "camera.json"),
+       preload=_preload)
 def run(inputs: Inputs, params: StitchParams, out: Path) -> None:
     """Front and back depth maps -> the aligned, holed body ``holed.ply``."""
     d = inputs["depth"]

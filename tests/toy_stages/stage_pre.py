@@ -1,5 +1,7 @@
 """Toy stage after ``a`` that declares a preload: records whether its module was already
-imported when the task started (the runner imports it while ``a`` runs)."""
+imported when the task started (the runner imports it while ``a`` runs, or a warm process
+does), and the pid of the process it ran in."""
+import os
 import sys
 import time
 from dataclasses import dataclass
@@ -24,4 +26,4 @@ def run(inputs: Inputs, params: PreParams, out: Path) -> None:
     """Write ``loaded`` or ``not loaded``, then import the module itself."""
     state = "loaded" if HEAVY in sys.modules else "not loaded"
     import tests.toy_stages.heavy  # noqa: F401
-    (out / "pre.txt").write_text(state)
+    (out / "pre.txt").write_text(f"{state} {os.getpid()}")
