@@ -303,3 +303,18 @@ def test_the_c_caller_digest_is_recorded_in_render_py():
     src = Path(R_.__file__).with_name("embree_cast.c").read_bytes()
     assert hashlib.sha256(src).hexdigest()[:16] == R_.EMBREE_CAST_SHA256, \
         "embree_cast.c changed: put its sha256[:16] in render.EMBREE_CAST_SHA256 (cache keys hash render.py)"
+
+
+def test_first_hits_equal_front_hits_with_one_cast(sphere):
+    """One forward cast gives the pixels, faces, weights and flat normals of front_hits (which
+    also casts back: the reversed ray of a pixel hits whenever the forward one does), on the
+    closed sphere and on its open front half."""
+    V, F = sphere
+    cam = Camera.look_from_front(64, 64, V.min(0), V.max(0))
+    keep = (cam.to_camera(V)[F][:, :, 2] > 0).all(axis=1)    # the half facing the camera
+    for faces in (F, F[keep]):
+        r = Renderer(V, faces)
+        a, b = r.first_hits(cam), r.front_hits(cam, smooth=False)
+        assert len(a.pixels) > 1000
+        assert np.array_equal(a.pixels, b.pixels) and np.array_equal(a.face, b.face)
+        assert np.allclose(a.bary, b.bary) and np.allclose(a.normal, b.normal)

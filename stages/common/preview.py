@@ -96,7 +96,7 @@ def render_views(V: np.ndarray, F: np.ndarray, colors: np.ndarray | None = None,
     images = []
     for name in views:
         cam = view_camera(name, V[used], size)
-        h = renderer.front_hits(cam, smooth=False)
+        h = renderer.first_hits(cam)
         shade = AMBIENT + (1.0 - AMBIENT) * np.abs(h.normal @ light)  # two-sided: an open mesh's inside shows
         albedo = float(GREY) if col is None else np.einsum("kc,kcj->kj", h.bary, col[F[h.face]])
         img = np.full((cam.height * cam.width, 3), 255, np.uint8)

@@ -213,9 +213,9 @@ class Renderer:
                 raise ValueError(f"colors must be ({len(self.V)}, 3) uint8, got {colors.shape} {colors.dtype}")
             colors = colors[:, :3].astype(np.float64)
         self.colors = colors
-        c = _face_cross(self.V, self.F)
-        self.vertex_normals = vertex_normals(self.V, self.F, c)
-        self.face_normals = _face_normals(self.V, self.F, c)
+        self._cross = _face_cross(self.V, self.F)
+        self._vertex_normals = None
+        self.face_normals = _face_normals(self.V, self.F, self._cross)
         # embree works in float32: shift the mesh to its box corner and scale it to ~100 units,
         # as trimesh's RayMeshIntersector does, so that precision does not depend on the units
         self._origin = self.V.min(axis=0)
@@ -238,6 +238,13 @@ class Renderer:
             self._scene = rtcore_scene.EmbreeScene()
             TriangleMesh(scene=self._scene, vertices=Vs, indices=Fs)
             self.engine = "embreex"
+
+    @property
+    def vertex_normals(self) -> np.ndarray:
+        """(n, 3) area-weighted unit vertex normals, computed on first use (smooth shading)."""
+        if self._vertex_normals is None:
+            self._vertex_normals = vertex_normals(self.V, self.F, self._cross)
+        return self._vertex_normals
 
     def __del__(self):
         if getattr(self, "_handle", None):
@@ -412,6 +419,15 @@ class Renderer:
         R, casts, idx = self._hits(camera, need_t=False)
         face, _, w = casts["front"]
         return Hits(pixels=idx, face=face, bary=w, normal=self._normals(face, w, R["Ainv"], smooth))
+
+    def first_hits(self, camera: Camera, smooth: bool = False) -> Hits:
+        """:meth:`front_hits` with flat or smooth normals from the forward cast alone (the reversed
+        ray of a pixel hits whenever the forward one does, so the pixels are the same) and
+        embree's float32 ray parameter left unrefined: for pictures, about half the casting."""
+        R = self._rays(camera)
+        face, _, w = self._cast(R["ow_f"], R["dw"], refine=False)
+        k = np.flatnonzero(face >= 0)
+        return Hits(pixels=R["pix"][k], face=face[k], bary=w[k], normal=self._normals(face[k], w[k], R["Ainv"], smooth))
 
     def normal_image(self, camera: Camera, smooth: bool = True) -> np.ndarray:
         """The evaluation normal image (DESIGN §4) through ``camera``: (H, W, 3) float32,
