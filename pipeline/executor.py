@@ -452,14 +452,14 @@ class WarmProcess:
             return False
 
     def close(self) -> None:
-        """End the process when it took no task (it exits on the closed pipe)."""
+        """End the process when it took no task, at once: it holds no file and no lock, and may
+        still be importing (a run with nothing to do must not wait for torch)."""
         if not self.used:
             self.used = True
             self.conn.close()
-            self.proc.join(timeout=GRACE_S)
             if self.proc.is_alive():
                 self.proc.kill()
-                self.proc.join()
+            self.proc.join()
 
 
 def start_warm(stages: Mapping[str, Stage], params: Mapping[str, Any],

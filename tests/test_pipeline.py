@@ -201,7 +201,8 @@ def test_unused_warm_process_ends_on_close(tmp_path):
     w = WarmProcess(("tests.toy_stages.heavy",))
     assert w.proc.is_alive()
     w.close()
-    assert not w.proc.is_alive() and w.proc.exitcode == 0
+    assert not w.proc.is_alive() and w.proc.exitcode is not None
+    assert not w.take(("anything",))                  # a closed one takes no task
 
 
 def test_failure_is_isolated_and_reported(tmp_path):
