@@ -249,7 +249,7 @@ def test_not_a_closed_oriented_manifold_falls_back_to_the_reference(broken):
 
 
 def test_without_the_kernel_robust_laplacian_answers(monkeypatch):
-    monkeypatch.setitem(lap._state, "fn", None)
+    monkeypatch.setattr(lap, "_kernel", lambda: None)      # as where no compiler builds it
     V, F = _stretched()
     L, M = cotan_laplacian(V, F)
     L0, M0 = cotan_laplacian(V, F, native=False)

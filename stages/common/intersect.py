@@ -30,27 +30,20 @@ from pathlib import Path
 
 import numpy as np
 
-from stages.common.native import load_library
+from stages.common.native import bind
 
 SOURCE = Path(__file__).with_name("intersect.c")
 # tolerance of the candidate test, relative to the mesh's box diagonal: far above the rounding
 # of pymeshlab's exact-up-to-rounding test (double precision), far below any face
 EPS_REL = 1e-7
-_state: dict = {}
 
 
 def _kernel():
     """The ctypes function ``candidate_faces``, or None (one warning) when it cannot be built."""
-    if "fn" not in _state:
-        lib = load_library(SOURCE, "self-intersection prefilter")
-        fn = None
-        if lib is not None:
-            fn = lib.candidate_faces
-            fn.argtypes = [ctypes.c_int64, ctypes.c_void_p, ctypes.c_int64, ctypes.c_void_p, ctypes.c_void_p,
-                           ctypes.c_double, ctypes.c_int64, ctypes.c_void_p]
-            fn.restype = ctypes.c_int64
-        _state["fn"] = fn
-    return _state["fn"]
+    fns = bind(SOURCE, "self-intersection prefilter", {"candidate_faces": (
+        [ctypes.c_int64, ctypes.c_void_p, ctypes.c_int64, ctypes.c_void_p, ctypes.c_void_p, ctypes.c_double,
+         ctypes.c_int64, ctypes.c_void_p], ctypes.c_int64)})
+    return fns[0] if fns else None
 
 
 def self_intersecting_faces(V: np.ndarray, F: np.ndarray) -> np.ndarray:

@@ -8,8 +8,10 @@ library is written to a temporary file and renamed into place, so parallel proce
 a half-written one. Without a working compiler :func:`load_library` returns None and says why
 once (``warnings``); the caller then uses its Python version of the kernel.
 
-Used by :mod:`stages.depth.native` (Jacobi-PCG) and :mod:`stages.evaluate.distance`
-(point-to-triangle distances).
+Used by :mod:`stages.depth.native` (Jacobi-PCG), :mod:`stages.evaluate.distance`
+(point-to-triangle distances), the Embree cast of :mod:`stages.common.render`, and through
+:func:`bind` (the library's functions with their signatures, once per process) by
+:mod:`stages.common.intersect`, :mod:`stages.complete.laplacian` and :mod:`stages.complete.factor`.
 """
 from __future__ import annotations
 
@@ -71,10 +73,33 @@ def build_library(source: Path, flags: tuple[str, ...] = FLAGS, directory: Path 
             os.unlink(tmp)
 
 
-def load_library(source: Path, what: str, flags: tuple[str, ...] = FLAGS, libs: tuple[str, ...] = ()):
+def load_library(source: Path, what: str, flags: tuple[str, ...] = FLAGS, libs: tuple[str, ...] = (),
+                 stacklevel: int = 3):
     """The ctypes library built from ``source``, or None with one ``RuntimeWarning`` naming ``what``."""
     try:
         return ctypes.CDLL(str(build_library(source, flags, libs=libs)))
     except (RuntimeError, OSError) as e:
-        warnings.warn(f"compiled {what} unavailable, using the Python loop: {e}", RuntimeWarning, stacklevel=3)
+        warnings.warn(f"compiled {what} unavailable, using the Python loop: {e}", RuntimeWarning, stacklevel=stacklevel)
         return None
+
+
+_BOUND: dict = {}
+
+
+def bind(source: Path, what: str, signatures: dict) -> tuple | None:
+    """The functions ``signatures`` names (name -> (argtypes, restype)) of the library built from
+    ``source``, in that order, with their ctypes signatures set; None (one warning, from
+    :func:`load_library`) where it cannot be built. Loaded once per process and source."""
+    key = str(source)
+    if key not in _BOUND:
+        lib = load_library(source, what, stacklevel=4)   # the warning names the kernel's caller
+        fns = None
+        if lib is not None:
+            fns = []
+            for name, (argtypes, restype) in signatures.items():
+                fn = getattr(lib, name)
+                fn.argtypes, fn.restype = list(argtypes), restype
+                fns.append(fn)
+            fns = tuple(fns)
+        _BOUND[key] = fns
+    return _BOUND[key]

@@ -90,12 +90,13 @@ def render_views(V: np.ndarray, F: np.ndarray, colors: np.ndarray | None = None,
         raise ValueError(f"views must be among {sorted(_VIEWS)}, got {bad}")
     used = np.zeros(len(V), bool)
     used[F.ravel()] = True
+    Vu = V[used]                                     # the framing ignores unreferenced vertices
     renderer = Renderer(V, F)
     light = np.asarray(LIGHT) / np.linalg.norm(LIGHT)
     col = None if colors is None else colors.astype(np.float64)
     images = []
     for name in views:
-        cam = view_camera(name, V[used], size)
+        cam = view_camera(name, Vu, size)
         h = renderer.first_hits(cam)
         shade = AMBIENT + (1.0 - AMBIENT) * np.abs(h.normal @ light)  # two-sided: an open mesh's inside shows
         albedo = float(GREY) if col is None else np.einsum("kc,kcj->kj", h.bary, col[F[h.face]])

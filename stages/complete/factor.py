@@ -21,25 +21,16 @@ import numpy as np
 import scipy.sparse as sp
 import scipy.sparse.linalg as sla
 
-from stages.common.native import load_library
+from stages.common.native import bind
 
 SOURCE = Path(__file__).with_name("lu_solve.c")
-_state: dict = {}
 
 
 def _kernel():
     """The ctypes functions (``lu_split``, ``lu_solve``), or None (one warning) when they cannot be built."""
-    if "fn" not in _state:
-        lib = load_library(SOURCE, "sparse triangular solve")
-        fn = None
-        if lib is not None:
-            split, solve = lib.lu_split, lib.lu_solve
-            split.argtypes = [ctypes.c_int64] + [ctypes.c_void_p] * 4
-            solve.argtypes = [ctypes.c_int64, ctypes.c_int64] + [ctypes.c_void_p] * 13
-            split.restype = solve.restype = ctypes.c_int64
-            fn = (split, solve)
-        _state["fn"] = fn
-    return _state["fn"]
+    return bind(SOURCE, "sparse triangular solve", {
+        "lu_split": ([ctypes.c_int64] + [ctypes.c_void_p] * 4, ctypes.c_int64),
+        "lu_solve": ([ctypes.c_int64, ctypes.c_int64] + [ctypes.c_void_p] * 13, ctypes.c_int64)})
 
 
 def _split(split, T) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:

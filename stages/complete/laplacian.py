@@ -26,7 +26,7 @@ import numpy as np
 import scipy.sparse as sp
 
 from stages.common.keysets import unique_keys
-from stages.common.native import load_library
+from stages.common.native import bind
 from stages.common.render import vertex_normals  # noqa: F401  (one implementation, shared)
 
 SOURCE = Path(__file__).with_name("idt.c")
@@ -34,21 +34,14 @@ SOURCE = Path(__file__).with_name("idt.c")
 # flipToDelaunay tolerance on (cot a + cot b) / 2 (an edge within it of Delaunay stays)
 MOLLIFY_FACTOR = 1e-5
 DELAUNAY_TOL = 1e-6
-_state: dict = {}
 
 
 def _kernel():
     """The ctypes function ``idt_laplacian``, or None (one warning) when it cannot be built."""
-    if "fn" not in _state:
-        lib = load_library(SOURCE, "intrinsic Delaunay Laplacian")
-        fn = None
-        if lib is not None:
-            fn = lib.idt_laplacian
-            fn.argtypes = [ctypes.c_int64, ctypes.c_int64, ctypes.c_void_p, ctypes.c_void_p, ctypes.c_double,
-                           ctypes.c_double] + [ctypes.c_void_p] * 6
-            fn.restype = ctypes.c_int64
-        _state["fn"] = fn
-    return _state["fn"]
+    fns = bind(SOURCE, "intrinsic Delaunay Laplacian", {"idt_laplacian": (
+        [ctypes.c_int64, ctypes.c_int64, ctypes.c_void_p, ctypes.c_void_p, ctypes.c_double, ctypes.c_double]
+        + [ctypes.c_void_p] * 6, ctypes.c_int64)})
+    return fns[0] if fns else None
 
 
 def check_mesh(V: np.ndarray, F: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
