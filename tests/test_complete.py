@@ -1,6 +1,8 @@
 """Kernels of the ``complete`` stage: Laplacian, manifold harmonics, editing, bulge test, Poisson."""
 from __future__ import annotations
 
+import importlib.util
+
 import numpy as np
 import pytest
 import scipy.sparse as sp
@@ -310,9 +312,9 @@ def test_factor_kernel_matches_superlu():
     V, F = _bumpy(3)
     L, M = cotan_laplacian(V, F)
     A = (L + sp.diags(3.0 * M.diagonal())).tocsc()
-    ref = Factor(A, native=False)
-    fast = Factor(A, native=True)
-    assert fast.native and not ref.native
+    ref = Factor(A, native=False, backend="superlu")
+    fast = Factor(A, native=True, backend="superlu")
+    assert fast.native and not ref.native and fast.backend == ref.backend == "superlu"
     rng = np.random.default_rng(1)
     for B in (rng.standard_normal(len(V)), rng.standard_normal((len(V), 3)), rng.standard_normal((len(V), 5))):
         x = fast.solve(B)
@@ -323,12 +325,47 @@ def test_factor_kernel_matches_superlu():
         fast.solve(np.zeros((3, 3)))
 
 
+def test_factor_cholmod_matches_superlu():
+    """CHOLMOD (cholespy) solves the SPD system as SuperLU does, to rounding, for a vector and for
+    3 columns; "auto" takes it; an indefinite matrix is an error with backend="cholmod" and falls
+    back to SuperLU's LU with "auto"."""
+    pytest.importorskip("cholespy")
+    from stages.complete.factor import Factor
+
+    V, F = _bumpy(3)
+    L, M = cotan_laplacian(V, F)
+    A = (L + sp.diags(3.0 * M.diagonal())).tocsc()
+    chol = Factor(A, backend="cholmod")
+    assert chol.backend == "cholmod" and Factor(A).backend == "cholmod"
+    ref = Factor(A, native=False, backend="superlu")
+    rng = np.random.default_rng(2)
+    for B in (rng.standard_normal(len(V)), rng.standard_normal((len(V), 3))):
+        x = chol.solve(B)
+        assert x.shape == B.shape
+        assert np.allclose(x, ref.solve(B), rtol=0, atol=1e-12 * np.abs(x).max())
+    indefinite = (L - sp.diags(50.0 * M.diagonal())).tocsc()
+    with pytest.raises(ValueError, match="positive definite"):
+        Factor(indefinite, backend="cholmod")
+    lu = Factor(indefinite)
+    assert lu.backend == "superlu"
+    b = rng.standard_normal(len(V))
+    assert np.abs(indefinite @ lu.solve(b) - b).max() < 1e-8 * np.abs(b).max()
+    with pytest.raises(ValueError, match="backend must be one of"):
+        Factor(A, backend="pardiso")
+
+
 def test_shift_invert_filter_same_with_and_without_kernel():
     V, F = _bumpy(3)
     L, M = cotan_laplacian(V, F)
-    a = H.band_limit_shift_invert(L, M, V, 30, surface_area(V, F), native=True)
-    b = H.band_limit_shift_invert(L, M, V, 30, surface_area(V, F), native=False)
+    area = surface_area(V, F)
+    a = H.band_limit_shift_invert(L, M, V, 30, area, native=True, factor="superlu")
+    b = H.band_limit_shift_invert(L, M, V, 30, area, native=False, factor="superlu")
+    assert a.factor == b.factor == "superlu"
     assert np.abs(a.X - b.X).max() < 1e-12
+    if importlib.util.find_spec("cholespy") is not None:
+        c = H.band_limit_shift_invert(L, M, V, 30, area)
+        assert c.factor == "cholmod"
+        assert np.abs(c.X - b.X).max() < 1e-11 * np.abs(b.X).max()
 
 
 def _mean_edge_reference(V, F):

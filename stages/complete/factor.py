@@ -1,16 +1,26 @@
-"""A sparse LU factorisation (SuperLU) whose repeated solves run in a compiled kernel.
+"""Sparse factorisations of the completion's SPD systems, with repeated solves for (n, k).
 
-The fast k-band filter (:func:`stages.complete.harmonics.band_limit_shift_invert`) applies
-``(L + c M)^-1`` about 126 times to the (n, 3) coordinates. SuperLU's own ``solve`` treats the
-three columns one after the other (43-50 ms of CPU on p00_skirt: 116 k vertices, 10.7 M factor
-entries); ``lu_solve.c`` streams each factor once for all of them (26 ms)::
+The fast k-band filter (:func:`stages.complete.harmonics.band_limit_shift_invert`) factors
+``A = L + c M`` once and solves with it 32-63 times for the (n, 3) coordinates, so both the
+factorisation and the solves matter. Two back-ends:
 
-    Pr A Pc = L U           (splu; L unit lower, U upper, CSC)
-    x = Pc U^-1 L^-1 Pr b   (two column sweeps over the off-diagonal entries, k values per row)
+``cholmod``  CHOLMOD's supernodal Cholesky ``P A P^T = R^T R`` through the ``cholespy`` wheel
+             (its own fill-reducing ordering; dense supernode blocks make the solves fast). On
+             p00_skirt (127 k vertices): factor ~1.0 s, a solve for 3 columns ~12 ms. For SPD
+             matrices only (A's symmetric part; a matrix that is not positive definite is a
+             ValueError, which ``backend="auto"`` answers with SuperLU).
+``superlu``  scipy's ``splu`` in symmetric mode (MMD ordering of ``A^T + A``, diagonal pivots:
+             ``Pr A Pc = L U``), the reference. SuperLU's own ``solve`` treats the columns one
+             after the other; ``lu_solve.c`` streams each factor once for all of them::
 
-The kernel is built on first use (:mod:`stages.common.native`); without a compiler, or with
-``native=False``, :meth:`Factor.solve` is SuperLU's ``solve`` itself, the reference the tests
-compare the kernel with (same numbers to rounding: the sums are taken in another order).
+                 x = Pc U^-1 L^-1 Pr b   (two column sweeps over the off-diagonal entries)
+
+             On p00_skirt: factor 1.1-1.4 s, L / U extraction ~0.2 s, a 3-column solve 26 ms.
+             Without a compiler, or with ``native=False``, :meth:`Factor.solve` is SuperLU's
+             ``solve`` itself, the reference the tests compare the kernel with (same numbers to
+             rounding: the sums are taken in another order).
+
+Both give the same solution to rounding (~1e-14 relative); the tests compare them.
 """
 from __future__ import annotations
 
@@ -24,6 +34,16 @@ import scipy.sparse.linalg as sla
 from stages.common.native import bind
 
 SOURCE = Path(__file__).with_name("lu_solve.c")
+BACKENDS = ("auto", "cholmod", "superlu")
+
+
+def _cholespy():
+    """The ``cholespy`` module (CHOLMOD), or None when it is not installed."""
+    try:
+        import cholespy
+    except ImportError:
+        return None
+    return cholespy
 
 
 def _kernel():
@@ -49,22 +69,39 @@ def _split(split, T) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
 
 
 class Factor:
-    """``splu`` of a square sparse matrix with the stage's options, and solves for (n,) or (n, k).
+    """A factorisation of a square sparse matrix, and solves for (n,) or (n, k).
 
     Parameters
     ----------
     A : (n, n) sparse float64, non-singular (the callers pass SPD matrices)
-    symmetric : True: SuperLU's symmetric mode with diagonal pivots and the MMD ordering of
-        ``A^T + A`` (the fill of an SPD matrix; what the stage always used)
-    native : None = the compiled kernel where it builds, False = SuperLU's solve, True = the
-        kernel or RuntimeError
+    symmetric : True: A is symmetric (CHOLMOD may factor it; SuperLU runs in its symmetric mode
+        with diagonal pivots and the MMD ordering of ``A^T + A``: the fill of an SPD matrix)
+    native : SuperLU's solves: None = the compiled kernel where it builds, False = SuperLU's
+        solve, True = the kernel or RuntimeError
+    backend : "auto" (CHOLMOD for a symmetric A when ``cholespy`` is installed and A is
+        positive definite, else SuperLU), "cholmod" (CHOLMOD or an error) or "superlu"
+
+    Attributes
+    ----------
+    backend : "cholmod" or "superlu", the one used
     """
 
-    def __init__(self, A, symmetric: bool = True, native: bool | None = None):
+    def __init__(self, A, symmetric: bool = True, native: bool | None = None, backend: str = "auto"):
+        if backend not in BACKENDS:
+            raise ValueError(f"backend must be one of {BACKENDS}, got {backend!r}")
         A = sp.csc_matrix(A, dtype=np.float64)
         if A.ndim != 2 or A.shape[0] != A.shape[1]:
             raise ValueError(f"A must be square, got {A.shape}")
         self.n = A.shape[0]
+        self._chol = None
+        self._fn = None
+        if backend != "superlu" and symmetric:
+            self._chol = self._cholmod(A, required=backend == "cholmod")
+        elif backend == "cholmod":
+            raise ValueError("backend 'cholmod' needs symmetric=True (a Cholesky factorisation)")
+        self.backend = "cholmod" if self._chol is not None else "superlu"
+        if self._chol is not None:
+            return
         opts = dict(permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0, options={"SymmetricMode": True}) \
             if symmetric else {}
         self.lu = sla.splu(A, **opts)
@@ -78,9 +115,31 @@ class Factor:
             self._pr = np.ascontiguousarray(self.lu.perm_r, np.int32)
             self._pc = np.ascontiguousarray(self.lu.perm_c, np.int32)
 
+    @staticmethod
+    def _cholmod(A, required: bool):
+        mod = _cholespy()
+        if mod is None:
+            if required:
+                raise RuntimeError("backend 'cholmod' needs the cholespy package: pip install cholespy")
+            return None
+        A = A.copy()
+        A.sort_indices()
+        if A.nnz >= 2 ** 31:
+            if required:
+                raise ValueError(f"backend 'cholmod' takes at most 2^31 - 1 entries, got {A.nnz}")
+            return None
+        try:
+            return mod.CholeskySolverD(A.shape[0], np.ascontiguousarray(A.indptr, np.int32),
+                                       np.ascontiguousarray(A.indices, np.int32),
+                                       np.ascontiguousarray(A.data, np.float64), mod.MatrixType.CSC)
+        except ValueError as e:                   # "Matrix is not positive definite!"
+            if required:
+                raise ValueError(f"backend 'cholmod' needs a positive definite matrix: {e}") from e
+            return None
+
     @property
     def native(self) -> bool:
-        """Whether :meth:`solve` runs the compiled kernel."""
+        """Whether the SuperLU back-end's solves run the compiled kernel (False for CHOLMOD)."""
         return self._fn is not None
 
     def solve(self, B: np.ndarray) -> np.ndarray:
@@ -88,6 +147,11 @@ class Factor:
         B = np.asarray(B, dtype=np.float64)
         if B.shape[:1] != (self.n,) or B.ndim > 2:
             raise ValueError(f"B must be ({self.n},) or ({self.n}, k), got {B.shape}")
+        if self._chol is not None:
+            B2 = np.ascontiguousarray(B.reshape(self.n, -1))
+            X = np.empty_like(B2)
+            self._chol.solve(B2, X)
+            return X.reshape(B.shape)
         if self._fn is None:
             return self.lu.solve(np.ascontiguousarray(B))
         B2 = np.ascontiguousarray(B.reshape(self.n, -1))

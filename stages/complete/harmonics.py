@@ -73,12 +73,14 @@ class ChebyshevProjection:
     cutoff : float, eigenvalue cutoff c (Weyl's law)
     lambda_max : float, upper bound of the spectrum used for the mapping to [-1, 1]
     coefficients : (d + 1,) float64, damped Chebyshev coefficients of the step filter
+    factor : the factorisation's back-end ("cholmod", "superlu"; "" when none was needed)
     """
 
     X: np.ndarray
     cutoff: float
     lambda_max: float
     coefficients: np.ndarray = field(repr=False)
+    factor: str = ""
 
     @property
     def degree(self) -> int:
@@ -316,7 +318,7 @@ def band_limit_fast(L, M, X: np.ndarray, k: int, area: float, rel_width: float =
 
 def band_limit_shift_invert(L, M, X: np.ndarray, k: int, area: float, rel_width: float = 0.1,
                             damping: str = "jackson", degree: int | None = None,
-                            native: bool | None = None) -> ChebyshevProjection:
+                            native: bool | None = None, factor: str = "auto") -> ChebyshevProjection:
     """Fast k-band reconstruction (eq. 6) by a Chebyshev filter of the shift-inverted operator.
 
     ``S = (L + c M)^-1 M`` has the eigenvalues ``mu = 1 / (lambda + c)`` in (0, 1/c] with the same
@@ -329,8 +331,10 @@ def band_limit_shift_invert(L, M, X: np.ndarray, k: int, area: float, rel_width:
         mu    :  1/c ... 1/(2c) ... 1/(c + lambda_max) ~ 0
         keep  :  [=========]
 
-    One sparse factorisation of ``L + c M`` (SPD), then d pairs of triangular solves, by the
-    compiled kernel of :mod:`.factor` (``native``: None where it builds, False SuperLU's own).
+    One sparse factorisation of ``L + c M`` (SPD), then d pairs of triangular solves
+    (:class:`.factor.Factor`: ``factor`` "auto" = CHOLMOD where cholespy is installed, else
+    SuperLU; "cholmod" / "superlu" to choose; ``native`` picks SuperLU's compiled solves: None
+    where the kernel builds, False SuperLU's own).
     ``ChebyshevProjection.lambda_max`` holds ``1 / c``, the top of the mu interval.
     """
     L, m = _check_LM(L, M)
@@ -341,7 +345,7 @@ def band_limit_shift_invert(L, M, X: np.ndarray, k: int, area: float, rel_width:
     kappa = 2.0 if damping == "jackson" else 1.0
     d = degree if degree is not None else int(np.ceil(2.0 * kappa * np.pi / rel_width))
     coef = step_coefficients(0.5 / c, 1.0 / c, d, damping, keep="above")
-    lu = Factor((L + sp.diags(c * m)).tocsc(), native=native)
+    lu = Factor((L + sp.diags(c * m)).tocsc(), native=native, backend=factor)
     X = np.asarray(X, dtype=np.float64)
     X2 = np.ascontiguousarray(X.reshape(L.shape[0], -1))
 
@@ -353,4 +357,4 @@ def band_limit_shift_invert(L, M, X: np.ndarray, k: int, area: float, rel_width:
     for cj in coef[2:]:
         T0, T1 = T1, 2.0 * B(T1) - T0
         Y += cj * T1
-    return ChebyshevProjection(Y.reshape(X.shape), c, 1.0 / c, coef)
+    return ChebyshevProjection(Y.reshape(X.shape), c, 1.0 / c, coef, lu.backend)

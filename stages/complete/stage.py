@@ -96,6 +96,10 @@ class CompleteParams:
     band : eigenpairs per shift-invert call in exact mode.
     fast_rel_width : transition width of the fast filter, relative to the cutoff eigenvalue.
     fast_damping : "jackson" or "lanczos" damping of the fast filter.
+    factor : the fast filter's sparse factorisation (:mod:`stages.complete.factor`): "auto"
+        (CHOLMOD through cholespy where installed, a dependency of the project: factor ~1.0 s
+        and 12 ms a solve on p00_skirt against SuperLU's 1.3 s + 0.2 s of set-up and 26 ms;
+        the same mesh to ~1e-14), "cholmod" or "superlu" (the reference).
     rows : "p" (square system) or "ring" (the paper's over-determined least squares).
     bulge_threshold : point-to-plane threshold of the bulge test in mean edge lengths (0 = off).
     bulge_fix : "plane" (a bulge moves along its normal onto its 1-ring plane, by at most
@@ -122,6 +126,7 @@ class CompleteParams:
     band: int = 200
     fast_rel_width: float = 0.2
     fast_damping: Literal["jackson", "lanczos"] = "lanczos"
+    factor: Literal["auto", "cholmod", "superlu"] = "auto"
     rows: Literal["p", "ring"] = "p"
     bulge_threshold: float = 0.5
     bulge_fix: Literal["plane", "average"] = "plane"
@@ -164,8 +169,9 @@ class Variant:
 
 
 def band_limit(V, L, M, k: int, mode: str, area: float, band: int = 200, rel_width: float = 0.1,
-               damping: str = "jackson") -> Spectral:
-    """k-band reconstruction of the coordinates ``V`` (n, 3) in the given mode (eq. 6)."""
+               damping: str = "jackson", factor: str = "auto") -> Spectral:
+    """k-band reconstruction of the coordinates ``V`` (n, 3) in the given mode (eq. 6);
+    ``factor``: the fast mode's factorisation back-end."""
     t0 = time.perf_counter()
     if mode == "exact":
         h = H.manifold_harmonics(L, M, k, band=band)
@@ -173,10 +179,14 @@ def band_limit(V, L, M, k: int, mode: str, area: float, band: int = 200, rel_wid
         Xk = H.reconstruct(h.basis, C)
         return Spectral(Xk, h.eigenvalues, C, time.perf_counter() - t0, {"bands": h.bands})
     if mode in ("fast", "fast_plain"):
-        fn = H.band_limit_shift_invert if mode == "fast" else H.band_limit_fast
-        f = fn(L, M, V, k, area, rel_width=rel_width, damping=damping)
-        return Spectral(f.X, np.zeros(0), f.coefficients, time.perf_counter() - t0,
-                        {"cutoff": f.cutoff, "lambda_max": f.lambda_max, "degree": f.degree, "damping": damping})
+        if mode == "fast":
+            f = H.band_limit_shift_invert(L, M, V, k, area, rel_width=rel_width, damping=damping, factor=factor)
+        else:
+            f = H.band_limit_fast(L, M, V, k, area, rel_width=rel_width, damping=damping)
+        info = {"cutoff": f.cutoff, "lambda_max": f.lambda_max, "degree": f.degree, "damping": damping}
+        if f.factor:
+            info["factor"] = f.factor
+        return Spectral(f.X, np.zeros(0), f.coefficients, time.perf_counter() - t0, info)
     raise ValueError(f"mode must be 'exact', 'fast' or 'fast_plain', got {mode!r}")
 
 
@@ -214,7 +224,7 @@ def complete_variants(V: np.ndarray, F: np.ndarray, region: np.ndarray, params: 
     if {"ours", "direct"} & set(params.variants):
         L, M = cotan_laplacian(V, F)
         spec = band_limit(V, L, M, params.k, params.mode, surface_area(V, F), params.band,
-                          params.fast_rel_width, params.fast_damping)
+                          params.fast_rel_width, params.fast_damping, params.factor)
     for name in params.variants:
         t0 = time.perf_counter()
         if name == "linear":
@@ -311,8 +321,9 @@ def _input_surface(path: Path, mesh) -> tuple[dict | None, int | None]:
 
 
 def _preload(params: CompleteParams) -> tuple[str, ...]:
-    """Libraries the runner may import while earlier tasks run (the self-intersection check and the Poisson baseline)."""
-    return ("pymeshlab",)
+    """Libraries the runner may import while earlier tasks run (the self-intersection check and
+    the Poisson baseline; CHOLMOD for the fast filter)."""
+    return ("pymeshlab", "cholespy") if params.mode == "fast" and params.factor != "superlu" else ("pymeshlab",)
 
 
 @stage(name="complete", after=("stitch", "interpolate"), params=CompleteParams,
