@@ -79,3 +79,25 @@ def test_bad_arguments_are_refused():
         render_views(V, F, colors=np.zeros((3, 3), np.uint8))
     with pytest.raises(ValueError, match="F must be"):
         render_views(V, F[:0])
+
+
+def test_fast_rays_match_the_renderers_first_hits():
+    """render_views' own ray grid (only the box's projection, cast from in front of the box, world
+    normals against the light turned into the world) gives the picture of the renderer's general
+    first_hits path, grey and coloured, on a closed person-like body seen from every view: at
+    most a few silhouette pixels differ (float32 ray origins one ulp apart)."""
+    from stages.common.preview import render_views_reference
+    from stages.complete.synthetic import person_like
+
+    case = person_like(128)
+    V, F = case.V, case.F
+    rng = np.random.default_rng(0)
+    col = rng.integers(0, 255, (len(V), 3)).astype(np.uint8)
+    views = ("front", "side", "back", "left", "top")
+    for c in (None, col):
+        a = render_views(V, F, c, views=views, size=(96, 128)).astype(int)
+        b = render_views_reference(V, F, c, views=views, size=(96, 128)).astype(int)
+        assert a.shape == b.shape == (128, 96 * 5, 3)
+        differ = np.abs(a - b).max(axis=2) > 1
+        assert differ.sum() <= 0.002 * differ.size, differ.sum()
+        assert (a != 255).any(axis=2).sum() > 0.1 * differ.size      # a picture (18 % of it), not a blank

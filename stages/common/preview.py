@@ -35,8 +35,16 @@ LIGHT = (-0.35, 0.45, 1.0)  # towards the light, in the view's frame
 AMBIENT = 0.3
 
 
-def view_camera(name: str, V: np.ndarray, size: tuple[int, int]) -> Camera:
-    """The orthographic camera of one preview view of the points ``V`` (n, 3).
+def box(V: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(lo, hi) (3,) of the points ``V`` (n, 3), column by column (``V.min(0)`` on a (n, 3)
+    array is ~6x slower: 2.7 against 0.46 ms for 127 k points)."""
+    return (np.array([V[:, j].min() for j in range(3)]), np.array([V[:, j].max() for j in range(3)]))
+
+
+def view_camera(name: str, V: np.ndarray, size: tuple[int, int],
+                bounds: tuple[np.ndarray, np.ndarray] | None = None) -> Camera:
+    """The orthographic camera of one preview view of the points ``V`` (n, 3) (``bounds``: their
+    :func:`box`, when the caller has it).
 
     The view's rotation maps the box centre to the origin; the pixel size makes the box's
     vertical extent (or its horizontal one, when that is the larger at this aspect) fill 1/1.1
@@ -45,8 +53,9 @@ def view_camera(name: str, V: np.ndarray, size: tuple[int, int]) -> Camera:
         raise ValueError(f"views must be among {sorted(_VIEWS)}, got {name!r}")
     R = np.asarray(_VIEWS[name], np.float64)
     w, h = int(size[0]), int(size[1])
-    center = 0.5 * (V.min(0) + V.max(0))
-    ext = np.abs(R) @ (V.max(0) - V.min(0))           # the box's extent along (right, up, depth)
+    lo, hi = box(V) if bounds is None else bounds
+    center = 0.5 * (lo + hi)
+    ext = np.abs(R) @ (hi - lo)                        # the box's extent along (right, up, depth)
     span = 1.1 * max(float(ext[1]), float(ext[0]) * h / max(w, 1), 1e-9)
     T = np.eye(4)
     T[:3, :3] = R
@@ -55,9 +64,63 @@ def view_camera(name: str, V: np.ndarray, size: tuple[int, int]) -> Camera:
                   world_to_camera=tuple(map(tuple, T.tolist())))
 
 
+def _check(V, F, colors, views):
+    V = np.asarray(V, np.float64)
+    F = np.asarray(F, np.int64)
+    if V.ndim != 2 or V.shape[1] != 3 or len(V) == 0:
+        raise ValueError(f"V must be (n, 3) float with n > 0, got {V.shape}")
+    if F.ndim != 2 or F.shape[1] != 3 or len(F) == 0:
+        raise ValueError(f"F must be (m, 3) int with m > 0, got {F.shape}")
+    if colors is not None:
+        colors = np.asarray(colors)
+        if colors.shape != (len(V), 3):
+            raise ValueError(f"colors must be ({len(V)}, 3) uint8, got {colors.shape} {colors.dtype}")
+    bad = [v for v in views if v not in _VIEWS]
+    if bad:
+        raise ValueError(f"views must be among {sorted(_VIEWS)}, got {bad}")
+    used = np.zeros(len(V), bool)
+    used[F.ravel()] = True
+    return V, F, colors, (V if used.all() else V[used])  # the framing ignores unreferenced vertices
+
+
+def _shade(normal_dot_light: np.ndarray, albedo, pixels: np.ndarray, cam: Camera) -> np.ndarray:
+    shade = AMBIENT + (1.0 - AMBIENT) * np.abs(normal_dot_light)  # two-sided: an open mesh's inside shows
+    img = np.full((cam.height * cam.width, 3), 255, np.uint8)
+    img[pixels] = np.clip(albedo * shade[:, None] + 0.5, 0, 255).astype(np.uint8)
+    return img.reshape(cam.height, cam.width, 3)
+
+
+def _view_rays(cam: Camera, lo: np.ndarray, hi: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(pixels (k,), world origins (k, 3), world direction (3,)) of the orthographic rays of
+    ``cam`` whose pixel lies on the projection of the box [lo, hi] (every other ray misses):
+    the pixel centres of :meth:`Camera.rays`, started in front of the box."""
+    T = cam.T
+    A, b = T[:3, :3], T[:3, 3]
+    corners = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])])
+    cc = corners @ A.T + b
+    ext = float(np.linalg.norm(hi - lo)) + 1e-9
+    pad = 1e-4 * ext
+    H, W, s = cam.height, cam.width, cam.pixel_size
+    x = cam.center[0] + (np.arange(W, dtype=np.float64) - (W - 1) / 2) * s
+    y = cam.center[1] - (np.arange(H, dtype=np.float64) - (H - 1) / 2) * s
+    us = np.flatnonzero((x >= cc[:, 0].min() - pad) & (x <= cc[:, 0].max() + pad))
+    vs = np.flatnonzero((y >= cc[:, 1].min() - pad) & (y <= cc[:, 1].max() + pad))
+    Ainv = np.linalg.inv(A)
+    z0 = float(cc[:, 2].max()) + 0.1 * ext
+    o = (x[us][None, :, None] * Ainv[:, 0] + y[vs][:, None, None] * Ainv[:, 1]
+         + (z0 * Ainv[:, 2] - Ainv @ b)).reshape(-1, 3)
+    return (vs[:, None] * W + us[None, :]).ravel(), o, -Ainv[:, 2]
+
+
 def render_views(V: np.ndarray, F: np.ndarray, colors: np.ndarray | None = None,
                  views: tuple[str, ...] = ("front", "side", "back"), size: tuple[int, int] = (400, 600)) -> np.ndarray:
     """Render ``(V, F)`` from several directions side by side.
+
+    Each view casts only the rays of its pixels on the mesh box's projection, from the box's
+    front, and shades a hit by its face's normal (the world normal against the light turned
+    into the world); :func:`render_views_reference` takes the renderer's general
+    :meth:`~stages.common.render.Renderer.first_hits` path (the same pictures, ~2x slower: it
+    transforms every vertex per view and derives every ray's frames).
 
     Parameters
     ----------
@@ -75,22 +138,32 @@ def render_views(V: np.ndarray, F: np.ndarray, colors: np.ndarray | None = None,
     """
     from stages.common.render import Renderer
 
-    V = np.asarray(V, np.float64)
-    F = np.asarray(F, np.int64)
-    if V.ndim != 2 or V.shape[1] != 3 or len(V) == 0:
-        raise ValueError(f"V must be (n, 3) float with n > 0, got {V.shape}")
-    if F.ndim != 2 or F.shape[1] != 3 or len(F) == 0:
-        raise ValueError(f"F must be (m, 3) int with m > 0, got {F.shape}")
-    if colors is not None:
-        colors = np.asarray(colors)
-        if colors.shape != (len(V), 3):
-            raise ValueError(f"colors must be ({len(V)}, 3) uint8, got {colors.shape} {colors.dtype}")
-    bad = [v for v in views if v not in _VIEWS]
-    if bad:
-        raise ValueError(f"views must be among {sorted(_VIEWS)}, got {bad}")
-    used = np.zeros(len(V), bool)
-    used[F.ravel()] = True
-    Vu = V[used]                                     # the framing ignores unreferenced vertices
+    V, F, colors, Vu = _check(V, F, colors, views)
+    lo, hi = box(Vu)
+    renderer = Renderer(V, F)
+    light = np.asarray(LIGHT) / np.linalg.norm(LIGHT)
+    col = None if colors is None else colors.astype(np.float64)
+    images = []
+    for name in views:
+        cam = view_camera(name, Vu, size, (lo, hi))
+        pix, o, d = _view_rays(cam, lo, hi)
+        face, w = renderer.cast(o, np.broadcast_to(d, o.shape))
+        k = np.flatnonzero(face >= 0)
+        fk = face[k]
+        light_w = cam.T[:3, :3].T @ light                # the view's light in the world (a rotation)
+        ndl = renderer.face_normals[fk] @ light_w
+        albedo = float(GREY) if col is None else np.einsum("kc,kcj->kj", w[k], col[F[fk]])
+        images.append(_shade(ndl, albedo, pix[k], cam))
+    return np.concatenate(images, axis=1)
+
+
+def render_views_reference(V: np.ndarray, F: np.ndarray, colors: np.ndarray | None = None,
+                           views: tuple[str, ...] = ("front", "side", "back"),
+                           size: tuple[int, int] = (400, 600)) -> np.ndarray:
+    """:func:`render_views` through :meth:`Renderer.first_hits` (camera-frame normals), for tests."""
+    from stages.common.render import Renderer
+
+    V, F, colors, Vu = _check(V, F, colors, views)
     renderer = Renderer(V, F)
     light = np.asarray(LIGHT) / np.linalg.norm(LIGHT)
     col = None if colors is None else colors.astype(np.float64)
@@ -98,9 +171,6 @@ def render_views(V: np.ndarray, F: np.ndarray, colors: np.ndarray | None = None,
     for name in views:
         cam = view_camera(name, Vu, size)
         h = renderer.first_hits(cam)
-        shade = AMBIENT + (1.0 - AMBIENT) * np.abs(h.normal @ light)  # two-sided: an open mesh's inside shows
         albedo = float(GREY) if col is None else np.einsum("kc,kcj->kj", h.bary, col[F[h.face]])
-        img = np.full((cam.height * cam.width, 3), 255, np.uint8)
-        img[h.pixels] = np.clip(albedo * shade[:, None] + 0.5, 0, 255).astype(np.uint8)
-        images.append(img.reshape(cam.height, cam.width, 3))
+        images.append(_shade(h.normal @ light, albedo, h.pixels, cam))
     return np.concatenate(images, axis=1)

@@ -213,13 +213,15 @@ class Renderer:
                 raise ValueError(f"colors must be ({len(self.V)}, 3) uint8, got {colors.shape} {colors.dtype}")
             colors = colors[:, :3].astype(np.float64)
         self.colors = colors
-        self._cross = _face_cross(self.V, self.F)
+        self._cross_cache = None
+        self._face_normals = None
         self._vertex_normals = None
-        self.face_normals = _face_normals(self.V, self.F, self._cross)
         # embree works in float32: shift the mesh to its box corner and scale it to ~100 units,
         # as trimesh's RayMeshIntersector does, so that precision does not depend on the units
-        self._origin = self.V.min(axis=0)
-        self._scale = 100.0 / max(float(np.ptp(self.V, axis=0).max()), 1e-12)
+        lo = np.array([self.V[:, j].min() for j in range(3)])   # column by column: ~6x faster than min(axis=0)
+        hi = np.array([self.V[:, j].max() for j in range(3)])
+        self._origin = lo
+        self._scale = 100.0 / max(float((hi - lo).max()), 1e-12)
         Vs = np.ascontiguousarray((self.V - self._origin) * self._scale, dtype=np.float32)
         Fs = np.ascontiguousarray(self.F, dtype=np.int32)
         lib = _embree_direct() if engine in ("auto", "direct") else None
@@ -240,11 +242,31 @@ class Renderer:
             self.engine = "embreex"
 
     @property
+    def _cross(self) -> np.ndarray:
+        """(m, 3) edge cross products of the faces, computed on first use."""
+        if self._cross_cache is None:
+            self._cross_cache = _face_cross(self.V, self.F)
+        return self._cross_cache
+
+    @property
+    def face_normals(self) -> np.ndarray:
+        """(m, 3) unit face normals (zeros for degenerate faces), computed on first use."""
+        if self._face_normals is None:
+            self._face_normals = _face_normals(self.V, self.F, self._cross)
+        return self._face_normals
+
+    @property
     def vertex_normals(self) -> np.ndarray:
         """(n, 3) area-weighted unit vertex normals, computed on first use (smooth shading)."""
         if self._vertex_normals is None:
             self._vertex_normals = vertex_normals(self.V, self.F, self._cross)
         return self._vertex_normals
+
+    def cast(self, o: np.ndarray, d: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """First hits of world rays ``o + t d`` (k, 3) for pictures: (face (k,) int64, -1 for a
+        miss; barycentric weights (k, 3) float64), embree's float32 cast without refinement."""
+        face, _, w = self._cast(np.asarray(o, np.float64), np.asarray(d, np.float64), refine=False)
+        return face, w
 
     def __del__(self):
         if getattr(self, "_handle", None):

@@ -173,8 +173,8 @@ def first_clean(close, tents):
 
 
 def _preload(params: InterpolateParams) -> tuple[str, ...]:
-    """Libraries the runner may import while earlier tasks run (the hole filling's image filters and the self-intersection check)."""
-    return ("scipy.ndimage", "pymeshlab")
+    """Libraries the runner may import while earlier tasks run (the hole filling's image filters, its k-d trees and the self-intersection check)."""
+    return ("scipy.ndimage", "scipy.spatial", "pymeshlab")
 
 
 @stage(name="interpolate", after=("stitch",), params=InterpolateParams,
