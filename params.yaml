@@ -100,6 +100,7 @@ complete:
   band: 200
   fast_rel_width: 0.2
   fast_damping: lanczos
+  factor: auto
   rows: p
   bulge_threshold: 0.5
   bulge_fix: plane
