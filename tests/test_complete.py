@@ -380,6 +380,8 @@ def test_mean_edge_length_matches_row_unique_reference():
     assert mean_edge_length(V, Fo) == _mean_edge_reference(V, Fo)
     assert mean_edge_length(V, np.array([[0, 1, 2]])) == pytest.approx(
         np.mean([np.linalg.norm(V[0] - V[1]), np.linalg.norm(V[1] - V[2]), np.linalg.norm(V[2] - V[0])]))
+    assert is_watertight_manifold(F, len(V))                    # closed: each edge once as a < b, no sort
+    assert mean_edge_length(V, F, closed=True) == pytest.approx(_mean_edge_reference(V, F), rel=1e-13)
 
 
 def test_untangle_local_check_equals_whole_mesh_check():
@@ -458,11 +460,14 @@ def test_candidate_kernel_matches_numpy_reference(blend):
 
     V0, V, F = _tangled(blend)
     moved = np.any(V != V0, axis=1)[F].any(axis=1)
-    for active in (None, moved):
+    c = V[F].mean(axis=1)
+    corner = moved & (c[:, 0] < np.median(c[moved, 0]))          # a grid spanning part of the fold
+    for active in (None, moved, corner, np.zeros(len(F), bool)):
         ref = candidate_pairs_reference(V, F, active)
         for threads in (1, 3):                                      # chunks of 1024 faces: 2 of them busy
             flag, count = candidate_faces(V, F, active, threads=threads)
-            assert count == len(ref) and (count > 0 or blend < 0.9)  # the fold: blend >= 0.9
+            assert count == len(ref)
+            assert count > 0 or blend < 0.9 or (active is not None and not active.any())  # the fold: blend >= 0.9
             assert np.array_equal(flag, _pair_faces(ref, len(F)))
 
 

@@ -18,7 +18,10 @@
  * extent): each active face (every face when ``active`` is NULL) is listed in every cell its
  * box (grown by eps) covers, every face looks up the cells of its own box, and a pair is looked
  * at only in the first cell both boxes cover, so once. Pairs of two inactive faces are never
- * looked at (the caller knows they are clean), and the grid holds only the few active faces.
+ * looked at (the caller knows they are clean), and the grid holds only the few active faces:
+ * it spans their boxes alone (a face's cell range is clamped to it, which keeps the first
+ * common cell of an active and an inactive face the same), and a face whose box misses that
+ * span is passed over (on a person with 500 active faces of 231 k: 18 -> ~10 ms a call).
  */
 #include <math.h>
 #include <pthread.h>
@@ -136,6 +139,7 @@ struct scan {
     const double *V; const int64_t *F; const uint8_t *active; double eps;
     const double *box; const int32_t *rng; const int64_t *start; const int32_t *list;
     int64_t dim[3]; int64_t m; int nthreads; int part; uint8_t *flag; int64_t count;
+    double span[6];                                     /* the box of the listed faces' boxes */
 };
 
 /* One thread's share of the scan: the faces g of chunks part, part + nthreads, ... against the
@@ -150,6 +154,9 @@ static void *scan_run(void *arg)
             const int32_t *s = j->rng + 6 * g;
             const double *bg = j->box + 6 * g;
             int g_listed = !j->active || j->active[g];
+            const double *sp = j->span;                 /* off the listed faces' span: no pair */
+            if (bg[0] > sp[3] || bg[3] < sp[0] || bg[1] > sp[4] || bg[4] < sp[1] || bg[2] > sp[5] || bg[5] < sp[2])
+                continue;
             for (int64_t x = s[0]; x <= s[3]; ++x)
                 for (int64_t y = s[1]; y <= s[4]; ++y)
                     for (int64_t z = s[2]; z <= s[5]; ++z) {
@@ -199,11 +206,17 @@ int64_t candidate_faces(int64_t n, const double *V, int64_t m, const int64_t *F,
                 if (x > hi) hi = x;
             }
             b[c] = lo - eps; b[3 + c] = hi + eps;
-            if (b[c] < gl[c]) gl[c] = b[c];
-            if (b[3 + c] > gh[c]) gh[c] = b[3 + c];
+            if (!active || active[f]) {                 /* the grid spans the listed faces only */
+                if (b[c] < gl[c]) gl[c] = b[c];
+                if (b[3 + c] > gh[c]) gh[c] = b[3 + c];
+            }
             if (hi - lo > e) e = hi - lo;
         }
         ext += e;
+    }
+    if (!(gl[0] <= gh[0])) {                            /* no listed face: no pair */
+        free(box); free(rng);
+        return 0;
     }
     double h = 2.0 * ext / (double)m;
     if (!(h > 0.0)) h = 1.0;
@@ -241,7 +254,8 @@ int64_t candidate_faces(int64_t n, const double *V, int64_t m, const int64_t *F,
                 for (int64_t z = r[2]; z <= r[5]; ++z) list[fill[(x * dim[1] + y) * dim[2] + z]++] = (int32_t)f;
     }
     free(fill);
-    struct scan job = {V, F, active, eps, box, rng, start, list, {dim[0], dim[1], dim[2]}, m, nthreads, 0, NULL, 0};
+    struct scan job = {V, F, active, eps, box, rng, start, list, {dim[0], dim[1], dim[2]}, m, nthreads, 0, NULL, 0,
+                       {gl[0], gl[1], gl[2], gh[0], gh[1], gh[2]}};
     struct scan jobs[MAX_THREADS];
     pthread_t tid[MAX_THREADS];
     int started[MAX_THREADS] = {0};

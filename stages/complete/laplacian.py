@@ -188,13 +188,21 @@ def vertex_adjacency(F: np.ndarray, n: int) -> sp.csr_matrix:
     return A
 
 
-def mean_edge_length(V: np.ndarray, F: np.ndarray) -> float:
+def mean_edge_length(V: np.ndarray, F: np.ndarray, closed: bool = False) -> float:
     """Mean length of the (unique) edges of a triangle mesh.
 
     The edges are found as sorted int64 keys ``a * n + b`` (a < b), the order of
     ``np.unique(axis=0)`` on the vertex pairs, by one sort of the keys (np.unique takes 40x
-    longer on 700 k keys with numpy 2.4's hashing path)."""
+    longer on 700 k keys with numpy 2.4's hashing path). ``closed=True``: the caller has checked
+    that every edge has two faces using it once in each direction (:func:`is_watertight_manifold`),
+    so each edge is exactly the one half-edge with a < b, taken in face order without a sort (the
+    same mean to rounding; 0.06 -> 0.01 s on a person)."""
     F = np.asarray(F, dtype=np.int64)
+    if closed:
+        a = F.ravel()
+        b = F[:, [1, 2, 0]].ravel()
+        k = a < b
+        return float(np.linalg.norm(V[a[k]] - V[b[k]], axis=1).mean())
     E = np.sort(np.concatenate([F[:, [0, 1]], F[:, [1, 2]], F[:, [2, 0]]]), axis=1)
     n = int(max(len(V), int(F.max()) + 1 if len(F) else 0))
     key = unique_keys(E[:, 0] * n + E[:, 1])

@@ -365,7 +365,7 @@ def run(inputs: Inputs, params: CompleteParams, out: Path) -> None:
         shared = surface_report(mesh.V, mesh.F, intersections=False)
     if base_sel is None and (params.self_intersections or (params.untangle and {"ours", "direct"} & set(params.variants))):
         base_sel = int(self_intersections(mesh.V, mesh.F).sum())
-    spacing = mean_edge_length(mesh.V, mesh.F)
+    spacing = mean_edge_length(mesh.V, mesh.F, closed=True)     # checked watertight above
     variants, spec = complete_variants(mesh.V, mesh.F, edit, params, holed,
                                        base_clean=None if base_sel is None else base_sel == 0, mean_edge=spacing)
     log = {"k": params.k, "mode": params.mode, "rows": params.rows, "mean_edge": spacing,
