@@ -54,11 +54,14 @@ SETTINGS = {
 }
 
 
-def scans_turned(folder: Path, yaw_deg: float) -> Path:
-    """A folder of links to the bundled scans and their bodies, with a ``dataset.json`` that turns
-    every person by ``yaw_deg`` about the up axis before the front view (data/adapters.py)."""
+BUNDLED = ROOT / "data" / "synthetic" / "meshes"
+
+
+def scans_turned(folder: Path, yaw_deg: float, src: Path = BUNDLED) -> Path:
+    """A folder of links to the scans of ``src`` (default the bundled ones) and their bodies, with
+    a ``dataset.json`` that turns every person by ``yaw_deg`` about the up axis before the front
+    view (data/adapters.py)."""
     folder.mkdir(parents=True, exist_ok=True)
-    src = ROOT / "data" / "synthetic" / "meshes"
     for p in sorted(src.glob("*.ply")):
         if not (folder / p.name).exists():
             os.symlink(p.resolve(), folder / p.name)
@@ -66,10 +69,10 @@ def scans_turned(folder: Path, yaw_deg: float) -> Path:
     return folder
 
 
-def scans_without_prior(folder: Path) -> Path:
-    """A folder of links to the bundled scans, their ``_body`` priors left out."""
+def scans_without_prior(folder: Path, src: Path = BUNDLED) -> Path:
+    """A folder of links to the scans of ``src`` (default the bundled ones), their ``_body``
+    priors left out."""
     folder.mkdir(parents=True, exist_ok=True)
-    src = ROOT / "data" / "synthetic" / "meshes"
     for p in sorted(src.glob("*.ply")):
         if not p.stem.endswith("_body") and not (folder / p.name).exists():
             os.symlink(p.resolve(), folder / p.name)
@@ -184,6 +187,9 @@ def main() -> None:
     ap.add_argument("--name", default="fidelity")
     ap.add_argument("--yaw", type=float, default=90.0, help="turn of the side setting, degrees")
     ap.add_argument("--only", nargs="+", default=None, help="only these people (while developing)")
+    ap.add_argument("--scans", type=Path, default=BUNDLED,
+                    help="scans (NAME.ply + NAME_body.ply) of the noprior and side settings (default: the "
+                         "bundled people; e.g. held-out people of data.synthetic.generate --out DIR: DIR/meshes)")
     args = ap.parse_args()
     records, per_person = [], []
     with tempfile.TemporaryDirectory(prefix="fidelity_") as tmp:
@@ -192,9 +198,9 @@ def main() -> None:
             if spec["dataset"]:
                 dataset = spec["dataset"]
             elif setting == "side":
-                dataset = f"meshes:{scans_turned(Path(tmp) / 'side', args.yaw)}"
+                dataset = f"meshes:{scans_turned(Path(tmp) / 'side', args.yaw, args.scans)}"
             else:
-                dataset = f"meshes:{scans_without_prior(Path(tmp) / 'scans')}"
+                dataset = f"meshes:{scans_without_prior(Path(tmp) / 'scans', args.scans)}"
             variants = args.variants or spec["variants"]
             scores, surfaces, seconds = run_setting(dataset, spec["set"] + args.set, variants, args.jobs,
                                                     Path(tmp) / f"reports_{setting}", args.cache, args.only)
