@@ -23,6 +23,19 @@ fits time ~ pixels^p per solver on the person.
                                           [--skip-person] [--skip-diligent] [--name integration]
     .venv/bin/python -m bench.integration --icon [--icon-solvers amg,cg-jacobi-c] [--name integration_icon]
 
+``--base REV`` (default ``8b98569``, the base of issue 15's second ``cg-jacobi-c`` target; ``--base
+none``: off): after the DiLiGenT cases above, ``cg-jacobi-c`` and ``cg-jacobi-c@2`` of revision
+REV against those of the working tree, on the same DiLiGenT objects. REV's code is checked out
+with ``git worktree add --detach`` into a temporary folder (removed at the end); each side runs in
+a worker process of its own (``python -m bench.integration --worker TREE``: this file, with TREE's
+``stages`` imported, so the two kernels and their Python modules never meet), warmed up first, and
+the runs alternate base, new, base, ... ``--repeat`` times per case (best kept). Prints base s,
+new s, ratio, MADE base / new (mm, 6 digits) and IRLS / CG iterations base / new per object and
+thread count, with the totals over the objects; the rows go into the JSON under
+``base_comparison``. ``--base-only``: only this comparison (no other solver, no person).
+
+    .venv/bin/python -m bench.integration --base-only [--base 8b98569] [--repeat 5]
+
 ``--icon`` (instead of the above): the front + back maps of the 8 bundled people at 512^2 as an
 image-format tool writes them (ICON / ECON ``normal_F`` / ``normal_B``): rendered at 2x,
 ``(n + 1) / 2`` on black averaged over each pixel's 2 x 2 footprint (the anti-aliased rim),
@@ -44,6 +57,10 @@ for _v in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
     os.environ.setdefault(_v, "1")
 
 import argparse
+import json
+import subprocess
+import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -174,8 +191,127 @@ def _timed(fn, methods, repeat):
     return out
 
 
+BASE = "8b98569"
+BASE_SOLVERS = ("cg-jacobi-c", "cg-jacobi-c@2")
+PYTHON = str(ROOT / ".venv" / "bin" / "python") if (ROOT / ".venv" / "bin" / "python").is_file() else sys.executable
+
+
+def worker(tree: str) -> None:
+    """``--worker TREE``: integrate DiLiGenT objects with TREE's ``stages.depth``, one request a line.
+
+    Reads JSON lines ``{"obj": path, "solver": name}`` from stdin, answers each with one JSON line
+    ``{"seconds", "made_mm", "iterations", "linear_iterations", "pixels"}``; the first request
+    and every object's first use also warm up (data loaded and one untimed run per solver).
+    """
+    sys.path.insert(0, tree)
+    for name in [m for m in sys.modules if m == "stages" or m.startswith("stages.")]:
+        del sys.modules[name]
+    from stages.depth import bilateral_integration, make_solver
+
+    def solver(method):
+        name, _, threads = method.partition("@")
+        return make_solver(name, threads=int(threads)) if threads else make_solver(name)
+
+    cache: dict = {}
+    for line in sys.stdin:
+        req = json.loads(line)
+        if req["obj"] not in cache:
+            cache[req["obj"]] = load_diligent(Path(req["obj"]))
+        n, m, K, gt = cache[req["obj"]]
+        kw = dict(K=K, k=2.0, max_iter=100, tol=1e-4, nonpositive="clamp")
+        if req.get("warm"):
+            bilateral_integration(n, m, solver=solver(req["solver"]), **kw)
+        t = time.perf_counter()
+        r = bilateral_integration(n, m, solver=solver(req["solver"]), **kw)
+        sec = time.perf_counter() - t
+        print(json.dumps(dict(seconds=sec, made_mm=made_scaled(r.depth, gt, m), iterations=int(r.iterations),
+                              linear_iterations=int(r.linear_iterations.sum()), pixels=int(m.sum()))), flush=True)
+
+
+class _Worker:
+    """A ``--worker`` process on one tree (see :func:`worker`)."""
+
+    def __init__(self, tree: Path):
+        env = dict(os.environ)
+        env["PYTHONPATH"] = str(ROOT)
+        self.proc = subprocess.Popen(["nice", "-n", "10", PYTHON, "-m", "bench.integration", "--worker", str(tree)],
+                                     cwd=ROOT, env=env, stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
+
+    def run(self, obj: Path, solver: str, warm: bool = False) -> dict:
+        self.proc.stdin.write(json.dumps({"obj": str(obj), "solver": solver, "warm": warm}) + "\n")
+        self.proc.stdin.flush()
+        line = self.proc.stdout.readline()
+        if not line:
+            raise RuntimeError(f"worker {self.proc.args} ended (rc {self.proc.poll()})")
+        return json.loads(line)
+
+    def close(self) -> None:
+        if self.proc.stdin:
+            self.proc.stdin.close()
+        try:
+            self.proc.wait(60)
+        except subprocess.TimeoutExpired:
+            self.proc.kill()
+
+
+def base_comparison(rev: str, data: Path, repeat: int, solvers=BASE_SOLVERS) -> list[dict]:
+    """``--base REV``: the rows of the base / new comparison (see the module docstring)."""
+    objs = sorted(p for p in data.iterdir() if (p / "normal_map.png").is_file())
+    with tempfile.TemporaryDirectory(prefix="bench-integration-") as tmp:
+        where = Path(tmp) / "base"
+        subprocess.run(["git", "-C", str(ROOT), "worktree", "add", "--detach", "--force", str(where), rev],
+                       check=True, capture_output=True, text=True)
+        sides = {}
+        try:
+            sides = {"base": _Worker(where), "new": _Worker(ROOT)}
+            runs: dict = {}
+            for obj in objs:
+                for s in solvers:
+                    for side, w in sides.items():
+                        runs[(obj.name, s, side)] = [w.run(obj, s, warm=True)]
+            for _ in range(repeat - 1):
+                for obj in objs:
+                    for s in solvers:
+                        for side, w in sides.items():
+                            runs[(obj.name, s, side)].append(w.run(obj, s))
+        finally:
+            for w in sides.values():
+                w.close()
+            subprocess.run(["git", "-C", str(ROOT), "worktree", "remove", "--force", str(where)], capture_output=True)
+    rows = []
+    for s in solvers:
+        tot = {"base": 0.0, "new": 0.0}
+        for obj in objs:
+            row = dict(case=obj.name, method=s, base_rev=rev)
+            for side in ("base", "new"):
+                rr = runs[(obj.name, s, side)]
+                best = min(r["seconds"] for r in rr)
+                tot[side] += best
+                row[f"{side}_s"] = best
+                row[f"{side}_all"] = [round(r["seconds"], 4) for r in rr]
+                row[f"made_{side}"] = f"{rr[-1]['made_mm']:.6f}"
+                row[f"irls_{side}"] = rr[-1]["iterations"]
+                row[f"cg_{side}"] = rr[-1]["linear_iterations"]
+            row["ratio"] = row["base_s"] / row["new_s"]
+            row["same"] = (row["made_base"] == row["made_new"] and row["irls_base"] == row["irls_new"]
+                           and row["cg_base"] == row["cg_new"])
+            rows.append(row)
+        rows.append(dict(case="total", method=s, base_rev=rev, base_s=tot["base"], new_s=tot["new"],
+                         ratio=tot["base"] / tot["new"],
+                         same=all(r["same"] for r in rows if r["method"] == s and r["case"] != "total")))
+    return rows
+
+
+def _print_base(rows: list[dict], rev: str, repeat: int, load: tuple) -> None:
+    table = [dict(r, made=f"{r['made_base']} / {r['made_new']}" if "made_base" in r else "",
+                  irls=f"{r['irls_base']} / {r['irls_new']}" if "irls_base" in r else "",
+                  cg=f"{r['cg_base']} / {r['cg_new']}" if "cg_base" in r else "") for r in rows]
+    print_table(table, ("case", "method", "base_s", "new_s", "ratio", "made", "irls", "cg", "same"),
+                title=f"cg-jacobi-c: base {rev} against the working tree (best of {repeat}, alternating; MADE mm "
+                      f"base / new; IRLS and CG iterations base / new; load {load[0]} -> {load[1]})")
+
+
 def main() -> None:
-    from stages.depth import BilateralIntegrator, bilateral_integration, integrate_back
     ap = argparse.ArgumentParser()
     ap.add_argument("--data", default=str(ROOT.parent / "shared/data/diligent"))
     ap.add_argument("--sizes", default="256,512,1024")
@@ -186,7 +322,26 @@ def main() -> None:
                                                  "integration_icon with --icon)")
     ap.add_argument("--icon", action="store_true", help="the 8-bit image-format maps of the bundled people instead")
     ap.add_argument("--icon-solvers", default="amg,cg-jacobi-c")
+    ap.add_argument("--base", default=BASE, help="revision whose cg-jacobi-c is compared with the working tree's on "
+                                                 f"DiLiGenT (default {BASE}; 'none': no comparison)")
+    ap.add_argument("--base-only", action="store_true", help="only the --base comparison")
+    ap.add_argument("--worker", default=None, help=argparse.SUPPRESS)
     args = ap.parse_args()
+    if args.worker:
+        worker(args.worker)
+        return
+    from stages.depth import BilateralIntegrator, bilateral_integration, integrate_back
+    if args.base_only:
+        if args.base == "none":
+            ap.error("--base-only needs a --base revision")
+        load_before = _loadavg()
+        rows = base_comparison(args.base, Path(args.data), args.repeat)
+        load_after = _loadavg()
+        _print_base(rows, args.base, args.repeat, (load_before, load_after))
+        write_results(args.name or "integration", [], extra={"base_comparison": rows, "load_before": load_before,
+                                                             "load_after": load_after,
+                                                             "omp_num_threads": os.environ.get("OMP_NUM_THREADS")})
+        return
     if args.icon:
         load_before = _loadavg()
         solvers = args.icon_solvers.split(",")
@@ -241,6 +396,11 @@ def main() -> None:
                 print(rec[-1], flush=True)
     elif not args.skip_diligent:
         print(f"no DiLiGenT folder at {data}: skipped")
+    base_rows = []
+    if data.is_dir() and not args.skip_diligent and args.base != "none":
+        load0 = _loadavg()
+        base_rows = base_comparison(args.base, data, args.repeat)
+        _print_base(base_rows, args.base, args.repeat, (load0, _loadavg()))
     if not args.skip_person:
         for size in map(int, args.sizes.split(",")):
             R, cam = person(size)
@@ -285,8 +445,11 @@ def main() -> None:
             speed[f"{case}/{m}"] = c["seconds"] / a["seconds"]
             print(f"{case}: {m} {speed[f'{case}/{m}']:.1f}x faster than cg-jacobi, MADE {a['made_mm']:.4f} vs "
                   f"{c['made_mm']:.4f} ({100 * (a['made_mm'] / c['made_mm'] - 1):+.1f} %)")
+    if base_rows:
+        _print_base(base_rows, args.base, args.repeat, (load_before, load_after))
     write_results(args.name, rec, extra={"time_exponent": fits, "speedup": speed, "omp_num_threads": threads,
-                                             "load_before": load_before, "load_after": load_after})
+                                             "load_before": load_before, "load_after": load_after,
+                                             "base_comparison": base_rows})
 
 
 if __name__ == "__main__":

@@ -1,6 +1,7 @@
 """Tests of the compiled Jacobi-PCG kernel (``cg-jacobi-c``) against the Python loop it replaces."""
 from __future__ import annotations
 
+import ctypes
 import multiprocessing as mp
 import warnings
 
@@ -43,7 +44,7 @@ def jacobi(L):
 
 
 @pytest.mark.parametrize("seed", range(4))
-@pytest.mark.parametrize("threads", [1, 3])
+@pytest.mark.parametrize("threads", [1, 2, 3])
 def test_kernel_follows_the_python_loop(kernel, seed, threads):
     L, rhs, x0 = random_system(seed)
     for rtol, maxiter in ((1e-3, 5000), (1e-10, 7), (1e-10, 5000)):
@@ -56,6 +57,83 @@ def test_kernel_follows_the_python_loop(kernel, seed, threads):
     # a start that already meets the tolerance (the last, converged solve): no iteration, the start returned
     x_c, it_c = make_solver("cg-jacobi-c", rtol=1e-3, threads=threads).solve(L, rhs, x_py)
     assert it_c == 0 and np.array_equal(x_c, x_py)
+
+
+def hole_system(seed: int, H: int = 14, W: int = 19):
+    """An IRLS system on a small mask with holes, ragged rows and two components (many segments)."""
+    rng = np.random.default_rng(seed)
+    v, u = np.mgrid[0:H, 0:W]
+    mask = (u - W / 2) ** 2 / (W / 2) ** 2 + (v - H / 2) ** 2 / (H / 2) ** 2 < 1.1
+    mask &= rng.random((H, W)) < 0.9                      # holes
+    mask[:, W // 3] = False                               # two components
+    g = pixel_graph(mask)
+    system = IRLSSystem(g, rng.uniform(0.5, 2.0, g.n), rng.uniform(0.5, 2.0, g.n), rng.normal(size=g.n),
+                        rng.normal(size=g.n), np.where(rng.random(g.n) < 0.05, 1e-3, 0.0), rng.normal(size=g.n))
+    L, rhs = system.assemble(rng.random(2 * g.n))
+    return L, rhs, rng.normal(size=g.n)
+
+
+@pytest.mark.parametrize("threads", [1, 2, 3, 5, 40])
+def test_fused_pass_at_chunk_boundaries(kernel, threads):
+    # the p update runs R rows ahead of the product, and each thread updates the R rows at both
+    # ends of its chunk first: chunks longer than 2 R (1-3 threads), shorter (5), shorter than R (40)
+    for seed in range(3):
+        L, rhs, x0 = hole_system(seed)
+        st = native.Stencil5(L)
+        assert st.ok and len(st.seg) > 20 and L.shape[0] // 40 < st.reach < L.shape[0] // 2
+        for rtol, maxiter in ((1e-3, 5000), (1e-10, 5), (1e-10, 5000)):
+            x_py, it_py = pcg(L, rhs, x0, jacobi(L), rtol, maxiter)
+            x_c, it_c = native.jacobi_pcg5(native.load(), st, L.data, rhs, x0, rtol, maxiter, threads)
+            assert it_c == it_py, (seed, rtol, maxiter)
+            assert np.max(np.abs(x_c - x_py)) <= 1e-9 * np.max(np.abs(x_py))
+
+
+def test_segments_give_the_neighbours(kernel):
+    L, _, _ = hole_system(0)
+    st = native.Stencil5(L)
+    n = L.shape[0]
+    ends = np.r_[st.seg[1:, 0], n]
+    assert st.seg[0, 0] == 0 and np.all(np.diff(st.seg[:, 0]) > 0)
+    rows = np.arange(n)
+    k = np.repeat(np.arange(len(st.seg)), ends - st.seg[:, 0])
+    assert np.array_equal(rows - st.seg[k, 1], st.up) and np.array_equal(rows + st.seg[k, 2], st.dn)
+    assert st.reach == max(1, int((rows - st.up).max()), int((st.dn - rows).max()))
+    # the slots are the CSR entries of each class
+    dense = L.toarray()
+    for k_, cols in enumerate((rows, rows + 1, st.dn, rows - 1, st.up)):
+        has = st.slot[k_] >= 0
+        assert np.array_equal(L.data[st.slot[k_][has]], dense[rows[has], cols[has]])
+
+
+def test_avx2_and_generic_builds_agree_to_the_bit(kernel, tmp_path):
+    # the vector width changes no result: elementwise operations and sums by fixed lanes
+    if not native.cpu_has_avx2():
+        pytest.skip("no AVX2 here")
+    fns = []
+    for flags in (native.FLAGS, native.FLAGS + ("-mavx2",)):
+        lib = ctypes.CDLL(str(native.build(tmp_path, flags)))
+        fn = lib.jacobi_pcg5
+        fn.argtypes, fn.restype = native.load().argtypes, ctypes.c_int
+        fns.append(fn)
+    for seed in range(2):
+        L, rhs, x0 = hole_system(seed, 40, 53)
+        st = native.Stencil5(L)
+        for threads in (1, 3):
+            a, b = (native.jacobi_pcg5(fn, st, L.data, rhs, x0, 1e-8, 5000, threads) for fn in fns)
+            assert a[1] == b[1] and np.array_equal(a[0], b[0])
+
+
+def test_matrix_not_symmetric_in_its_up_entries_uses_the_python_loop(kernel):
+    L, rhs, x0 = hole_system(1)
+    st = native.Stencil5(L)
+    L = L.copy()
+    row = int(st.r_up[len(st.r_up) // 2])
+    L.data[st.slot[4, row]] *= 1.5                       # (row, up[row]) no longer (up[row], row)
+    assert native.jacobi_pcg5(native.load(), st, L.data, rhs, x0, 1e-6, 100, 1) is None
+    solver = make_solver("cg-jacobi-c", rtol=1e-6)
+    x, it = solver.solve(L, rhs, x0)
+    assert solver.kernel == "python"
+    assert np.array_equal(x, CGJacobi(rtol=1e-6).solve(L, rhs, x0)[0])
 
 
 def test_whole_integration_is_the_baselines(kernel):

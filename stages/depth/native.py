@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import ctypes
 import os
+import platform
 import warnings
 from pathlib import Path
 
@@ -24,13 +25,39 @@ SOURCE = Path(__file__).with_name("jacobi_pcg.c")
 _state: dict = {}
 
 
-def build(directory: Path | None = None) -> Path:
+def cpu_has_avx2() -> bool:
+    """True on an x86-64 Linux processor that reports AVX2 (``/proc/cpuinfo``)."""
+    if platform.machine().lower() not in ("x86_64", "amd64"):
+        return False
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                if line.startswith("flags"):
+                    return "avx2" in line.split()
+    except OSError:
+        pass
+    return False
+
+
+def flags() -> tuple[str, ...]:
+    """The build flags: the shared ones, plus ``-mavx2`` where this processor has AVX2.
+
+    The kernel's vectors are then 4 doubles wide instead of 2; its operations are elementwise
+    IEEE ones and its sums have a fixed order (``jacobi_pcg.c``), so both builds give the same
+    numbers to the bit. The flags are part of the cached library's name: a processor without
+    AVX2 never loads the AVX2 build from a shared cache.
+    """
+    return FLAGS + (("-mavx2",) if cpu_has_avx2() else ())
+
+
+def build(directory: Path | None = None, build_flags: tuple[str, ...] | None = None) -> Path:
     """Compile the kernel (if not cached) and return the library's path; raises RuntimeError.
 
     The build itself is :func:`stages.common.native.build_library` (shared with the evaluation's
-    kernels): same compiler, flags, content-hashed name and atomic rename.
+    kernels): same compiler, content-hashed name and atomic rename; ``build_flags`` default
+    :func:`flags`.
     """
-    return build_library(SOURCE, FLAGS, directory)
+    return build_library(SOURCE, flags() if build_flags is None else tuple(build_flags), directory)
 
 
 def load():
@@ -41,8 +68,8 @@ def load():
     try:
         lib = ctypes.CDLL(str(build()))
         fn = lib.jacobi_pcg5
-        P = ctypes.c_void_p
-        fn.argtypes = [ctypes.c_int] + [P] * 9 + [ctypes.c_double, ctypes.c_int, P, ctypes.c_int]
+        P, I = ctypes.c_void_p, ctypes.c_int
+        fn.argtypes = [I, P, P, P, I, I, P, P, ctypes.c_double, I, P, I]
         fn.restype = ctypes.c_int
     except (RuntimeError, OSError) as e:
         warnings.warn(f"compiled Jacobi-PCG kernel unavailable, using the Python loop: {e}", RuntimeWarning,
@@ -64,12 +91,26 @@ def default_threads() -> int:
 
 
 class Stencil5:
-    """The five-coefficient form of a CSR matrix with a fixed 5-point pattern (see ``jacobi_pcg.c``).
+    """The kernel's form of a CSR matrix with a fixed 5-point pattern (see ``jacobi_pcg.c``).
 
     Built once per pattern: the slot in ``L.data`` of each row's entry, classified by column
-    (``< i - 1`` up, ``i - 1`` left, ``i`` diagonal, ``i + 1`` right, ``> i + 1`` down); then
-    :meth:`coefficients` is a few gathers per system. ``ok`` is False for a matrix that does not
-    have this form (a row with two entries in one class, or no diagonal).
+    (``< i - 1`` up, ``i - 1`` left, ``i`` diagonal, ``i + 1`` right, ``> i + 1`` down), and the
+    segments of rows with the same up / down offsets; the kernel reads the values from ``L.data``
+    through the slots. ``ok`` is False for a matrix that does not have this form (a row with two
+    entries in one class, or no diagonal).
+
+    Attributes (when ``ok``)
+    ------------------------
+    up, dn : (n,) int32
+        each row's up / down neighbour (the row itself where none)
+    slot : (5, n) int32
+        the slots in ``L.data`` of each row's diagonal, (i, i + 1), (i, dn[i]), (i, i - 1) and
+        (i, up[i]) entries, -1 where absent
+    seg : (nseg, 3) int32
+        rows ``seg[k, 0] <= i < seg[k + 1, 0]`` have ``up = i - seg[k, 1]`` and ``dn = i + seg[k, 2]``
+        (0: none)
+    reach : int
+        the largest offset (at least 1)
     """
 
     def __init__(self, L):
@@ -93,33 +134,45 @@ class Stencil5:
         self.dn = np.arange(n, dtype=np.int32)
         self.dn[self.r_down] = cols[down]
         self.indices = L.indices
-
-    def coefficients(self, L):
-        """-> (dg, rt, dw, uc) for the kernel, or None when ``L`` is not symmetric in its left/right entries."""
-        n, a = self.n, L.data
-        dg = np.ascontiguousarray(a[self.s_diag])
-        rt = np.zeros(n)
-        rt[self.r_right] = a[self.s_right]
-        lc = np.zeros(n)
-        lc[self.r_left] = a[self.s_left]
-        if not np.array_equal(lc[1:], rt[:-1]):
-            return None
-        dw = np.zeros(n)
-        dw[self.r_down] = a[self.s_down]
-        uc = np.zeros(n)
-        uc[self.r_up] = a[self.s_up]
-        return dg, rt, dw, uc
+        self.slot = np.full((5, n), -1, dtype=np.int32)
+        self.slot[0] = diag
+        for k, (r, sl) in enumerate(((self.r_right, right), (self.r_down, down), (self.r_left, left),
+                                     (self.r_up, up)), start=1):
+            self.slot[k, r] = sl
+        uoff = np.arange(n) - self.up
+        doff = self.dn - np.arange(n)
+        change = np.flatnonzero((np.diff(uoff) != 0) | (np.diff(doff) != 0)) + 1
+        start = np.r_[0, change] if n else np.zeros(0, int)
+        self.seg = np.ascontiguousarray(np.stack([start, uoff[start], doff[start]], axis=1), dtype=np.int32)
+        self.reach = int(max(1, uoff.max(initial=0), doff.max(initial=0)))
 
 
-def jacobi_pcg5(fn, st: Stencil5, coeffs, inv: np.ndarray, b: np.ndarray, x0: np.ndarray, rtol: float,
-                maxiter: int, threads: int) -> tuple[np.ndarray, int]:
-    """Run the compiled kernel on one system (``inv``: the (n,) Jacobi preconditioner, float64);
-    same contract as :func:`stages.depth.solvers.pcg`."""
-    dg, rt, dw, uc = coeffs
-    inv = np.ascontiguousarray(inv, dtype=np.float64)
-    x = np.array(x0, dtype=np.float64, copy=True)
+def jacobi_pcg5(fn, st: Stencil5, data: np.ndarray, b: np.ndarray, x0: np.ndarray, rtol: float, maxiter: int,
+                threads: int) -> tuple[np.ndarray, int] | None:
+    """Run the compiled kernel on one system; same contract as :func:`stages.depth.solvers.pcg`
+    with the Jacobi preconditioner ``1 / max(diag, 1e-5)``.
+
+    Parameters
+    ----------
+    fn : the kernel (:func:`load`)
+    st : Stencil5 of the matrix's pattern (``st.ok``)
+    data : (nnz,) float64, the matrix's CSR values (in the pattern's order)
+    b, x0 : (n,) float64, right-hand side and start
+    rtol, maxiter, threads : the tolerance, the iteration limit, the number of threads
+
+    Returns
+    -------
+    (x (n,) float64, iterations), or None when the matrix is not symmetric in the entries the
+    kernel reads ((i, i - 1) as (i - 1, i), (i, up[i]) as (up[i], i)): the caller falls back.
+    """
+    n = st.n
+    data = np.ascontiguousarray(data, dtype=np.float64)
+    xp = np.zeros(n + 2)
+    xp[1:n + 1] = x0
     b = np.ascontiguousarray(b, dtype=np.float64)
-    work = np.empty(3 * st.n + 2)
-    ptr = [v.ctypes.data for v in (dg, rt, dw, uc, st.up, st.dn, inv, b, x, work)]
-    it = fn(st.n, *ptr[:9], float(rtol), int(maxiter), ptr[9], int(threads))
-    return x, int(it)
+    work = np.empty(7 * n + 3)
+    it = fn(n, data.ctypes.data, st.slot.ctypes.data, st.seg.ctypes.data, len(st.seg), st.reach, b.ctypes.data,
+            xp.ctypes.data, float(rtol), int(maxiter), work.ctypes.data, int(threads))
+    if it < 0:
+        return None
+    return xp[1:n + 1], int(it)

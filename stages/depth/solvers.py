@@ -214,13 +214,13 @@ class CGJacobiC:
             L = _int32(L)
             if self._st is None or self._st.indices is not L.indices:
                 self._st = native.Stencil5(L)
-            coeffs = self._st.coefficients(L) if self._st.ok else None
-            if coeffs is not None:
+            if self._st.ok:
                 threads = self.threads or native.default_threads()
                 threads = max(1, min(threads, L.shape[0] // self.min_rows_per_thread))
-                self.kernel = "c"
-                return native.jacobi_pcg5(fn, self._st, coeffs, jacobi_inverse(coeffs[0]), rhs, x0, self.rtol,
-                                          self.maxiter, threads)
+                out = native.jacobi_pcg5(fn, self._st, L.data, rhs, x0, self.rtol, self.maxiter, threads)
+                if out is not None:
+                    self.kernel = "c"
+                    return out
         self.kernel = "python"
         return CGJacobi(rtol=self.rtol, maxiter=self.maxiter).solve(L, rhs, x0)
 
