@@ -30,8 +30,9 @@ with ``git worktree add --detach`` into a temporary folder (removed at the end);
 a worker process of its own (``python -m bench.integration --worker TREE``: this file, with TREE's
 ``stages`` imported, so the two kernels and their Python modules never meet), warmed up first, and
 the runs alternate base, new, base, ... ``--repeat`` times per case (best kept). Prints base s,
-new s, ratio, MADE base / new (mm, 6 digits) and IRLS / CG iterations base / new per object and
-thread count, with the totals over the objects; the rows go into the JSON under
+new s, ratio, the time inside the solver's ``solve`` in those runs (base, new, ratio), MADE base /
+new (mm, 6 digits) and IRLS / CG iterations base / new per object and thread count, with the
+totals over the objects; the rows go into the JSON under
 ``base_comparison``. ``--base-only``: only this comparison (no other solver, no person).
 
     .venv/bin/python -m bench.integration --base-only [--base 8b98569] [--repeat 5]
@@ -221,11 +222,23 @@ def worker(tree: str) -> None:
         kw = dict(K=K, k=2.0, max_iter=100, tol=1e-4, nonpositive="clamp")
         if req.get("warm"):
             bilateral_integration(n, m, solver=solver(req["solver"]), **kw)
+        sv, inside = solver(req["solver"]), [0.0]
+        solve = sv.solve
+
+        def timed_solve(*a, **k):
+            t0 = time.perf_counter()
+            try:
+                return solve(*a, **k)
+            finally:
+                inside[0] += time.perf_counter() - t0
+
+        sv.solve = timed_solve
         t = time.perf_counter()
-        r = bilateral_integration(n, m, solver=solver(req["solver"]), **kw)
+        r = bilateral_integration(n, m, solver=sv, **kw)
         sec = time.perf_counter() - t
-        print(json.dumps(dict(seconds=sec, made_mm=made_scaled(r.depth, gt, m), iterations=int(r.iterations),
-                              linear_iterations=int(r.linear_iterations.sum()), pixels=int(m.sum()))), flush=True)
+        print(json.dumps(dict(seconds=sec, solve_seconds=inside[0], made_mm=made_scaled(r.depth, gt, m),
+                              iterations=int(r.iterations), linear_iterations=int(r.linear_iterations.sum()),
+                              pixels=int(m.sum()))), flush=True)
 
 
 class _Worker:
@@ -280,24 +293,28 @@ def base_comparison(rev: str, data: Path, repeat: int, solvers=BASE_SOLVERS) -> 
             subprocess.run(["git", "-C", str(ROOT), "worktree", "remove", "--force", str(where)], capture_output=True)
     rows = []
     for s in solvers:
-        tot = {"base": 0.0, "new": 0.0}
+        tot = {"base": 0.0, "new": 0.0, "base_solve": 0.0, "new_solve": 0.0}
         for obj in objs:
             row = dict(case=obj.name, method=s, base_rev=rev)
             for side in ("base", "new"):
                 rr = runs[(obj.name, s, side)]
-                best = min(r["seconds"] for r in rr)
-                tot[side] += best
-                row[f"{side}_s"] = best
+                best = min(rr, key=lambda r: r["seconds"])
+                tot[side] += best["seconds"]
+                tot[f"{side}_solve"] += best["solve_seconds"]
+                row[f"{side}_s"] = best["seconds"]
+                row[f"{side}_solve_s"] = best["solve_seconds"]
                 row[f"{side}_all"] = [round(r["seconds"], 4) for r in rr]
                 row[f"made_{side}"] = f"{rr[-1]['made_mm']:.6f}"
                 row[f"irls_{side}"] = rr[-1]["iterations"]
                 row[f"cg_{side}"] = rr[-1]["linear_iterations"]
             row["ratio"] = row["base_s"] / row["new_s"]
+            row["solve_ratio"] = row["base_solve_s"] / row["new_solve_s"]
             row["same"] = (row["made_base"] == row["made_new"] and row["irls_base"] == row["irls_new"]
                            and row["cg_base"] == row["cg_new"])
             rows.append(row)
         rows.append(dict(case="total", method=s, base_rev=rev, base_s=tot["base"], new_s=tot["new"],
-                         ratio=tot["base"] / tot["new"],
+                         ratio=tot["base"] / tot["new"], base_solve_s=tot["base_solve"], new_solve_s=tot["new_solve"],
+                         solve_ratio=tot["base_solve"] / tot["new_solve"],
                          same=all(r["same"] for r in rows if r["method"] == s and r["case"] != "total")))
     return rows
 
@@ -306,9 +323,11 @@ def _print_base(rows: list[dict], rev: str, repeat: int, load: tuple) -> None:
     table = [dict(r, made=f"{r['made_base']} / {r['made_new']}" if "made_base" in r else "",
                   irls=f"{r['irls_base']} / {r['irls_new']}" if "irls_base" in r else "",
                   cg=f"{r['cg_base']} / {r['cg_new']}" if "cg_base" in r else "") for r in rows]
-    print_table(table, ("case", "method", "base_s", "new_s", "ratio", "made", "irls", "cg", "same"),
-                title=f"cg-jacobi-c: base {rev} against the working tree (best of {repeat}, alternating; MADE mm "
-                      f"base / new; IRLS and CG iterations base / new; load {load[0]} -> {load[1]})")
+    print_table(table, ("case", "method", "base_s", "new_s", "ratio", "base_solve_s", "new_solve_s", "solve_ratio",
+                        "made", "irls", "cg", "same"),
+                title=f"cg-jacobi-c: base {rev} against the working tree (best of {repeat}, alternating; *_solve_s: "
+                      f"the time inside the solver's solve in that run; MADE mm base / new; IRLS and CG iterations "
+                      f"base / new; load {load[0]} -> {load[1]})")
 
 
 def main() -> None:
