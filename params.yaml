@@ -69,6 +69,7 @@ stitch:
   region_min_pixels: 50
   fit_prior: 0.1
   fit_contact: 1.0
+  fit_contact_noprior: 3.0
   fit_center: box
   fit_rim_slope: 0.5
   discontinuity: jump

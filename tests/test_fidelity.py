@@ -161,6 +161,26 @@ def test_stitch_fit_recovers_the_arm_from_the_body_prior():
     assert np.median(np.abs(err)) < 0.5
 
 
+def test_the_contact_weight_without_a_prior_is_its_own():
+    """stitch's fit weighs the contacts by ``fit_contact_noprior`` when there is no body prior
+    (recorded in the anchor stats) and by ``fit_contact`` when there is one: the no-prior result
+    is the one of a fit with that contact weight, the prior result does not see it."""
+    cam, tf, tb, _ = cylinder_scene()
+    rf = depth_regions(tf, 1.0)
+    lost = np.where(rf.labels == rf.labels[48, 48], -9.0, 0.0)
+    hf, hb = tf + lost, tb + 4.0
+    a = stitch(hf, hb, cam, StitchParams(fit_contact=1.0, fit_contact_noprior=3.0))
+    b = stitch(hf, hb, cam, StitchParams(fit_contact=3.0, fit_contact_noprior=3.0))
+    assert a.stats["anchor"]["contact_weight"] == 3.0 and not a.stats["anchor"]["prior"]
+    assert np.array_equal(a.V, b.V)
+    e = stitch(hf, hb, cam, StitchParams(fit_contact=1.0, fit_contact_noprior=1.0))
+    assert not (a.V.shape == e.V.shape and np.array_equal(a.V, e.V))   # the weight matters here
+    pf, pb = tf - 2.0, tb + 2.0
+    c = stitch(hf, hb, cam, StitchParams(fit_contact_noprior=50.0), prior_front=pf, prior_back=pb)
+    d = stitch(hf, hb, cam, StitchParams(), prior_front=pf, prior_back=pb)
+    assert c.stats["anchor"]["contact_weight"] == 1.0 and np.array_equal(c.V, d.V)
+
+
 # --------------------------------------------------------------------------- strip and surfaces
 def test_strip_of_a_known_width_has_rows_from_its_own_gap():
     """A box 40 px wide whose front and back are flat (a wall all round): every column of the

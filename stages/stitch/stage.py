@@ -63,6 +63,13 @@ class StitchParams:
         silhouette coupling alone pulls a region whose contour is mostly a wall seen along its
         length (the side of a foot: toes and heel 25 cm apart) onto the other map; the contacts
         keep it where integration put it.
+    fit_contact_noprior : the contact weight when the sample has no body prior. There the
+        silhouette and the contacts alone set the offsets, and the contacts are the steadier:
+        ``ours`` Chamfer mean with ground-truth normals and no prior, 1.0 / 3.0 (default) /
+        10.0: 0.715 / 0.546 / 0.784 cm on the 8 bundled people, and on 16 held-out generated
+        people (``data.synthetic.generate --count 16 --seed 900``, chosen there) 1.099 / 0.951 cm
+        (median 0.790 / 0.609; better on 11 of the 16). With a prior the prior's pixels
+        outweigh both and ``fit_contact`` stays 1.0 (3.0 made the depth error worse, above).
     fit_center : without a body prior, "box" (the z range centred on 0, as prepare frames the
         subject for an orthographic camera) or "none" (the largest front region keeps the depth
         stage's offset; always so for a perspective camera, whose origin is the eye).
@@ -82,6 +89,7 @@ class StitchParams:
     region_min_pixels: int = 50
     fit_prior: float = 0.1
     fit_contact: float = 1.0
+    fit_contact_noprior: float = 3.0
     fit_center: Literal["box", "none"] = "box"
     fit_rim_slope: float = 0.5
     discontinuity: Literal["jump", "weights", "both"] = "jump"
@@ -202,7 +210,7 @@ def fit_regions(hf: np.ndarray, hb: np.ndarray, camera: Camera, params: StitchPa
     fit = fit_offsets(hf, hb, rf.labels, rb.labels, rim.pix[turns], rim.rim_f[turns], rim.rim_b[turns], pix,
                       np.asarray(prior_front, np.float64) if have else None,
                       np.asarray(prior_back, np.float64) if have else None,
-                      w_prior=params.fit_prior, w_contact=params.fit_contact,
+                      w_prior=params.fit_prior, w_contact=params.fit_contact if have else params.fit_contact_noprior,
                       center=params.fit_center if camera.projection == "orthographic" else "none")
     hf2 = hf + np.where(rf.labels >= 0, fit.front[np.maximum(rf.labels, 0)], np.nan)
     hb2 = hb + np.where(rb.labels >= 0, fit.back[np.maximum(rb.labels, 0)], np.nan)
@@ -215,6 +223,7 @@ def fit_regions(hf: np.ndarray, hb: np.ndarray, camera: Camera, params: StitchPa
               "regions_front": int(len(rf.sizes)), "regions_back": int(len(rb.sizes)),
               "steep_front": int(rf.steep.sum()), "steep_back": int(rb.steep.sum()),
               "rim_pixels": int(turns.sum()), "wall_pixels": int((~turns).sum()),
+              "contact_weight": params.fit_contact if have else params.fit_contact_noprior,
               "iterations": fit.iterations, "terms": fit.terms}
     return hf2, hb2, (rf.labels, rb.labels), anchor, comps
 
