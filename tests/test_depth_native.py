@@ -105,12 +105,15 @@ def test_segments_give_the_neighbours(kernel):
         assert np.array_equal(L.data[st.slot[k_][has]], dense[rows[has], cols[has]])
 
 
-def test_avx2_and_generic_builds_agree_to_the_bit(kernel, tmp_path):
-    # the vector width changes no result: elementwise operations and sums by fixed lanes
-    if not native.cpu_has_avx2():
+def test_vector_widths_agree_to_the_bit(kernel, tmp_path):
+    # the vector width (SSE2 2, AVX2 4, AVX-512 8 doubles) changes no result: elementwise
+    # operations and sums by fixed lanes
+    have = native.cpu_flags()
+    builds = [native.FLAGS] + [native.FLAGS + (f"-m{isa}",) for isa in ("avx2", "avx512f") if isa in have]
+    if len(builds) < 2 or native.isa_flags() == ():
         pytest.skip("no AVX2 here")
     fns = []
-    for flags in (native.FLAGS, native.FLAGS + ("-mavx2",)):
+    for flags in builds:
         lib = ctypes.CDLL(str(native.build(tmp_path, flags)))
         fn = lib.jacobi_pcg5
         fn.argtypes, fn.restype = native.load().argtypes, ctypes.c_int
@@ -119,8 +122,9 @@ def test_avx2_and_generic_builds_agree_to_the_bit(kernel, tmp_path):
         L, rhs, x0 = hole_system(seed, 40, 53)
         st = native.Stencil5(L)
         for threads in (1, 3):
-            a, b = (native.jacobi_pcg5(fn, st, L.data, rhs, x0, 1e-8, 5000, threads) for fn in fns)
-            assert a[1] == b[1] and np.array_equal(a[0], b[0])
+            first, *others = (native.jacobi_pcg5(fn, st, L.data, rhs, x0, 1e-8, 5000, threads) for fn in fns)
+            for other in others:
+                assert other[1] == first[1] and np.array_equal(other[0], first[0])
 
 
 def test_matrix_not_symmetric_in_its_up_entries_uses_the_python_loop(kernel):

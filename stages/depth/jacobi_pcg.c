@@ -46,11 +46,12 @@
  *    row) that bounded it. The iterate moves by rounding only (the Python loop's BLAS sums in yet
  *    another order), deterministically for a given thread count; the pieces depend on the
  *    pattern and the thread count only.
- *  - Vectors of VW doubles (GCC / Clang vector extension): 4 with AVX2 (native.py adds -mavx2
- *    on such a processor), else 2. Elementwise IEEE operations and sums by fixed lanes of 8: both
- *    builds give the same bits (tested).
- * Measured (bear system, 428 CG iterations, one thread, 2-core development machine): 2.7-3.1 ns
- * per row and iteration before, 1.9-2.1 after; in the cache (5k rows) 2.3 before, 1.7 after.
+ *  - Vectors of VW doubles (GCC / Clang vector extension): 8 with AVX-512, 4 with AVX2 (native.py
+ *    adds -mavx512f or -mavx2 on such a processor), else 2. Elementwise IEEE operations and sums
+ *    by fixed lanes of 8: all builds give the same bits (tested).
+ * Measured (bear system, 428 CG iterations, one thread, 2-core development machine, loaded):
+ * 2.7-3.1 ns per row and iteration before; after 2.0-2.3 (SSE2), 1.9-2.0 (AVX2), 1.75 (AVX-512);
+ * in the cache (5k rows of a rectangle) 2.3 before, 1.5 (AVX2), 1.4 (AVX-512) after.
  * Tried and dropped: the r update swept backwards (so that it starts on the rows the product
  * pass left in the cache: no gain); x updated in the r pass instead of the deferred update
  * (2.40 against 2.23 ns); larger blocks (1024, 2048 rows: no difference).
@@ -108,9 +109,11 @@ typedef struct {
 } arg_t;
 
 /* VW doubles (GCC / Clang vector extension; elementwise IEEE operations, so the width changes no
- * result): 4 where the build targets AVX2 (stages/depth/native.py adds -mavx2 on such a
- * processor), else 2 (SSE2, any x86-64) */
-#ifdef __AVX2__
+ * result): 8 where the build targets AVX-512, 4 for AVX2 (stages/depth/native.py adds -mavx512f
+ * or -mavx2 on such a processor), else 2 (SSE2, any x86-64) */
+#if defined(__AVX512F__)
+#define VW 8
+#elif defined(__AVX2__)
 #define VW 4
 #else
 #define VW 2

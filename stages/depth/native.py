@@ -25,29 +25,35 @@ SOURCE = Path(__file__).with_name("jacobi_pcg.c")
 _state: dict = {}
 
 
-def cpu_has_avx2() -> bool:
-    """True on an x86-64 Linux processor that reports AVX2 (``/proc/cpuinfo``)."""
-    if platform.machine().lower() not in ("x86_64", "amd64"):
-        return False
+def cpu_flags() -> set[str]:
+    """The processor's feature flags (``/proc/cpuinfo``; empty where there is none)."""
     try:
         with open("/proc/cpuinfo") as f:
             for line in f:
                 if line.startswith("flags"):
-                    return "avx2" in line.split()
+                    return set(line.split(":", 1)[1].split())
     except OSError:
         pass
-    return False
+    return set()
+
+
+def isa_flags() -> tuple[str, ...]:
+    """``("-mavx512f",)`` or ``("-mavx2",)`` on an x86-64 processor that has it, else ()."""
+    if platform.machine().lower() not in ("x86_64", "amd64"):
+        return ()
+    have = cpu_flags()
+    return ("-mavx512f",) if "avx512f" in have else ("-mavx2",) if "avx2" in have else ()
 
 
 def flags() -> tuple[str, ...]:
-    """The build flags: the shared ones, plus ``-mavx2`` where this processor has AVX2.
+    """The build flags: the shared ones, plus :func:`isa_flags`.
 
-    The kernel's vectors are then 4 doubles wide instead of 2; its operations are elementwise
-    IEEE ones and its sums have a fixed order (``jacobi_pcg.c``), so both builds give the same
-    numbers to the bit. The flags are part of the cached library's name: a processor without
-    AVX2 never loads the AVX2 build from a shared cache.
+    The kernel's vectors are then 8 or 4 doubles wide instead of 2; its operations are elementwise
+    IEEE ones and its sums have a fixed order (``jacobi_pcg.c``), so every build gives the same
+    numbers to the bit. The flags are part of the cached library's name: a processor without the
+    instructions never loads such a build from a shared cache.
     """
-    return FLAGS + (("-mavx2",) if cpu_has_avx2() else ())
+    return FLAGS + isa_flags()
 
 
 def build(directory: Path | None = None, build_flags: tuple[str, ...] | None = None) -> Path:
