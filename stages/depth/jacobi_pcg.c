@@ -52,9 +52,13 @@
  * Measured (bear system, 428 CG iterations, one thread, 2-core development machine, loaded):
  * 2.7-3.1 ns per row and iteration before; after 2.0-2.3 (SSE2), 1.9-2.0 (AVX2), 1.75 (AVX-512);
  * in the cache (5k rows of a rectangle) 2.3 before, 1.5 (AVX2), 1.4 (AVX-512) after.
- * Tried and dropped: the r update swept backwards (so that it starts on the rows the product
- * pass left in the cache: no gain); x updated in the r pass instead of the deferred update
- * (2.40 against 2.23 ns); larger blocks (1024, 2048 rows: no difference).
+ * Tried and dropped (bear system, best of 7-15, alternating): the r update swept backwards, so
+ * that it starts on the rows the product pass left in the cache (2.01-2.03 against 1.92-2.04
+ * ns: no gain); x updated in the r pass instead of the deferred update (1.89 against 1.81 ns
+ * with AVX-512; 2.40 against 2.23 with SSE2); larger blocks (1024, 2048 rows: no difference);
+ * inv recomputed from dg in the r pass (one array less in the cache, a division more: 2.14
+ * against 2.07 ns); a product's last rows by vectors of 4 and 2 instead of one by one (1.73
+ * against 1.73 ns); p.Ap in a pass of its own over the block just computed (0.1-0.2 ns slower).
  *
  * Threads: POSIX threads started by each call and joined before it returns (no pool survives
  * the call, so a process may fork afterwards: OpenMP's pool would deadlock a forked child),
