@@ -498,3 +498,44 @@ def test_integration_leaves_the_rim_out_and_keeps_unit_maps_as_they_were():
     assert a.n_rim == 0 and np.array_equal(a.depth, b.depth, equal_nan=True)
     with pytest.raises(ValueError, match="rim_tol"):
         bilateral_integration(nf, mf, pixel_size=sf, rim_tol=-1)
+
+
+def test_compiled_assembly_is_numpys_bit_for_bit():
+    """IRLSSystem.assemble through assemble.c gives numpy's matrix and right-hand side exactly (and
+    one_sided its differences),
+    on a mask with holes and ragged borders, random weights and coefficients, with and without a
+    prior diagonal; a wrong weight vector is an error naming the expected shape."""
+    from stages.depth.grid import pixel_graph
+    from stages.depth.system import IRLSSystem
+
+    rng = np.random.default_rng(7)
+    mask = rng.random((37, 41)) < 0.8
+    mask[10:15, 12:30] = False
+    g = pixel_graph(mask)
+    for gamma in (np.zeros(g.n), rng.uniform(0, 1e-3, g.n)):
+        sysm = IRLSSystem(g, rng.uniform(0.5, 2, g.n), rng.uniform(0.5, 2, g.n), rng.normal(size=g.n),
+                          rng.normal(size=g.n), gamma, rng.normal(size=g.n))
+        for _ in range(3):
+            w = rng.random(2 * g.n)
+            L0, r0 = sysm.assemble(w, native=False)
+            d0 = L0.data.copy()
+            L1, r1 = sysm.assemble(w, native=True)
+            assert L1 is L0 and np.array_equal(L1.data, d0) and np.array_equal(r1, r0)
+            z = rng.normal(size=g.n)
+            for a, b in zip(sysm.one_sided(z, native=False), sysm.one_sided(z, native=True)):
+                assert np.array_equal(a, b)
+    with pytest.raises(ValueError, match=rf"w must be \({2 * g.n},\)"):
+        sysm.assemble(np.zeros(3), native=True)
+
+
+def test_facing_of_the_mask_pixels_is_the_full_images():
+    """The perspective facing directions computed for the mask's pixels only are those of the
+    whole-image reference at those pixels, bit for bit."""
+    from stages.depth.bini import _facing, _facing_masked
+
+    rng = np.random.default_rng(0)
+    mask = rng.random((61, 53)) < 0.6
+    K = np.array([[500.0, 0, 30.2], [0, 510.0, 27.9], [0, 0, 1]])
+    f = _facing_masked(mask, K)
+    assert f.shape == (int(mask.sum()), 3) and np.array_equal(f, _facing(mask, K)[mask])
+    assert np.allclose(np.linalg.norm(f, axis=1), 1.0)

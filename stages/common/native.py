@@ -11,7 +11,8 @@ once (``warnings``); the caller then uses its Python version of the kernel.
 Used by :mod:`stages.depth.native` (Jacobi-PCG), :mod:`stages.evaluate.distance`
 (point-to-triangle distances), the Embree cast of :mod:`stages.common.render`, and through
 :func:`bind` (the library's functions with their signatures, once per process) by
-:mod:`stages.common.intersect`, :mod:`stages.complete.laplacian` and :mod:`stages.complete.factor`.
+:mod:`stages.common.intersect`, :mod:`stages.complete.laplacian`, :mod:`stages.complete.factor`
+and :mod:`stages.depth.system` (the IRLS assembly).
 """
 from __future__ import annotations
 

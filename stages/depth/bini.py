@@ -160,6 +160,17 @@ def _facing(mask: np.ndarray, K: np.ndarray | None) -> np.ndarray:
     return f / np.linalg.norm(f, axis=-1, keepdims=True)
 
 
+def _facing_masked(mask: np.ndarray, K: np.ndarray) -> np.ndarray:
+    """``_facing(mask, K)[mask]``, (k, 3), computed for the mask's pixels only (the same numbers:
+    each pixel's direction is its own; 0.017 -> ~0.004 s on a 612 x 512 DiLiGenT image)."""
+    v, u = np.nonzero(mask)
+    f = np.empty((len(v), 3))
+    f[:, 0] = -(u.astype(np.float64) - K[0, 2]) / K[0, 0]
+    f[:, 1] = (v.astype(np.float64) - K[1, 2]) / K[1, 1]
+    f[:, 2] = 1.0
+    return f / np.linalg.norm(f, axis=-1, keepdims=True)
+
+
 def prepare_normals(normals: np.ndarray, mask: np.ndarray, K: np.ndarray | None = None,
                     nonpositive: str = "raise", clamp_nz: float = 0.1,
                     unit_tol: float = 1e-3) -> tuple[np.ndarray, int, int]:
@@ -195,7 +206,7 @@ def prepare_normals(normals: np.ndarray, mask: np.ndarray, K: np.ndarray | None 
         f = np.broadcast_to(np.array([0.0, 0.0, 1.0]), m.shape)
         fz = m[:, 2].copy()
     else:
-        f = _facing(mask, K)[mask]
+        f = _facing_masked(mask, K)
         fz = np.einsum("ij,ij->i", m, f)
     bad = fz <= 0.0
     n_clamp = int(bad.sum())

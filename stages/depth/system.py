@@ -5,10 +5,30 @@ See :mod:`stages.depth.bini` for the energy (paper eq. 3) and the meaning of the
 """
 from __future__ import annotations
 
+import ctypes
+from pathlib import Path
+
 import numpy as np
 import scipy.sparse as sp
 
+from stages.common.native import bind
+
 from .grid import PixelGraph
+
+ASSEMBLE_SOURCE = Path(__file__).with_name("assemble.c")
+
+
+def _kernels():
+    """The compiled ``(irls_assemble, irls_one_sided)`` of ``assemble.c``, or None (one warning)
+    where they cannot be built."""
+    return bind(ASSEMBLE_SOURCE, "IRLS assembly",
+                {"irls_assemble": ([ctypes.c_int64, ctypes.c_int64] + [ctypes.c_void_p] * 17, ctypes.c_int64),
+                 "irls_one_sided": ([ctypes.c_int64] + [ctypes.c_void_p] * 11, ctypes.c_int64)})
+
+
+def _assemble_kernel():
+    fns = _kernels()
+    return None if fns is None else fns[0]
 
 
 class IRLSSystem:
@@ -67,17 +87,26 @@ class IRLSSystem:
         self.L.has_sorted_indices = True
         self.has = [x.astype(np.float64) for x in (has_r, has_l, has_d, has_u)]
         self.c_u, self.c_v, self.g_u, self.g_v = c_u, c_v, g_u, g_v
-        self.gamma, self.zp = gamma, zp
-        self.gzp = gamma * zp
+        self.set_prior(gamma, zp)
         self.n = n
+        self._scratch = None
+        self._nb = None
 
     def set_prior(self, gamma: np.ndarray, zp: np.ndarray) -> None:
         """Replace the prior diagonal and its targets (both (N,)): the band's active set changes them."""
         self.gamma, self.zp = gamma, zp
         self.gzp = gamma * zp
 
-    def assemble(self, w: np.ndarray) -> tuple[sp.csr_matrix, np.ndarray]:
-        """(2N,) weights ``[w_u; w_v]`` -> the system matrix (updated in place, same object) and rhs."""
+    def assemble(self, w: np.ndarray, native: bool | None = None) -> tuple[sp.csr_matrix, np.ndarray]:
+        """(2N,) weights ``[w_u; w_v]`` -> the system matrix (updated in place, same object) and rhs.
+
+        ``native``: None = the compiled kernel (``assemble.c``) where it builds, False = numpy, True
+        = the kernel or RuntimeError; both give the same numbers bit for bit (tested)."""
+        fn = _assemble_kernel() if native is not False else None
+        if native is True and fn is None:
+            raise RuntimeError("the compiled IRLS assembly is unavailable (see the warning)")
+        if fn is not None:
+            return self._assemble_native(fn, w)
         n = self.n
         wp, wq1 = w[self.wp], 1.0 - w[self.wq]
         alpha = wp * self.cp2 + wq1 * self.cq2
@@ -89,8 +118,39 @@ class IRLSSystem:
         rhs = np.bincount(self.ends, np.concatenate([-beta, beta]), n) + self.gzp
         return self.L, rhs
 
-    def one_sided(self, z: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        """``A_u^+ z, A_u^- z, A_v^+ z, A_v^- z`` (each (N,), zero where the neighbour is missing)."""
+    def _assemble_native(self, fn, w: np.ndarray) -> tuple[sp.csr_matrix, np.ndarray]:
+        w = np.ascontiguousarray(w, np.float64)
+        if w.shape != (2 * self.n,):
+            raise ValueError(f"w must be ({2 * self.n},), got {w.shape}")
+        if self._scratch is None:               # the index arrays as the kernel reads them, once
+            i64 = [np.ascontiguousarray(a, np.int64) for a in (self.wp, self.wq, self.off, self.diag, self.ends)]
+            f64 = [np.ascontiguousarray(a, np.float64) for a in (self.cp2, self.cq2, self.cpg, self.cqg)]
+            self._scratch = (i64, f64, np.empty(2 * len(self.wp)), np.empty(self.n), np.empty(self.n))
+        (wp, wq, off, diag, ends), (cp2, cq2, cpg, cqg), ab, acc, r = self._scratch
+        gamma = np.ascontiguousarray(np.broadcast_to(self.gamma, (self.n,)), np.float64)
+        gzp = np.ascontiguousarray(np.broadcast_to(self.gzp, (self.n,)), np.float64)
+        data = self.L.data
+        rhs = np.empty(self.n)
+        ptr = [a.ctypes.data for a in (w, wp, wq, cp2, cq2, cpg, cqg, off, diag, ends, gamma, gzp, data, rhs, ab, acc, r)]
+        fn(self.n, len(self.wp), *ptr)
+        return self.L, rhs
+
+    def one_sided(self, z: np.ndarray, native: bool | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """``A_u^+ z, A_u^- z, A_v^+ z, A_v^- z`` (each (N,), zero where the neighbour is missing);
+        ``native`` as for :meth:`assemble` (the same numbers bit for bit)."""
+        fns = _kernels() if native is not False else None
+        if native is True and fns is None:
+            raise RuntimeError("the compiled IRLS kernels are unavailable (see the warning)")
+        if fns is not None:
+            z = np.ascontiguousarray(z, np.float64)
+            if z.shape != (self.n,):
+                raise ValueError(f"z must be ({self.n},), got {z.shape}")
+            if self._nb is None:
+                self._nb = ([np.ascontiguousarray(a, np.float64) for a in (self.c_u, self.c_v)]
+                            + [np.ascontiguousarray(a, np.int64) for a in (self.right, self.left, self.down, self.up)])
+            out = [np.empty(self.n) for _ in range(4)]
+            fns[1](self.n, z.ctypes.data, *(a.ctypes.data for a in self._nb), *(o.ctypes.data for o in out))
+            return tuple(out)
         return (self.c_u * (z[self.right] - z), self.c_u * (z - z[self.left]),
                 self.c_v * (z[self.down] - z), self.c_v * (z - z[self.up]))
 
