@@ -16,13 +16,14 @@ Solvers (``make_solver(name)``):
     The same iteration as ``cg-jacobi``, operation for operation, run by a compiled kernel
     (``jacobi_pcg.c``, built on first use by :mod:`stages.depth.native`; without a C compiler it
     falls back to the Python loop, with a warning): the matrix is read as five coefficients per
-    row (the pattern is the 5-point stencil), an iteration is three passes over memory instead of
-    about ten, and it may use several threads (``threads``, default ``OMP_NUM_THREADS`` or the
+    row (the pattern is the 5-point stencil), an iteration is two passes over memory instead of
+    about ten (three before issue 15's rework: ``jacobi_pcg.c``'s header), and it may use several threads (``threads``, default ``OMP_NUM_THREADS`` or the
     usable cores; POSIX threads started and joined by each call, so forked tasks are safe). Only
     the dot products are summed in another order, so it lands on the baseline's numbers: DiLiGenT
     bear 0.3339, cat 0.0742, buddha 1.0971, pot2 0.2198 mm with the same IRLS and CG iteration
     counts, person 512^2 12.92 mm. Its speed is bounded by memory traffic, not arithmetic: on the
-    2-core development machine ~175 us per CG iteration on a 40k-row system with one thread (the
+    2-core development machine, before that rework, ~175 us per CG iteration on a 40k-row system
+    with one thread (now 1.8-2.0 ns per row and iteration, ~80 us; the
     Python loop ~360-430 us: one scipy CSR product ~150 us plus eight numpy passes), ~105 us with
     two, i.e. 1.9-2.2x faster than the baseline end to end on one thread and 2.6-4.6x on two
     (``bench/integration.py``), not more.
