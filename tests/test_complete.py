@@ -354,6 +354,23 @@ def test_factor_cholmod_matches_superlu():
         Factor(A, backend="pardiso")
 
 
+def test_factor_without_cholespy_falls_back_to_superlu(monkeypatch):
+    """Without the cholespy package "auto" factors with SuperLU (the same solution) and
+    "cholmod" is an error saying what to install."""
+    from stages.complete import factor as FA
+
+    V, F = _bumpy(2)
+    L, M = cotan_laplacian(V, F)
+    A = (L + sp.diags(3.0 * M.diagonal())).tocsc()
+    monkeypatch.setattr(FA, "_cholespy", lambda: None)
+    f = FA.Factor(A)
+    assert f.backend == "superlu"
+    b = np.random.default_rng(0).standard_normal((len(V), 3))
+    assert np.abs(A @ f.solve(b) - b).max() < 1e-10 * np.abs(b).max()
+    with pytest.raises(RuntimeError, match="pip install cholespy"):
+        FA.Factor(A, backend="cholmod")
+
+
 def test_shift_invert_filter_same_with_and_without_kernel():
     V, F = _bumpy(3)
     L, M = cotan_laplacian(V, F)
