@@ -108,6 +108,7 @@ stages:
     - stages/common/__init__.py
     - stages/common/native.py
     - stages/depth/__init__.py
+    - stages/depth/assemble.c
     - stages/depth/band.py
     - stages/depth/bini.py
     - stages/depth/grid.py
