@@ -71,6 +71,7 @@ stitch:
   fit_contact: 1.0
   fit_contact_noprior: 3.0
   fit_center: box
+  fitted_prior_depth: mean
   fit_rim_slope: 0.5
   discontinuity: jump
   jump: 10.0

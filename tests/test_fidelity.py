@@ -101,6 +101,15 @@ def test_two_planes_at_a_known_offset_come_back_from_the_prior():
     assert np.allclose(mid, (true_f + true_b) / 2, atol=0.25)   # the mid-surface is the body's
     nop = fit_offsets(hf, hb, rf.labels, rb.labels, empty, np.zeros(0), np.zeros(0), 1.0)
     assert abs(nop.front[bottom] - nop.front[top]) < 1e-6       # no prior: the step stays as given
+    # a fitted prior (prior_share=0): the same relative offsets, the constant from the box
+    rel = fit_offsets(hf, hb, rf.labels, rb.labels, empty, np.zeros(0), np.zeros(0), 1.0, pf + 7.0, pb + 7.0,
+                      prior_share=0.0)
+    assert np.allclose(np.diff(rel.front), np.diff(fit.front), atol=1e-6)   # the step, from the prior
+    Hf, Hb = hf + rel.front[rf.labels], hb + rel.back[rb.labels]
+    assert abs(np.nanmax(Hf) + np.nanmin(Hb)) < 1e-9            # z range centred on 0, not the prior's +7
+    glob = fit_offsets(hf, hb, rf.labels, rb.labels, empty, np.zeros(0), np.zeros(0), 1.0, pf + 7.0, pb + 7.0)
+    mid_shift = (glob.front[:, None] + glob.back[None]) / 2 - (fit.front[:, None] + fit.back[None]) / 2
+    assert np.allclose(mid_shift, 7.0, atol=0.25)               # a given prior moves the mid-surface by its +7
 
 
 def test_cylinder_in_front_of_a_plane_with_and_without_a_prior():

@@ -13,7 +13,7 @@ from data.adapters import open_dataset
 from pipeline.camera import Camera
 from pipeline.errors import InputError
 from pipeline.io import (read_json, normals_to_png, read_exr_channel, read_mask, read_ply, read_png, write_exr,
-                         write_mask, write_ply, write_png)
+                         write_json, write_mask, write_ply, write_png)
 from pipeline.stage import Inputs, Sample
 from stages.common.render import render
 from stages.normals.stage import NormalsParams, rescale_camera, resample_normals
@@ -270,6 +270,7 @@ def test_normals_network_gets_body_normals(mesh_prep, tmp_path, monkeypatch):
     out = _normals(prep, tmp_path / "n", source="network", resolution=48, checkpoint="w.pt")
     prov = read_json(out / "normals.json")
     assert prov["source"] == "network" and prov["checkpoint"] == "w.pt" and "w.pt 000000000000" in prov["label"]
+    assert prov["prior_source"] == "given"                       # prepare's own body.ply, no body stage
     assert seen["image"].shape == (48, 48, 3) and seen["image"].dtype == np.uint8
     assert seen["mask"].shape == (48, 48) and seen["mask"].dtype == bool and seen["ck"] == "w.pt"
     assert seen["mirror"] is True and prov["mirror"] is True and "mirror-averaged" in prov["label"]
@@ -402,3 +403,17 @@ def test_normal_png_of_wrong_shape(image_folder):
 def test_resample_normals_validates():
     with pytest.raises(ValueError, match=r"\(H, W, 3\)"):
         resample_normals(np.zeros((4, 4)), np.zeros((4, 4), bool), 2, 2)
+
+
+def test_prior_source_reads_the_body_stage(tmp_path):
+    """normals.json's prior_source is the body stage's body.json source: "fitted" for a body fitted
+    to the photo (stitch then centres the z range itself), "given" otherwise or without body.json."""
+    from stages.normals.stage import _prior_source
+
+    assert _prior_source(tmp_path) == "given"
+    write_json(tmp_path / "body.json", {"source": "fitted"})
+    assert _prior_source(tmp_path) == "fitted"
+    write_json(tmp_path / "body.json", {"source": "given"})
+    assert _prior_source(tmp_path) == "given"
+    (tmp_path / "body.json").write_text("{not json")
+    assert _prior_source(tmp_path) == "given"

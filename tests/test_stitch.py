@@ -276,3 +276,31 @@ def test_keysets_match_numpy():
     a2 = rng.integers(0, 30, (40, 3))
     assert np.array_equal(member(a2, [1, 2, 3]), np.isin(a2, [1, 2, 3]))
     assert not member(a2, []).any()
+
+
+def test_stage_run_centres_a_fitted_prior_like_no_prior(tmp_path):
+    """A body prior that the body stage fitted (normals.json prior_source "fitted") fixes the
+    offsets only relative to each other: with fitted_prior_depth="box" the z range comes out
+    centred on 0 as without a prior, with "mean" halfway between that and the prior's depth, with
+    "prior" at the prior's; a given prior keeps its own depth (here 6 units off)."""
+    cam, zf, zb = sphere_maps(80, 30.0)
+    d = write_depth_folder(tmp_path / "depth", cam, zf + 1.0, zb - 2.0)
+    centres = {}
+    for source, depth_mode in (("fitted", "box"), ("given", "box"), ("fitted", "prior"), ("fitted", "mean")):
+        n = tmp_path / f"normals_{source}_{depth_mode}"
+        n.mkdir()
+        write_exr(n / "prior_front.exr", {"Z": (zf + 6.0).astype(np.float32)})
+        write_exr(n / "prior_back.exr", {"Z": (zb + 6.0).astype(np.float32)})
+        write_json(n / "normals.json", {"source": "network", "prior_source": source})
+        out = tmp_path / f"out_{source}_{depth_mode}"
+        out.mkdir()
+        run(Inputs(Sample("t", "s"), {"depth": d, "normals": n}),
+            StitchParams(preview=False, fitted_prior_depth=depth_mode), out)
+        js = read_json(out / "stitch.json")
+        assert js["anchor"]["prior"]
+        m = read_ply(out / "holed.ply")
+        centres[(source, depth_mode)] = (float(np.max(m.V[:, 2]) + np.min(m.V[:, 2])) / 2, js["anchor"]["center"])
+    assert abs(centres[("fitted", "box")][0]) < 0.25 and centres[("fitted", "box")][1] == "0 prior + 1 box"
+    assert abs(abs(centres[("given", "box")][0]) - 6.0) < 0.5 and centres[("given", "box")][1] == "prior"
+    assert abs(centres[("fitted", "prior")][0] - centres[("given", "box")][0]) < 1e-6
+    assert abs(centres[("fitted", "mean")][0] - centres[("given", "box")][0] / 2) < 0.25   # halfway

@@ -94,6 +94,18 @@ def provenance(params: NormalsParams) -> dict:
             **info, "mirror": params.mirror}
 
 
+def _prior_source(body_dir: Path) -> str:
+    """Where the body prior behind ``prior_*.exr`` came from: the body stage's ``body.json``
+    ``source`` ("given" or "fitted"); "given" for a body in prepare's folder (no body stage)."""
+    info = body_dir / "body.json"
+    if not info.is_file():
+        return "given"
+    try:
+        return str(read_json(info).get("source") or "given")
+    except (InputError, OSError, ValueError, AttributeError):
+        return "given"
+
+
 def rescale_camera(cam: Camera, height: int) -> Camera:
     """``cam`` resampled to ``height`` rows (width by the aspect ratio), same field of view.
 
@@ -274,7 +286,8 @@ def run(inputs: Inputs, params: NormalsParams, out: Path) -> None:
         write_png(out / f"normal_{side}.png", normals_to_png(n, m))
         write_mask(out / f"mask_{side}.png", m)
     write_json(out / "camera.json", cam.to_json())
-    write_json(out / "normals.json", provenance(params))
+    prior = {"prior_source": _prior_source(body_dir)} if rb is not None else {}
+    write_json(out / "normals.json", {**provenance(params), **prior})
     write_png(out / "preview.png", preview_pair(nf, nb, mf, mb))
     if rb is not None:  # the body prior's depth, for depth.prior_weight > 0 (ECON's d-BiNI)
         for side, z in (("front", rb.depth_front), ("back", rb.depth_back)):

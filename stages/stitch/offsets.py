@@ -115,7 +115,7 @@ def fit_offsets(height_front: np.ndarray, height_back: np.ndarray, labels_front:
                 labels_back: np.ndarray, rim_pixels: np.ndarray, rim_front: np.ndarray, rim_back: np.ndarray,
                 pixel: float, prior_front: np.ndarray | None = None, prior_back: np.ndarray | None = None,
                 w_silhouette: float = 1.0, w_prior: float = 0.1, w_contact: float = 1.0,
-                center: str = "box", iterations: int = 60) -> OffsetFit:
+                center: str = "box", iterations: int = 60, prior_share: float = 1.0) -> OffsetFit:
     """Robust offsets of every region of both maps (module docstring).
 
     Parameters
@@ -130,6 +130,12 @@ def fit_offsets(height_front: np.ndarray, height_back: np.ndarray, labels_front:
     center : "box" or "none"                   without a prior: centre the z range on 0, or keep
                                                the largest front region's offset at 0
     iterations : int                           IRLS iterations at most
+    prior_share : float in [0, 1]              with a prior and ``center="box"``: the prior's share
+                                               of the common constant, the box centre's being the
+                                               rest. 1: the prior's (a given body); 0: the box
+                                               centre's, the prior fixing the regions' relative
+                                               offsets only (a body fitted to a photo, whose depth
+                                               is the fit's guess); in between, a blend of the two
 
     Returns
     -------
@@ -205,10 +211,12 @@ def fit_offsets(height_front: np.ndarray, height_back: np.ndarray, labels_front:
         if done:
             break
     cf, cb = x[:nf].copy(), x[nf:].copy()
-    if not have_prior and center == "box":
+    if not 0.0 <= prior_share <= 1.0:
+        raise ValueError(f"prior_share must be in [0, 1], got {prior_share}")
+    if (not have_prior or prior_share < 1.0) and center == "box":
         top = np.nanmax(hf + np.where(lf >= 0, cf[np.maximum(lf, 0)], np.nan))
         bottom = np.nanmin(hb + np.where(lb >= 0, cb[np.maximum(lb, 0)], np.nan))
-        s = -(top + bottom) / 2
+        s = -(top + bottom) / 2 * ((1.0 - prior_share) if have_prior else 1.0)
         cf, cb = cf + s, cb + s
     elif not have_prior:
         s = -cf[0]

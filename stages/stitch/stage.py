@@ -25,7 +25,7 @@ import numpy as np
 
 from pipeline.camera import Camera
 from pipeline.errors import InputError
-from pipeline.io import read_exr, read_exr_channel, write_json, write_ply, write_png
+from pipeline.io import read_exr, read_exr_channel, read_json, write_json, write_ply, write_png
 from pipeline.stage import Inputs, stage
 
 from .align import align_back, back_in_front, rim_samples
@@ -70,6 +70,15 @@ class StitchParams:
         people (``data.synthetic.generate --count 16 --seed 900``, chosen there) 1.099 / 0.951 cm
         (median 0.790 / 0.609; better on 11 of the 16). With a prior the prior's pixels
         outweigh both and ``fit_contact`` stays 1.0 (3.0 made the depth error worse, above).
+    fitted_prior_depth : a body prior fitted to the photo (the normals stage's ``prior_source``
+        "fitted") fixes the regions' offsets relative to each other; its absolute depth is the
+        fit's guess (an orthographic view has none: the fit centres the body's z range on 0).
+        Two guesses of the common constant: the fitted body's ("prior") and the box centre's
+        ("box": the z range of the reconstruction centred on 0, as ``prepare`` frames the
+        subject, as without a prior); "mean" (default) averages them. From the photo alone
+        (mediapipe, the fit, network normals), ``ours`` Chamfer mean / median on 16 held-out
+        generated people, where it was chosen: prior 3.072 / 3.085, box 3.048 / 2.404, mean
+        2.678 / 1.873 cm; on the 8 bundled renders in the README ("From the photo alone").
     fit_center : without a body prior, "box" (the z range centred on 0, as prepare frames the
         subject for an orthographic camera) or "none" (the largest front region keeps the depth
         stage's offset; always so for a perspective camera, whose origin is the eye).
@@ -91,6 +100,7 @@ class StitchParams:
     fit_contact: float = 1.0
     fit_contact_noprior: float = 3.0
     fit_center: Literal["box", "none"] = "box"
+    fitted_prior_depth: Literal["box", "mean", "prior"] = "mean"
     fit_rim_slope: float = 0.5
     discontinuity: Literal["jump", "weights", "both"] = "jump"
     jump: float = 10.0
@@ -192,7 +202,7 @@ def anchor_to_body(hf: np.ndarray, hb: np.ndarray, prior_front: np.ndarray, prio
 
 
 def fit_regions(hf: np.ndarray, hb: np.ndarray, camera: Camera, params: StitchParams, prior_front=None,
-                prior_back=None):
+                prior_back=None, prior_share: float = 1.0):
     """anchor "fit": regions of both maps, their offsets fitted (:mod:`.offsets`) and applied.
 
     Returns (hf, hb) moved, (labels_front, labels_back) (H, W) int64, the anchor stats and the
@@ -211,7 +221,8 @@ def fit_regions(hf: np.ndarray, hb: np.ndarray, camera: Camera, params: StitchPa
                       np.asarray(prior_front, np.float64) if have else None,
                       np.asarray(prior_back, np.float64) if have else None,
                       w_prior=params.fit_prior, w_contact=params.fit_contact if have else params.fit_contact_noprior,
-                      center=params.fit_center if camera.projection == "orthographic" else "none")
+                      center=params.fit_center if camera.projection == "orthographic" else "none",
+                      prior_share=prior_share)
     hf2 = hf + np.where(rf.labels >= 0, fit.front[np.maximum(rf.labels, 0)], np.nan)
     hb2 = hb + np.where(rb.labels >= 0, fit.back[np.maximum(rb.labels, 0)], np.nan)
     comps = ([{"side": "front", "label": i, "pixels": int(n), "offset": float(o)}
@@ -219,7 +230,9 @@ def fit_regions(hf: np.ndarray, hb: np.ndarray, camera: Camera, params: StitchPa
              + [{"side": "back", "label": i, "pixels": int(n), "offset": float(o)}
                 for i, (n, o) in enumerate(zip(rb.sizes, fit.back))])
     centre = params.fit_center if camera.projection == "orthographic" else "none"
-    anchor = {"rule": "fit", "prior": bool(have), "center": centre if not have else "prior",
+    anchor = {"rule": "fit", "prior": bool(have),
+              "center": centre if not have else "prior" if prior_share == 1.0 or centre == "none"
+              else f"{prior_share:g} prior + {1 - prior_share:g} {centre}",
               "regions_front": int(len(rf.sizes)), "regions_back": int(len(rb.sizes)),
               "steep_front": int(rf.steep.sum()), "steep_back": int(rb.steep.sum()),
               "rim_pixels": int(turns.sum()), "wall_pixels": int((~turns).sum()),
@@ -229,7 +242,8 @@ def fit_regions(hf: np.ndarray, hb: np.ndarray, camera: Camera, params: StitchPa
 
 
 def stitch(height_front: np.ndarray, height_back: np.ndarray, camera: Camera, params: StitchParams = StitchParams(),
-           weights_front=None, weights_back=None, prior_front=None, prior_back=None) -> Holed:
+           weights_front=None, weights_back=None, prior_front=None, prior_back=None,
+           prior_fitted: bool = False) -> Holed:
     """Align, clean and triangulate the front and back maps (paper §3.2).
 
     Parameters
@@ -243,6 +257,7 @@ def stitch(height_front: np.ndarray, height_back: np.ndarray, camera: Camera, pa
     prior_front, prior_back : (H, W) float or None
         The body prior's heights, for ``params.anchor`` "fit" (:func:`fit_regions`) and "body"
         (:func:`anchor_to_body`).
+    prior_fitted : the prior is a body fitted to the photo (``params.fitted_prior_depth``)
 
     Returns
     -------
@@ -255,7 +270,9 @@ def stitch(height_front: np.ndarray, height_back: np.ndarray, camera: Camera, pa
                          f"got {hf.shape} and {hb.shape}")
     labels = (None, None)
     if params.anchor == "fit":
-        hf, hb2, labels, anchor, comps = fit_regions(hf, hb, camera, params, prior_front, prior_back)
+        hf, hb2, labels, anchor, comps = fit_regions(
+            hf, hb, camera, params, prior_front, prior_back,
+            prior_share={"box": 0.0, "mean": 0.5, "prior": 1.0}[params.fitted_prior_depth] if prior_fitted else 1.0)
         bad = back_in_front(hf, hb2)
         hb2 = np.where(bad, np.nan, hb2)
         offs = [0.0]
@@ -324,8 +341,14 @@ def run(inputs: Inputs, params: StitchParams, out: Path) -> None:
                 raise InputError(n / f"prior_{s}.exr", f"prior depth must be ({camera.height}, {camera.width}), "
                                                        f"got {z.shape}")
             priors[s] = heights_from_depth(z, camera)
+    fitted = False
+    if priors["front"] is not None and (n / "normals.json").is_file():
+        try:
+            fitted = read_json(n / "normals.json").get("prior_source") == "fitted"
+        except (InputError, OSError, ValueError, AttributeError):
+            fitted = False
     holed = stitch(maps["front"], maps["back"], camera, params, weights["front"], weights["back"],
-                   priors["front"], priors["back"])
+                   priors["front"], priors["back"], prior_fitted=fitted)
     W = camera.width
     write_ply(out / "holed.ply", holed.V, holed.F,
               vertex={"side": holed.side, "pix_v": (holed.pix // W).astype(np.int32),
