@@ -30,6 +30,7 @@ from pathlib import Path
 
 import numpy as np
 
+from stages.common.meshcheck import bounds
 from stages.common.native import bind
 
 SOURCE = Path(__file__).with_name("intersect.c")
@@ -97,8 +98,8 @@ def tolerance(V: np.ndarray) -> float:
     V = np.asarray(V, np.float64)
     if not len(V):
         return 1e-300
-    ext = [float(V[:, j].max() - V[:, j].min()) for j in range(3)]   # column by column: ~6x faster than axis=0
-    return EPS_REL * float(np.linalg.norm(ext)) + 1e-300
+    lo, hi = bounds(V)
+    return EPS_REL * float(np.linalg.norm(hi - lo)) + 1e-300
 
 
 def default_threads() -> int:

@@ -21,6 +21,7 @@ from __future__ import annotations
 import numpy as np
 
 from pipeline.camera import Camera
+from stages.common import meshcheck
 
 # rows of the rotation world -> view: (right, up, towards the eye) of each view
 _VIEWS = {
@@ -35,16 +36,10 @@ LIGHT = (-0.35, 0.45, 1.0)  # towards the light, in the view's frame
 AMBIENT = 0.3
 
 
-def box(V: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """(lo, hi) (3,) of the points ``V`` (n, 3), column by column (``V.min(0)`` on a (n, 3)
-    array is ~6x slower: 2.7 against 0.46 ms for 127 k points)."""
-    return (np.array([V[:, j].min() for j in range(3)]), np.array([V[:, j].max() for j in range(3)]))
-
-
 def view_camera(name: str, V: np.ndarray, size: tuple[int, int],
                 bounds: tuple[np.ndarray, np.ndarray] | None = None) -> Camera:
     """The orthographic camera of one preview view of the points ``V`` (n, 3) (``bounds``: their
-    :func:`box`, when the caller has it).
+    :func:`stages.common.meshcheck.bounds`, when the caller has it).
 
     The view's rotation maps the box centre to the origin; the pixel size makes the box's
     vertical extent (or its horizontal one, when that is the larger at this aspect) fill 1/1.1
@@ -53,7 +48,7 @@ def view_camera(name: str, V: np.ndarray, size: tuple[int, int],
         raise ValueError(f"views must be among {sorted(_VIEWS)}, got {name!r}")
     R = np.asarray(_VIEWS[name], np.float64)
     w, h = int(size[0]), int(size[1])
-    lo, hi = box(V) if bounds is None else bounds
+    lo, hi = meshcheck.bounds(V) if bounds is None else bounds
     center = 0.5 * (lo + hi)
     ext = np.abs(R) @ (hi - lo)                        # the box's extent along (right, up, depth)
     span = 1.1 * max(float(ext[1]), float(ext[0]) * h / max(w, 1), 1e-9)
@@ -93,23 +88,20 @@ def _shade(normal_dot_light: np.ndarray, albedo, pixels: np.ndarray, cam: Camera
 def _view_rays(cam: Camera, lo: np.ndarray, hi: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(pixels (k,), world origins (k, 3), world direction (3,)) of the orthographic rays of
     ``cam`` whose pixel lies on the projection of the box [lo, hi] (every other ray misses):
-    the pixel centres of :meth:`Camera.rays`, started in front of the box."""
+    the pixels of :func:`stages.common.render.ortho_pixels`, started in front of the box."""
+    from stages.common.render import ortho_pixels
+
     T = cam.T
     A, b = T[:3, :3], T[:3, 3]
     corners = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])])
     cc = corners @ A.T + b
     ext = float(np.linalg.norm(hi - lo)) + 1e-9
-    pad = 1e-4 * ext
-    H, W, s = cam.height, cam.width, cam.pixel_size
-    x = cam.center[0] + (np.arange(W, dtype=np.float64) - (W - 1) / 2) * s
-    y = cam.center[1] - (np.arange(H, dtype=np.float64) - (H - 1) / 2) * s
-    us = np.flatnonzero((x >= cc[:, 0].min() - pad) & (x <= cc[:, 0].max() + pad))
-    vs = np.flatnonzero((y >= cc[:, 1].min() - pad) & (y <= cc[:, 1].max() + pad))
+    pix, xs, ys = ortho_pixels(cam, cc.min(axis=0), cc.max(axis=0), ext)
     Ainv = np.linalg.inv(A)
     z0 = float(cc[:, 2].max()) + 0.1 * ext
-    o = (x[us][None, :, None] * Ainv[:, 0] + y[vs][:, None, None] * Ainv[:, 1]
+    o = (xs[None, :, None] * Ainv[:, 0] + ys[:, None, None] * Ainv[:, 1]
          + (z0 * Ainv[:, 2] - Ainv @ b)).reshape(-1, 3)
-    return (vs[:, None] * W + us[None, :]).ravel(), o, -Ainv[:, 2]
+    return pix, o, -Ainv[:, 2]
 
 
 def render_views(V: np.ndarray, F: np.ndarray, colors: np.ndarray | None = None,
@@ -139,7 +131,7 @@ def render_views(V: np.ndarray, F: np.ndarray, colors: np.ndarray | None = None,
     from stages.common.render import Renderer
 
     V, F, colors, Vu = _check(V, F, colors, views)
-    lo, hi = box(Vu)
+    lo, hi = meshcheck.bounds(Vu)
     renderer = Renderer(V, F)
     light = np.asarray(LIGHT) / np.linalg.norm(LIGHT)
     col = None if colors is None else colors.astype(np.float64)

@@ -34,7 +34,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from pipeline.camera import Camera
-from stages.common.meshcheck import check_mesh
+from stages.common.meshcheck import bounds, check_mesh
 
 
 # --------------------------------------------------------------------------- results
@@ -129,6 +129,22 @@ def _face_normals(V: np.ndarray, F: np.ndarray, cross: np.ndarray | None = None)
     return np.divide(c, nrm, out=np.zeros_like(c), where=nrm > 0)
 
 
+def ortho_pixels(camera: Camera, lo: np.ndarray, hi: np.ndarray, ext: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The pixels of an orthographic ``camera`` whose ray passes within ``1e-4 * ext`` of the
+    camera-frame box [lo, hi] in x and y: (flat indices (k,), row-major, of the rectangle they
+    form; its pixel-centre x (nu,) and y (nv,)), with :meth:`Camera.pixel_xy`'s expressions.
+
+    embree casts in float32 on the mesh scaled to ~100 units: 1e-4 of the extent is thousands of
+    times its rounding, so no ray outside that margin can hit."""
+    pad = 1e-4 * ext
+    H, W, s = camera.height, camera.width, camera.pixel_size
+    x = camera.center[0] + (np.arange(W, dtype=np.float64) - (W - 1) / 2) * s
+    y = camera.center[1] - (np.arange(H, dtype=np.float64) - (H - 1) / 2) * s
+    us = np.flatnonzero((x >= lo[0] - pad) & (x <= hi[0] + pad))
+    vs = np.flatnonzero((y >= lo[1] - pad) & (y <= hi[1] + pad))
+    return (vs[:, None] * W + us[None, :]).ravel(), x[us], y[vs]
+
+
 def _unit(a: np.ndarray) -> np.ndarray:
     n = np.linalg.norm(a, axis=-1, keepdims=True)
     return np.divide(a, n, out=np.zeros_like(a), where=n > 0)
@@ -218,8 +234,7 @@ class Renderer:
         self._vertex_normals = None
         # embree works in float32: shift the mesh to its box corner and scale it to ~100 units,
         # as trimesh's RayMeshIntersector does, so that precision does not depend on the units
-        lo = np.array([self.V[:, j].min() for j in range(3)])   # column by column: ~6x faster than min(axis=0)
-        hi = np.array([self.V[:, j].max() for j in range(3)])
+        lo, hi = bounds(self.V)
         self._origin = lo
         self._scale = 100.0 / max(float((hi - lo).max()), 1e-12)
         Vs = np.ascontiguousarray((self.V - self._origin) * self._scale, dtype=np.float32)
@@ -333,21 +348,14 @@ class Renderer:
         A, b = T[:3, :3], T[:3, 3]
         Ainv = np.linalg.inv(A)
         Vc = _mul(self.V, A) + b  # mesh in the camera frame
-        lo, hi = Vc.min(0), Vc.max(0)
+        lo, hi = bounds(Vc)
         ext = float(np.linalg.norm(hi - lo)) + 1e-9
         if camera.projection == "orthographic":
-            # embree casts in float32 on the mesh scaled to ~100 units: 1e-4 of the extent is
-            # thousands of times its rounding, so no ray outside the margin can hit. The pixels
-            # within it form a rectangle (x grows with u, y falls with v); their rays are those of
-            # Camera.rays(), the same numbers (pixel_xy's expressions, one pixel at a time)
-            pad = 1e-4 * ext
-            H, W, s = camera.height, camera.width, camera.pixel_size
-            x = camera.center[0] + (np.arange(W, dtype=np.float64) - (W - 1) / 2) * s
-            y = camera.center[1] - (np.arange(H, dtype=np.float64) - (H - 1) / 2) * s
-            us = np.flatnonzero((x >= lo[0] - pad) & (x <= hi[0] + pad))
-            vs = np.flatnonzero((y >= lo[1] - pad) & (y <= hi[1] + pad))
-            pix = (vs[:, None] * W + us[None, :]).ravel()
-            o = np.stack([np.tile(x[us], len(vs)), np.repeat(y[vs], len(us)), np.full(len(pix), 1e3)], axis=1)
+            # the pixels within a margin of the mesh's projection (ortho_pixels) form a rectangle
+            # (x grows with u, y falls with v); their rays are those of Camera.rays(), the same
+            # numbers (pixel_xy's expressions, one pixel at a time)
+            pix, xs, ys = ortho_pixels(camera, lo, hi, ext)
+            o = np.stack([np.tile(xs, len(ys)), np.repeat(ys, len(xs)), np.full(len(pix), 1e3)], axis=1)
             d = np.broadcast_to(np.array([0.0, 0.0, -1.0]), (len(pix), 3))
             oc_f = o.copy()
             oc_f[:, 2] = hi[2] + 0.01 * ext
