@@ -26,9 +26,13 @@ def _kernels():
                  "irls_one_sided": ([ctypes.c_int64] + [ctypes.c_void_p] * 11, ctypes.c_int64)})
 
 
-def _assemble_kernel():
-    fns = _kernels()
-    return None if fns is None else fns[0]
+def _kernel(native: bool | None, i: int):
+    """Function ``i`` of :func:`_kernels` for a ``native`` choice (None: where it builds, False:
+    none, True: it or RuntimeError), or None for the numpy path."""
+    fns = _kernels() if native is not False else None
+    if native is True and fns is None:
+        raise RuntimeError("the compiled IRLS kernels are unavailable (see the warning)")
+    return None if fns is None else fns[i]
 
 
 class IRLSSystem:
@@ -102,9 +106,7 @@ class IRLSSystem:
 
         ``native``: None = the compiled kernel (``assemble.c``) where it builds, False = numpy, True
         = the kernel or RuntimeError; both give the same numbers bit for bit (tested)."""
-        fn = _assemble_kernel() if native is not False else None
-        if native is True and fn is None:
-            raise RuntimeError("the compiled IRLS assembly is unavailable (see the warning)")
+        fn = _kernel(native, 0)
         if fn is not None:
             return self._assemble_native(fn, w)
         n = self.n
@@ -138,10 +140,8 @@ class IRLSSystem:
     def one_sided(self, z: np.ndarray, native: bool | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """``A_u^+ z, A_u^- z, A_v^+ z, A_v^- z`` (each (N,), zero where the neighbour is missing);
         ``native`` as for :meth:`assemble` (the same numbers bit for bit)."""
-        fns = _kernels() if native is not False else None
-        if native is True and fns is None:
-            raise RuntimeError("the compiled IRLS kernels are unavailable (see the warning)")
-        if fns is not None:
+        fn = _kernel(native, 1)
+        if fn is not None:
             z = np.ascontiguousarray(z, np.float64)
             if z.shape != (self.n,):
                 raise ValueError(f"z must be ({self.n},), got {z.shape}")
@@ -149,7 +149,7 @@ class IRLSSystem:
                 self._nb = ([np.ascontiguousarray(a, np.float64) for a in (self.c_u, self.c_v)]
                             + [np.ascontiguousarray(a, np.int64) for a in (self.right, self.left, self.down, self.up)])
             out = [np.empty(self.n) for _ in range(4)]
-            fns[1](self.n, z.ctypes.data, *(a.ctypes.data for a in self._nb), *(o.ctypes.data for o in out))
+            fn(self.n, z.ctypes.data, *(a.ctypes.data for a in self._nb), *(o.ctypes.data for o in out))
             return tuple(out)
         return (self.c_u * (z[self.right] - z), self.c_u * (z - z[self.left]),
                 self.c_v * (z[self.down] - z), self.c_v * (z - z[self.up]))
