@@ -201,6 +201,10 @@ def anchor_to_body(hf: np.ndarray, hb: np.ndarray, prior_front: np.ndarray, prio
     return hf + shift, hb + shift, {"rule": "body", "shift": global_shift, "pieces": pieces}
 
 
+# ``fitted_prior_depth`` -> the fitted body's share of the common depth (offsets.fit_offsets' prior_share)
+FITTED_PRIOR_SHARE = {"box": 0.0, "mean": 0.5, "prior": 1.0}
+
+
 def fit_regions(hf: np.ndarray, hb: np.ndarray, camera: Camera, params: StitchParams, prior_front=None,
                 prior_back=None, prior_share: float = 1.0):
     """anchor "fit": regions of both maps, their offsets fitted (:mod:`.offsets`) and applied.
@@ -217,10 +221,11 @@ def fit_regions(hf: np.ndarray, hb: np.ndarray, camera: Camera, params: StitchPa
     rim = rim_samples(np.where(mask, hf, np.nan), np.where(mask, hb, np.nan), mask)
     turns = np.maximum(rim.slope_f, rim.slope_b) >= params.fit_rim_slope * pix    # a rim, not a wall
     have = prior_front is not None and prior_back is not None
+    w_contact = params.fit_contact if have else params.fit_contact_noprior
     fit = fit_offsets(hf, hb, rf.labels, rb.labels, rim.pix[turns], rim.rim_f[turns], rim.rim_b[turns], pix,
                       np.asarray(prior_front, np.float64) if have else None,
                       np.asarray(prior_back, np.float64) if have else None,
-                      w_prior=params.fit_prior, w_contact=params.fit_contact if have else params.fit_contact_noprior,
+                      w_prior=params.fit_prior, w_contact=w_contact,
                       center=params.fit_center if camera.projection == "orthographic" else "none",
                       prior_share=prior_share)
     hf2 = hf + np.where(rf.labels >= 0, fit.front[np.maximum(rf.labels, 0)], np.nan)
@@ -236,7 +241,7 @@ def fit_regions(hf: np.ndarray, hb: np.ndarray, camera: Camera, params: StitchPa
               "regions_front": int(len(rf.sizes)), "regions_back": int(len(rb.sizes)),
               "steep_front": int(rf.steep.sum()), "steep_back": int(rb.steep.sum()),
               "rim_pixels": int(turns.sum()), "wall_pixels": int((~turns).sum()),
-              "contact_weight": params.fit_contact if have else params.fit_contact_noprior,
+              "contact_weight": w_contact,
               "iterations": fit.iterations, "terms": fit.terms}
     return hf2, hb2, (rf.labels, rb.labels), anchor, comps
 
@@ -272,7 +277,7 @@ def stitch(height_front: np.ndarray, height_back: np.ndarray, camera: Camera, pa
     if params.anchor == "fit":
         hf, hb2, labels, anchor, comps = fit_regions(
             hf, hb, camera, params, prior_front, prior_back,
-            prior_share={"box": 0.0, "mean": 0.5, "prior": 1.0}[params.fitted_prior_depth] if prior_fitted else 1.0)
+            prior_share=FITTED_PRIOR_SHARE[params.fitted_prior_depth] if prior_fitted else 1.0)
         bad = back_in_front(hf, hb2)
         hb2 = np.where(bad, np.nan, hb2)
         offs = [0.0]
