@@ -107,6 +107,7 @@ stages:
     - stages/__init__.py
     - stages/common/__init__.py
     - stages/common/native.py
+    - stages/common/provenance.py
     - stages/depth/__init__.py
     - stages/depth/assemble.c
     - stages/depth/band.py
@@ -143,6 +144,7 @@ stages:
     - stages/common/meshcheck.py
     - stages/common/native.py
     - stages/common/preview.py
+    - stages/common/provenance.py
     - stages/common/render.py
     - stages/stitch/__init__.py
     - stages/stitch/align.py
@@ -237,6 +239,7 @@ stages:
     - stages/common/__init__.py
     - stages/common/meshcheck.py
     - stages/common/native.py
+    - stages/common/provenance.py
     - stages/common/render.py
     - stages/evaluate/__init__.py
     - stages/evaluate/distance.c

@@ -417,3 +417,24 @@ def test_prior_source_reads_the_body_stage(tmp_path):
     assert _prior_source(tmp_path) == "given"
     (tmp_path / "body.json").write_text("{not json")
     assert _prior_source(tmp_path) == "given"
+
+
+def test_read_provenance_contract(tmp_path):
+    """normals.json has one reader (depth, stitch, evaluate): no folder or no file is the
+    "unknown" record; a file that is not an object with a source is an error naming it."""
+    from stages.common.provenance import UNKNOWN, read_provenance
+
+    assert read_provenance(None) == UNKNOWN
+    assert read_provenance(tmp_path) == UNKNOWN
+    rec = read_provenance(tmp_path)
+    rec["source"] = "changed"                          # a copy: the constant stays
+    assert UNKNOWN["source"] == "unknown"
+    write_json(tmp_path / "normals.json", {"source": "network", "prior_source": "fitted"})
+    assert read_provenance(tmp_path) == {"source": "network", "prior_source": "fitted"}
+    for text, what in (("{not json", "not valid JSON"), ("[1, 2]", "expected a JSON object, got list"),
+                       ('{"label": "x"}', "expected a non-empty string 'source', got None"),
+                       ('{"source": ""}', "expected a non-empty string 'source', got ''")):
+        (tmp_path / "normals.json").write_text(text)
+        with pytest.raises(InputError, match="normals.json") as e:
+            read_provenance(tmp_path)
+        assert what in str(e.value)

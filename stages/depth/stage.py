@@ -31,6 +31,7 @@ from pipeline import io
 from pipeline.camera import Camera
 from pipeline.errors import InputError
 from pipeline.stage import Inputs, stage
+from stages.common.provenance import read_provenance
 
 from .band import BandParams
 from .band import bounds as band_bounds
@@ -129,17 +130,6 @@ def _read_side(d: Path, side: str, cam: Camera) -> tuple[np.ndarray, np.ndarray]
     return normals, mask
 
 
-def _normals_source(d: Path) -> str:
-    """The normals stage's ``source`` (normals.json), "unknown" when the file is absent."""
-    p = d / "normals.json"
-    if not p.is_file():
-        return "unknown"
-    try:
-        return str(io.read_json(p).get("source", "unknown"))
-    except (OSError, ValueError, AttributeError):
-        return "unknown"
-
-
 def _band_bounds(prior: np.ndarray, mask: np.ndarray, side: str, cam: Camera, params: DepthParams):
     """The clothing band of one map (:mod:`stages.depth.band`) -> ((lo, hi), what the log says)."""
     bp = BandParams(base=params.band_base, loose=params.band_loose, radius=params.band_radius, tol=params.band_tol)
@@ -198,7 +188,7 @@ def run(inputs: Inputs, params: DepthParams, out: Path) -> None:
     total = time.perf_counter()
     # normals rendered from the scan are exact up to rasterisation: the rim term and the band (priors
     # against the errors of predicted normals) only bend them (module docstring of DepthParams)
-    source = _normals_source(d)
+    source = read_provenance(d)["source"]
     exact = params.trust_rendered and source == "render"
     rim_weight = 0.0 if exact else params.rim_weight
     band = params.band_weight > 0 and not exact and all((d / f"prior_{s}.exr").is_file() for s in ("front", "back"))

@@ -45,6 +45,7 @@ from typing import Any
 import numpy as np
 
 from pipeline.io import read_json, write_json
+from stages.common.provenance import UNKNOWN
 
 METRICS = (("chamfer_cm", "Chamfer (cm)"), ("p2s_cm", "P2S (cm)"), ("normal", "Normal"))
 SOURCE_TITLES = {"network": "From the image", "files": "From the given normal maps",
@@ -181,12 +182,12 @@ def normals_of(rows: list[dict]) -> dict:
     ``{"source": "mixed", "label": "mixed: a, b"}``."""
     recs = {}
     for m in rows:
-        n = m.get("normals") or {"source": "unknown", "label": "normals of unknown source"}
+        n = m.get("normals") or UNKNOWN
         recs[(n.get("source"), n.get("checkpoint_sha256"))] = n
     if len(recs) == 1:
         return dict(next(iter(recs.values())))
     if not recs:
-        return {"source": "unknown", "label": "normals of unknown source"}
+        return dict(UNKNOWN)
     return {"source": "mixed", "label": "mixed: " + ", ".join(sorted(str(n.get("label")) for n in recs.values()))}
 
 

@@ -39,6 +39,7 @@ from pipeline.camera import Camera
 from pipeline.errors import InputError
 from pipeline.io import load_mesh, read_json, read_ply, write_json, write_png
 from pipeline.stage import Inputs, stage
+from stages.common.provenance import read_provenance
 
 from . import metrics as M
 
@@ -70,17 +71,6 @@ class EvaluateParams:
             raise ValueError(f"evaluate.image_size must be an integer >= 8, got {self.image_size!r}")
         if not self.error_max_cm > 0:
             raise ValueError(f"evaluate.error_max_cm must be > 0, got {self.error_max_cm!r}")
-
-
-def normals_provenance(normals_dir: Path | None) -> dict:
-    """The ``normals.json`` of the normals stage (which maps the numbers rest on), or an
-    ``unknown`` record when the folder has none (artifacts of an older version)."""
-    p = Path(normals_dir) / "normals.json" if normals_dir is not None else None
-    if p is not None and p.is_file():
-        d = read_json(p)
-        if isinstance(d, dict) and d.get("source"):
-            return d
-    return {"source": "unknown", "label": "normals of unknown source"}
 
 
 def _sample_info(prep: Path) -> dict:
@@ -150,7 +140,7 @@ def run(inputs: Inputs, params: EvaluateParams, out: Path) -> None:
                     "protocol": {"n_samples": params.n_samples, "seed": params.seed, "image_size": params.image_size,
                                  "views": list(M.VIEW_NAMES), "registration": params.registration, "units": "cm",
                                  "normal": "mean over pixels of 4 views of sum_c (I_rec - I_gt)^2, I = (n+1)/2"},
-                    "normals": normals_provenance(inputs.dirs.get("normals")),
+                    "normals": read_provenance(inputs.dirs.get("normals")),
                     "variants": {}, "missing_variants": [], "warnings": [],
                     "stage_times": stage_times({k: Path(v) for k, v in inputs.dirs.items()})}
     gt_check, result["warnings"] = ground_truth_warnings(prep)

@@ -25,8 +25,9 @@ import numpy as np
 
 from pipeline.camera import Camera
 from pipeline.errors import InputError
-from pipeline.io import read_exr, read_exr_channel, read_json, write_json, write_ply, write_png
+from pipeline.io import read_exr, read_exr_channel, write_json, write_ply, write_png
 from pipeline.stage import Inputs, stage
+from stages.common.provenance import read_provenance
 
 from .align import align_back, back_in_front, rim_samples
 from .offsets import fit_offsets
@@ -346,12 +347,7 @@ def run(inputs: Inputs, params: StitchParams, out: Path) -> None:
                 raise InputError(n / f"prior_{s}.exr", f"prior depth must be ({camera.height}, {camera.width}), "
                                                        f"got {z.shape}")
             priors[s] = heights_from_depth(z, camera)
-    fitted = False
-    if priors["front"] is not None and (n / "normals.json").is_file():
-        try:
-            fitted = read_json(n / "normals.json").get("prior_source") == "fitted"
-        except (InputError, OSError, ValueError, AttributeError):
-            fitted = False
+    fitted = priors["front"] is not None and read_provenance(n).get("prior_source") == "fitted"
     holed = stitch(maps["front"], maps["back"], camera, params, weights["front"], weights["back"],
                    priors["front"], priors["back"], prior_fitted=fitted)
     W = camera.width
