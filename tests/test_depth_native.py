@@ -253,3 +253,24 @@ def test_thread_counts_agree(kernel):
     for r in runs[1:]:
         ok = runs[0].valid
         assert np.max(np.abs(r.depth[ok] - runs[0].depth[ok])) <= 1e-8 * np.max(np.abs(runs[0].depth[ok]))
+
+
+def test_task_threads_reads_the_runner_and_caps_at_the_cores(monkeypatch):
+    """One rule for every compiled kernel's threads: the runner's OMP_NUM_THREADS when it is a
+    positive integer, else the caller's default (depth: every core; the intersection scan: 1),
+    never more than the usable cores."""
+    from stages.common import intersect
+    from stages.common.native import task_threads, usable_cores
+    from stages.depth import native
+
+    cores = usable_cores()
+    monkeypatch.delenv("OMP_NUM_THREADS", raising=False)
+    assert task_threads() == cores == native.default_threads()
+    assert task_threads(unset=1) == 1 == intersect.default_threads()
+    monkeypatch.setenv("OMP_NUM_THREADS", "1")
+    assert native.default_threads() == 1 and intersect.default_threads() == 1
+    monkeypatch.setenv("OMP_NUM_THREADS", str(cores + 7))
+    assert task_threads() == cores and intersect.default_threads() == cores
+    for bad in ("", "0", "-2", "two"):
+        monkeypatch.setenv("OMP_NUM_THREADS", bad)
+        assert task_threads() == cores and task_threads(unset=1) == 1

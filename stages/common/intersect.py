@@ -25,13 +25,12 @@ same answer). :func:`candidate_faces_reference` is the numpy version of the pref
 from __future__ import annotations
 
 import ctypes
-import os
 from pathlib import Path
 
 import numpy as np
 
 from stages.common.meshcheck import bounds
-from stages.common.native import bind
+from stages.common.native import bind, task_threads
 
 SOURCE = Path(__file__).with_name("intersect.c")
 # tolerance of the candidate test, relative to the mesh's box diagonal: far above the rounding
@@ -104,12 +103,8 @@ def tolerance(V: np.ndarray) -> float:
 
 def default_threads() -> int:
     """Threads of the scan: ``OMP_NUM_THREADS`` (what the runner gives a task: cores // jobs),
-    else 1, at most the machine's cores."""
-    try:
-        t = int(os.environ.get("OMP_NUM_THREADS", "1"))
-    except ValueError:
-        t = 1
-    return max(1, min(t, os.cpu_count() or 1))
+    else 1, at most the usable cores (:func:`stages.common.native.task_threads`)."""
+    return task_threads(unset=1)
 
 
 def candidate_faces(V: np.ndarray, F: np.ndarray, active: np.ndarray | None = None,

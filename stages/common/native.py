@@ -104,3 +104,20 @@ def bind(source: Path, what: str, signatures: dict) -> tuple | None:
             fns = tuple(fns)
         _BOUND[key] = fns
     return _BOUND[key]
+
+
+def usable_cores() -> int:
+    """The cores this process may run on (its CPU affinity), at least 1."""
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except AttributeError:                      # not on Linux
+        return os.cpu_count() or 1
+
+
+def task_threads(unset: int | None = None) -> int:
+    """Threads for a compiled kernel: ``OMP_NUM_THREADS`` when it is a positive integer (the
+    runner sets it per parallel task: cores // jobs), else ``unset`` (None: every usable core);
+    never more than the usable cores."""
+    env = os.environ.get("OMP_NUM_THREADS", "").strip()
+    t = int(env) if env.isdigit() and int(env) > 0 else (usable_cores() if unset is None else int(unset))
+    return max(1, min(t, usable_cores()))

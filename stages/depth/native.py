@@ -12,14 +12,13 @@ the identical Python loop.
 from __future__ import annotations
 
 import ctypes
-import os
 import platform
 import warnings
 from pathlib import Path
 
 import numpy as np
 
-from stages.common.native import FLAGS, build_library
+from stages.common.native import FLAGS, build_library, task_threads
 
 SOURCE = Path(__file__).with_name("jacobi_pcg.c")
 _state: dict = {}
@@ -86,14 +85,9 @@ def load():
 
 
 def default_threads() -> int:
-    """``OMP_NUM_THREADS`` when set (the pipeline sets it per parallel task), else the usable cores."""
-    env = os.environ.get("OMP_NUM_THREADS", "").strip()
-    if env.isdigit() and int(env) > 0:
-        return int(env)
-    try:
-        return len(os.sched_getaffinity(0))
-    except AttributeError:
-        return os.cpu_count() or 1
+    """``OMP_NUM_THREADS`` when set (the pipeline sets it per parallel task), else the usable cores
+    (:func:`stages.common.native.task_threads`)."""
+    return task_threads()
 
 
 class Stencil5:
