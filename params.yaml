@@ -127,3 +127,4 @@ evaluate:
   icp_iterations: 30
   pictures: true
   error_max_cm: 5.0
+  dense: false

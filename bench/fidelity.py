@@ -22,7 +22,12 @@ the scores come from each sample's ``evaluate/metrics.json`` (the evaluation pro
 self-intersecting faces, watertightness, components, genus), found through the evaluation's
 ``meta.json`` (the keys of its inputs), not by recomputing keys from the code.
 
-    .venv/bin/python -m bench.fidelity [--settings render network noprior] [-j 2] [--cache DIR]
+    .venv/bin/python -m bench.fidelity [--settings render network noprior] [-j 2] [--cache DIR] [--dense]
+
+``--dense`` also scores every vertex (``evaluate.dense``: exact distances, area-weighted; the
+integral the protocol's 1000 samples estimate): ``ours`` and ``linear`` differ by less than
+those samples' noise (a person's ``ours - linear`` changes sign with the seed), so the counts of
+people ``ours`` beats ``linear`` on are given by both.
 
 Prints per setting a table per person and a summary (mean / median per variant, how many
 people ``ours`` beats ``linear`` on, the largest self-intersection count), and writes
@@ -45,6 +50,7 @@ from bench.common import print_table, write_results
 
 ROOT = Path(__file__).resolve().parents[1]
 METRICS = ("chamfer_cm", "p2s_cm", "normal")
+DENSE = ("chamfer_dense_cm", "p2s_dense_cm")   # with --dense (evaluate.dense): every-vertex means, no sampling noise
 SETTINGS = {
     "render": {"dataset": "synthetic", "set": ["normals.source=render"], "variants": "ours,linear,direct,poisson"},
     "network": {"dataset": "synthetic", "set": ["normals.source=network"], "variants": "ours,linear"},
@@ -137,7 +143,7 @@ def read_samples(listed: dict[str, str]) -> tuple[dict, dict]:
         if not (ev / "metrics.json").is_file():
             raise SystemExit(f"{sample}: no metrics.json in {ev}")
         for v, e in json.loads((ev / "metrics.json").read_text())["variants"].items():
-            scores.setdefault(v, {})[sample] = {m: float(e[m]) for m in METRICS}
+            scores.setdefault(v, {})[sample] = {m: float(e[m]) for m in METRICS + DENSE if m in e}
         dirs = upstream_dirs(ev)
         entry = {}
         if (dirs.get("interpolate", ev) / "interpolate.json").is_file():
@@ -163,15 +169,17 @@ def summarise(setting: str, scores: dict, surfaces: dict) -> list[dict]:
     samples = sorted(next(iter(scores.values())))
     for v, per in scores.items():
         r = {"case": setting, "method": v, "samples": len(per)}
-        for m in METRICS:
-            vals = np.array([per[s][m] for s in samples if s in per])
-            r[f"{m}_mean"], r[f"{m}_median"] = float(vals.mean()), float(np.median(vals))
+        for m in METRICS + DENSE:
+            vals = np.array([per[s][m] for s in samples if s in per and m in per[s]])
+            if len(vals):
+                r[f"{m}_mean"], r[f"{m}_median"] = float(vals.mean()), float(np.median(vals))
         si = [(surfaces[s].get(v) or {}).get("self_intersecting_faces") for s in samples]
         si = [x for x in si if x is not None]
         r["self_intersections_max"] = max(si) if si else None
         if v == "ours" and "linear" in scores:
-            for m in ("chamfer_cm", "p2s_cm"):
-                r[f"beats_linear_{m}"] = int(sum(per[s][m] < scores["linear"][s][m] for s in samples))
+            for m in ("chamfer_cm", "p2s_cm") + DENSE:
+                if all(m in per[s] and m in scores["linear"][s] for s in samples):
+                    r[f"beats_linear_{m}"] = int(sum(per[s][m] < scores["linear"][s][m] for s in samples))
         r["per_sample"] = {s: dict(per[s], **{"surface": surfaces[s].get(v)}) for s in samples}
         rec.append(r)
     return rec
@@ -185,6 +193,8 @@ def main() -> None:
     ap.add_argument("--cache", default=None, help="cache folder (default: the pipeline's)")
     ap.add_argument("--set", action="append", default=[], help="extra STAGE.KEY=VALUE for every setting")
     ap.add_argument("--name", default="fidelity")
+    ap.add_argument("--dense", action="store_true",
+                    help="also score every vertex (evaluate.dense: exact distances, area-weighted; no sampling noise)")
     ap.add_argument("--yaw", type=float, default=90.0, help="turn of the side setting, degrees")
     ap.add_argument("--only", nargs="+", default=None, help="only these people (while developing)")
     ap.add_argument("--scans", type=Path, default=BUNDLED,
@@ -202,7 +212,8 @@ def main() -> None:
             else:
                 dataset = f"meshes:{scans_without_prior(Path(tmp) / 'scans', args.scans)}"
             variants = args.variants or spec["variants"]
-            scores, surfaces, seconds = run_setting(dataset, spec["set"] + args.set, variants, args.jobs,
+            extra = ["evaluate.dense=true"] if args.dense else []
+            scores, surfaces, seconds = run_setting(dataset, spec["set"] + args.set + extra, variants, args.jobs,
                                                     Path(tmp) / f"reports_{setting}", args.cache, args.only)
             print(f"{setting}: {seconds:.0f} s", flush=True)
             rows = summarise(setting, scores, surfaces)
@@ -212,7 +223,7 @@ def main() -> None:
             for s in sorted(surfaces):
                 row = {"case": setting, "sample": s}
                 for v in scores:
-                    row.update({f"{v}_{m}": scores[v][s][m] for m in METRICS})
+                    row.update({f"{v}_{m}": scores[v][s][m] for m in METRICS + DENSE if m in scores[v][s]})
                 for v in ("interpolated", *scores):
                     row[f"{v}_si"] = (surfaces[s].get(v) or {}).get("self_intersecting_faces")
                 row["strip"] = (surfaces[s].get("interpolated") or {}).get("strip_fraction")
@@ -226,7 +237,8 @@ def report(records: list[dict], per_person: list[dict], args, final: bool) -> No
     """Print the tables of the settings run so far and write ``bench/results/<name>.json``."""
     done = sorted({r["case"] for r in records}, key=args.settings.index)
     variants = sorted({r["method"] for r in records}, key=["ours", "linear", "direct", "poisson"].index)
-    cols = ["case", "sample"] + [f"{v}_{m}" for v in variants for m in METRICS] + \
+    dense = [m for m in DENSE if any(f"ours_{m}" in r for r in per_person)]
+    cols = ["case", "sample"] + [f"{v}_{m}" for v in variants for m in METRICS + tuple(dense)] + \
            ["interpolated_si"] + [f"{v}_si" for v in variants] + ["strip", "genus"]
     if final:
         print_table(per_person, cols, title="per person (cm, cm, normal error; self-intersecting faces)")
@@ -234,8 +246,9 @@ def report(records: list[dict], per_person: list[dict], args, final: bool) -> No
         print_table([r for r in per_person if r["case"] == done[-1]], [c for c in cols if c in per_person[-1]],
                     title=f"per person, {done[-1]} (cm, cm, normal error; self-intersecting faces)")
     print_table(records, ["case", "method", "chamfer_cm_mean", "chamfer_cm_median", "p2s_cm_mean", "p2s_cm_median",
-                          "normal_mean", "normal_median", "beats_linear_chamfer_cm", "beats_linear_p2s_cm",
-                          "self_intersections_max", "seconds"], title=f"summary ({', '.join(done)})")
+                          "normal_mean", "normal_median", "beats_linear_chamfer_cm", "beats_linear_p2s_cm"]
+                + [c for m in dense for c in (f"{m}_mean", f"beats_linear_{m}")]
+                + ["self_intersections_max", "seconds"], title=f"summary ({', '.join(done)})")
     views = frontal_and_side(per_person)
     if views:
         print_table(views, ["sample", "view"] + [c for c in views[0] if c not in ("sample", "view")],

@@ -112,6 +112,31 @@ def test_sphere_grown_by_1cm_gives_about_1cm():
     assert 0.97 < d.chamfer * 100 < 1.03
 
 
+def test_vertex_areas_sum_to_the_surface():
+    V, F = person_box()
+    a = M.vertex_areas(V, F)
+    assert a.shape == (len(V),) and (a > 0).all()
+    assert abs(a.sum() - 2 * (0.4 * 0.2 + 0.4 * 1.7 + 0.2 * 1.7)) < 1e-12
+
+
+def test_dense_distances_of_a_shifted_plate_are_the_shift():
+    """Every vertex of a plate 1 cm above another is 1 cm from it, both ways; a non-uniform
+    distance is weighted by the vertices' areas, not counted per vertex."""
+    V, F = plate(8)
+    d1 = np.full(len(V), 0.01)
+    dd = M.dense_distances(V, F, d1, V + [0, 0, 0.01], F, d1)
+    assert abs(dd.p2s - 0.01) < 1e-15 and abs(dd.s2p - 0.01) < 1e-15 and abs(dd.chamfer - 0.01) < 1e-15
+    # the (0, 0) corner is in both triangles of its cell (the diagonal starts there): a third of the
+    # cell's area, of the plate's 4; the weights, not 1 / n
+    d = np.zeros(len(V))
+    d[0] = 1.0
+    cell = (2.0 / 8) ** 2
+    a0 = cell / 3
+    assert abs(M.dense_distances(V, F, d, V, F, d).p2s - a0 / 4.0) < 1e-12
+    with pytest.raises(ValueError, match=r"distances must be \(81,\) and \(81,\), got \(3,\)"):
+        M.dense_distances(V, F, np.zeros(3), V, F, d)
+
+
 def test_kernels_reject_bad_arrays():
     V, F = person_box()
     with pytest.raises(ValueError, match=r"must be \(n, 3\) float, got \(8, 2\)"):
@@ -204,6 +229,25 @@ def test_stage_measures_variants_in_the_scan_frame(tmp_path):
     np.testing.assert_allclose(np.load(out / "p2s_ours.npy"), 0, atol=1e-4)
     assert read_png(out / "views.png").shape[2] == 3
     assert read_png(out / "error.png").ndim == 3
+    assert "chamfer_dense_cm" not in lin                    # off by default
+
+
+def test_stage_dense_metrics_are_the_exact_vertex_means(tmp_path):
+    """evaluate.dense: the per-vertex maps are exact and their area-weighted means are in
+    metrics.json beside the protocol's numbers (a 1 cm shift of a box: 1 cm up to its edges)."""
+    V, F, dirs = _artifacts(tmp_path, variants=("ours", "linear"))
+    out = tmp_path / "evaluate"
+    out.mkdir()
+    run(Inputs(Sample("synthetic", "box"), dirs), EvaluateParams(image_size=32, n_samples=300, pictures=False,
+                                                                 dense=True), out)
+    m = read_json(out / "metrics.json")
+    ours, lin = m["variants"]["ours"], m["variants"]["linear"]
+    assert ours["chamfer_dense_cm"] < 1e-6 and ours["p2s_dense_cm"] < 1e-6
+    p2s = np.load(out / "p2s_linear.npy").astype(np.float64)
+    np.testing.assert_allclose(p2s, M.point_mesh_distance(V, V + [0, -0.01, 0], F).distance * 100, atol=1e-5)
+    assert abs(lin["p2s_dense_cm"] - np.dot(M.vertex_areas(V, F), p2s) / M.vertex_areas(V, F).sum()) < 1e-5
+    assert 0.1 < lin["chamfer_dense_cm"] <= 1.0 + 1e-6
+    assert {"chamfer_cm", "p2s_cm", "s2p_cm", "normal"} <= set(lin)
 
 
 def test_stage_with_icp_labels_its_numbers(tmp_path):

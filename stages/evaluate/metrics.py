@@ -124,6 +124,55 @@ def surface_distances(V_gt: np.ndarray, F_gt: np.ndarray, V_rec: np.ndarray, F_r
     return SurfaceDistances(p2s=p2s, s2p=s2p, chamfer=0.5 * (p2s + s2p), n_samples=int(n_samples), seed=int(seed))
 
 
+def vertex_areas(V: np.ndarray, F: np.ndarray) -> np.ndarray:
+    """(n,) float64: a third of the area of every face at each vertex (barycentric cells; they sum
+    to the surface's area)."""
+    V, F = check_mesh(V, F)
+    A = 0.5 * np.linalg.norm(np.cross(V[F[:, 1]] - V[F[:, 0]], V[F[:, 2]] - V[F[:, 0]]), axis=1)
+    return np.bincount(F.ravel(), weights=np.repeat(A / 3.0, 3), minlength=len(V))
+
+
+@dataclass(frozen=True)
+class DenseDistances:
+    """Chamfer and P2S integrated over every vertex instead of 1000 samples (units of the inputs).
+
+    Each direction is the mean of the exact distances of a mesh's vertices to the other surface,
+    weighted by the vertices' barycentric areas: the surface integral that the protocol's 1000
+    samples estimate, without their sampling noise (on a person ``ours`` and ``linear`` differ by
+    less than that noise). Not part of the protocol; reported beside it.
+
+    Attributes
+    ----------
+    p2s : float       ground-truth vertices -> reconstructed surface
+    s2p : float       reconstructed vertices -> ground-truth surface
+    chamfer : float   0.5 * (p2s + s2p)
+    """
+
+    p2s: float
+    s2p: float
+    chamfer: float
+
+
+def dense_distances(V_gt: np.ndarray, F_gt: np.ndarray, d_gt: np.ndarray, V_rec: np.ndarray, F_rec: np.ndarray,
+                    d_rec: np.ndarray) -> DenseDistances:
+    """Area-weighted means of per-vertex distances (:class:`DenseDistances`).
+
+    Parameters
+    ----------
+    V_gt, F_gt : the scan;  d_gt : (n_gt,) float, each scan vertex's distance to the reconstruction
+    V_rec, F_rec : the reconstruction;  d_rec : (n_rec,) float, each of its vertices' distance to the scan
+    """
+    d_gt, d_rec = np.asarray(d_gt, np.float64), np.asarray(d_rec, np.float64)
+    if d_gt.shape != (len(V_gt),) or d_rec.shape != (len(V_rec),):
+        raise ValueError(f"distances must be ({len(V_gt)},) and ({len(V_rec)},), got {d_gt.shape} and {d_rec.shape}")
+    a_gt, a_rec = vertex_areas(V_gt, F_gt), vertex_areas(V_rec, F_rec)
+    if not (a_gt.sum() > 0 and a_rec.sum() > 0):
+        raise ValueError("both meshes need a positive surface area")
+    p2s = float(np.dot(a_gt, d_gt) / a_gt.sum())
+    s2p = float(np.dot(a_rec, d_rec) / a_rec.sum())
+    return DenseDistances(p2s=p2s, s2p=s2p, chamfer=0.5 * (p2s + s2p))
+
+
 # --------------------------------------------------------------------------- normal images
 def view_cameras(bounds_min: np.ndarray, bounds_max: np.ndarray, size: int = 512, up: str = "z",
                  front: str = "-y", yaw_deg: float = 0.0) -> list[Camera]:

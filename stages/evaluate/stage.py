@@ -17,7 +17,10 @@
     rec2gt_<v>.npy  (n_v,) float32 cm: each variant vertex -> the scan's surface
                     (both through the k nearest vertices' fans, distance.ring_distance: an
                     upper bound of the exact distance, equal to it almost everywhere; for the
-                    pictures only, the metrics use the exact kernel)
+                    pictures only, the metrics use the exact kernel). With ``dense``: exact,
+                    and metrics.json also holds chamfer_dense_cm, p2s_dense_cm, s2p_dense_cm,
+                    their area-weighted means (metrics.DenseDistances: the integral the 1000
+                    samples estimate, without their noise; beside the protocol, not in it)
     views.png       normal images (the ones the Normal metric compares): rows ground truth and
                     the variants, columns front / right / back / left
     error.png       the variants coloured by their distance to the scan, and the scan coloured
@@ -59,6 +62,7 @@ class EvaluateParams:
     icp_iterations: int = 30
     pictures: bool = True                                # views.png and error.png
     error_max_cm: float = 5.0                            # top of the colour scale of error.png
+    dense: bool = False                                  # also the every-vertex Chamfer / P2S (exact; ~0.3 s a variant)
 
     def __post_init__(self) -> None:
         bad = [v for v in self.variants if v not in VARIANTS]
@@ -164,6 +168,7 @@ def run(inputs: Inputs, params: EvaluateParams, out: Path) -> None:
     cams = M.view_cameras(Vg.min(0), Vg.max(0), size=params.image_size, up=extra.get("up", "z"),
                           front=extra.get("front", "-y"), yaw_deg=yaw)
     img_gt = M.normal_images(Vg, Fg, cams)
+    bvh_gt = M.TriangleBVH(Vg, Fg) if params.dense else None   # the scan's search, once for every variant
     rows = [("ground truth", img_gt)]
     err_meshes = []
     for v in params.variants:
@@ -182,13 +187,19 @@ def run(inputs: Inputs, params: EvaluateParams, out: Path) -> None:
         img = M.normal_images(Vr, Fr, cams)
         # per-vertex maps for the pictures: the fast fan search (an upper bound, nearly always
         # exact); the metrics above use the exact kernel
-        p2s_v = M.ring_distance(Vg, Vr, Fr) * 100.0
-        rec_v = M.ring_distance(Vr, Vg, Fg) * 100.0
+        if params.dense:            # exact distances of every vertex: the maps and the dense metrics
+            p2s_v = M.point_mesh_distance(Vg, Vr, Fr).distance * 100.0
+            rec_v = M.point_mesh_distance(Vr, Vg, Fg, bvh=bvh_gt).distance * 100.0
+            dd = M.dense_distances(Vg, Fg, p2s_v, Vr, Fr, rec_v)
+            entry.update(chamfer_dense_cm=dd.chamfer, p2s_dense_cm=dd.p2s, s2p_dense_cm=dd.s2p)
+        else:
+            p2s_v = M.ring_distance(Vg, Vr, Fr) * 100.0
+            rec_v = M.ring_distance(Vr, Vg, Fg) * 100.0
         np.save(out / f"p2s_{v}.npy", p2s_v.astype(np.float32))
         np.save(out / f"rec2gt_{v}.npy", rec_v.astype(np.float32))
-        entry.update(chamfer_cm=100.0 * d.chamfer, p2s_cm=100.0 * d.p2s, s2p_cm=100.0 * d.s2p,
-                     normal=M.normal_image_error(img, img_gt), vertices=int(len(Vr)), faces=int(len(Fr)),
-                     registration=params.registration)
+        entry = {"chamfer_cm": 100.0 * d.chamfer, "p2s_cm": 100.0 * d.p2s, "s2p_cm": 100.0 * d.s2p,
+                 "normal": M.normal_image_error(img, img_gt), "vertices": int(len(Vr)), "faces": int(len(Fr)),
+                 "registration": params.registration, **entry}
         result["variants"][v] = entry
         rows.append((v, img))
         err_meshes.append((v, Vr, Fr, rec_v, p2s_v))
