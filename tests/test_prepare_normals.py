@@ -415,8 +415,14 @@ def test_prior_source_reads_the_body_stage(tmp_path):
     assert _prior_source(tmp_path) == "fitted"
     write_json(tmp_path / "body.json", {"source": "given"})
     assert _prior_source(tmp_path) == "given"
-    (tmp_path / "body.json").write_text("{not json")
+    write_json(tmp_path / "body.json", {"pose": "no source"})
     assert _prior_source(tmp_path) == "given"
+    for text, what in (("{not json", "not valid JSON"), ("[]", "expected a JSON object"),
+                       ('{"source": "guessed"}', "expected 'source' to be 'given' or 'fitted', got 'guessed'")):
+        (tmp_path / "body.json").write_text(text)
+        with pytest.raises(InputError, match="body.json") as e:
+            _prior_source(tmp_path)
+        assert what in str(e.value)
 
 
 def test_read_provenance_contract(tmp_path):

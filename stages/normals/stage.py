@@ -96,14 +96,19 @@ def provenance(params: NormalsParams) -> dict:
 
 def _prior_source(body_dir: Path) -> str:
     """Where the body prior behind ``prior_*.exr`` came from: the body stage's ``body.json``
-    ``source`` ("given" or "fitted"); "given" for a body in prepare's folder (no body stage)."""
+    ``source`` ("given" or "fitted"); "given" for a body in prepare's folder (no body stage).
+    A ``body.json`` that is not a JSON object is an InputError naming it: read as "given", a
+    fitted body's guessed depth would be taken as the truth by ``stitch``."""
     info = body_dir / "body.json"
     if not info.is_file():
         return "given"
-    try:
-        return str(read_json(info).get("source") or "given")
-    except (InputError, OSError, ValueError, AttributeError):
-        return "given"
+    d = read_json(info)
+    if not isinstance(d, dict):
+        raise InputError(info, f"expected a JSON object, got {type(d).__name__}")
+    src = d.get("source") or "given"
+    if src not in ("given", "fitted"):
+        raise InputError(info, f"expected 'source' to be 'given' or 'fitted', got {src!r}")
+    return str(src)
 
 
 def rescale_camera(cam: Camera, height: int) -> Camera:
