@@ -218,6 +218,26 @@ def test_training_resumes_to_the_same_step_and_weights(pair, tmp_path):
     assert "off" in b.meta["perceptual"]                     # no --vgg: said in the metadata
 
 
+def test_training_starts_from_an_exported_checkpoint(pair, tmp_path):
+    """--init: a run starts from another checkpoint's weights (an exported, float16 one has no
+    optimiser to resume), at step 0 with a fresh optimiser; another network is refused."""
+    from stages.normals.train import export, train
+
+    people = ([pair], [pair])
+    first = train(_cfg(tmp_path / "a"), people=people, quiet=True)
+    shipped = export(str(first), str(tmp_path / "shipped.pt"), half=True)
+    # one step at learning rate 0 keeps the weights: they are the shipped ones
+    start = train(_cfg(tmp_path / "b", init=str(shipped), lr=0.0, steps=1), people=people, quiet=True)
+    a, b = ckpt.load_checkpoint(shipped), ckpt.load_checkpoint(start)
+    assert b.step == 1 and b.optimizer is not None
+    for k in a.model:
+        assert torch.equal(a.model[k].float(), b.model[k].float()), k
+    tuned = ckpt.load_checkpoint(train(_cfg(tmp_path / "c", init=str(shipped)), people=people, quiet=True))
+    assert tuned.step == 4 and any(not torch.equal(a.model[k].float(), tuned.model[k].float()) for k in a.model)
+    with pytest.raises(InputError, match="differs from the run's"):
+        train(_cfg(tmp_path / "d", ngf=6, init=str(shipped)), people=people, quiet=True)
+
+
 def test_training_with_gan_and_vgg(pair, tmp_path):
     from stages.normals.train import train
 

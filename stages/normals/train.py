@@ -74,6 +74,8 @@ class TrainConfig:
     precision: str = "auto"        # auto: fp16 autocast on CUDA, bf16 on a CPU with AVX512-BF16/AMX, else fp32
     workers: int = 0               # processes rendering batches ahead (0 = in the training process)
     prefetch: int = 4              # batches rendered ahead per worker
+    init: str = ""                 # start from this checkpoint's weights (same network; a fresh optimiser,
+                                   # step 0): fine-tuning a shipped (exported) checkpoint, which has no optimiser
 
 
 def _progress(step: int, total: int, t0: float, start: int, msg: str) -> None:
@@ -253,6 +255,13 @@ def train(cfg: TrainConfig, resume: bool = False, people: tuple | None = None, q
 
     step, elapsed, cpu_elapsed = 0, 0.0, 0.0
     ck_path = out / "last.pt"
+    if cfg.init and not resume:
+        ick = load_checkpoint(cfg.init)
+        if ick.config != net.config:
+            from pipeline.errors import InputError
+            raise InputError(cfg.init, f"checkpoint network {ick.config} differs from the run's {net.config}")
+        net.load_state_dict(ick.build("cpu").state_dict())       # float16 weights come back as float32
+        say(f"initialised from {cfg.init} (its step {ick.step}); a fresh optimiser at step 0")
     if resume:
         ck = load_checkpoint(ck_path)
         if ck.config != net.config:
