@@ -250,6 +250,29 @@ def test_stage_dense_metrics_are_the_exact_vertex_means(tmp_path):
     assert {"chamfer_cm", "p2s_cm", "s2p_cm", "normal"} <= set(lin)
 
 
+def test_stage_without_the_compiled_search_gives_the_same_numbers(tmp_path, monkeypatch):
+    """The scan's search is built once per sample; where that fails (no C compiler) the stage goes
+    on and every query chooses its own search, with the same metrics, dense ones included."""
+    _, _, dirs = _artifacts(tmp_path, variants=("ours", "linear"))
+    params = EvaluateParams(image_size=32, n_samples=300, pictures=False, dense=True)
+    out = tmp_path / "evaluate"
+    out.mkdir()
+    run(Inputs(Sample("synthetic", "box"), dirs), params, out)
+    built = read_json(out / "metrics.json")["variants"]
+
+    def no_compiler(*a, **k):
+        raise RuntimeError("no C compiler")
+
+    monkeypatch.setattr(M, "TriangleBVH", no_compiler)
+    out2 = tmp_path / "evaluate2"
+    out2.mkdir()
+    run(Inputs(Sample("synthetic", "box"), dirs), params, out2)
+    again = read_json(out2 / "metrics.json")["variants"]
+    for v in ("ours", "linear"):
+        for k in ("chamfer_cm", "p2s_cm", "s2p_cm", "chamfer_dense_cm", "p2s_dense_cm"):
+            assert abs(built[v][k] - again[v][k]) < 1e-9, (v, k)
+
+
 def test_stage_with_icp_labels_its_numbers(tmp_path):
     _, _, dirs = _artifacts(tmp_path, variants=("ours", "linear"), shift=0.02)
     out = tmp_path / "evaluate"

@@ -168,7 +168,10 @@ def run(inputs: Inputs, params: EvaluateParams, out: Path) -> None:
     cams = M.view_cameras(Vg.min(0), Vg.max(0), size=params.image_size, up=extra.get("up", "z"),
                           front=extra.get("front", "-y"), yaw_deg=yaw)
     img_gt = M.normal_images(Vg, Fg, cams)
-    bvh_gt = M.TriangleBVH(Vg, Fg) if params.dense else None   # the scan's search, once for every variant
+    try:                                     # the scan's search, built once for every variant and query
+        bvh_gt = M.TriangleBVH(Vg, Fg)
+    except RuntimeError:                     # no C compiler: each query chooses its own (numpy) search
+        bvh_gt = None
     rows = [("ground truth", img_gt)]
     err_meshes = []
     for v in params.variants:
@@ -183,7 +186,7 @@ def run(inputs: Inputs, params: EvaluateParams, out: Path) -> None:
             T = M.icp_rigid(Vr, Vg, Fg, iterations=params.icp_iterations, seed=params.seed)
             Vr = Vr @ T[:3, :3].T + T[:3, 3]
             entry["icp_transform"] = T.tolist()
-        d = M.surface_distances(Vg, Fg, Vr, Fr, n_samples=params.n_samples, seed=params.seed)
+        d = M.surface_distances(Vg, Fg, Vr, Fr, n_samples=params.n_samples, seed=params.seed, bvh_gt=bvh_gt)
         img = M.normal_images(Vr, Fr, cams)
         # per-vertex maps for the pictures: the fast fan search (an upper bound, nearly always
         # exact); the metrics above use the exact kernel

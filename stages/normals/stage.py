@@ -94,20 +94,26 @@ def provenance(params: NormalsParams) -> dict:
             **info, "mirror": params.mirror}
 
 
-def _prior_source(body_dir: Path) -> str:
-    """Where the body prior behind ``prior_*.exr`` came from: the body stage's ``body.json``
-    ``source`` ("given" or "fitted"); "given" for a body in prepare's folder (no body stage).
-    A ``body.json`` that is not a JSON object is an InputError naming it: read as "given", a
-    fitted body's guessed depth would be taken as the truth by ``stitch``."""
+def _body_info(body_dir: Path) -> dict:
+    """The body stage's ``body.json`` in ``body_dir``, {} where there is none (a body in prepare's
+    folder, no body stage); an InputError naming the file when it is not a JSON object."""
     info = body_dir / "body.json"
     if not info.is_file():
-        return "given"
+        return {}
     d = read_json(info)
     if not isinstance(d, dict):
         raise InputError(info, f"expected a JSON object, got {type(d).__name__}")
-    src = d.get("source") or "given"
+    return d
+
+
+def _prior_source(body_dir: Path) -> str:
+    """Where the body prior behind ``prior_*.exr`` came from: the body stage's ``body.json``
+    ``source`` ("given" or "fitted"); "given" for a body in prepare's folder (no body stage).
+    A damaged ``body.json`` is an InputError naming it: read as "given", a fitted body's guessed
+    depth would be taken as the truth by ``stitch``."""
+    src = _body_info(body_dir).get("source") or "given"
     if src not in ("given", "fitted"):
-        raise InputError(info, f"expected 'source' to be 'given' or 'fitted', got {src!r}")
+        raise InputError(body_dir / "body.json", f"expected 'source' to be 'given' or 'fitted', got {src!r}")
     return str(src)
 
 
@@ -215,11 +221,8 @@ def _from_network(prep: Path, body_dir: Path, cam: Camera, params: NormalsParams
     import cv2
 
     if rb is None:
-        info = body_dir / "body.json"
-        why = ""
-        if info.is_file():
-            reason = read_json(info).get("reason")
-            why = f" (the body stage fitted none: {reason})" if reason else ""
+        reason = _body_info(body_dir).get("reason")
+        why = f" (the body stage fitted none: {reason})" if reason else ""
         raise InputError(body_dir / "body.ply",
                          f"normals.source=network (the default) needs a body prior, which this sample has not{why}: "
                          "install the person detector with `make body-extra` so that the body stage fits one, or "
