@@ -459,3 +459,73 @@ def test_export_writes_float16_weights_that_load_as_float32(pair, tmp_path):
     for (k, x), (_, y) in zip(a.state_dict().items(), b.state_dict().items()):
         if x.is_floating_point():
             assert torch.allclose(x, y, atol=2e-3 * (1 + x.abs().max())), k
+
+
+# --------------------------------------------------------------------------- the local enhancer (pix2pixHD's second scale)
+LOCAL = NetConfig(ngf=8, n_down=2, n_blocks=1, local_ngf=4, local_blocks=1)
+
+
+def test_downsample_input_is_the_stages_reduction_of_a_crop(pair):
+    """The enhancer's global half sees exactly what the stage gives a global generator for the
+    same picture at half the resolution (infer._resize / _resize_normals / sample_arrays)."""
+    from stages.normals.dataset import sample_arrays
+    from stages.normals.infer import _resize, _resize_normals
+    from stages.normals.network import downsample_input
+
+    for v in NormalDataset([pair], 64).fixed_views((0.0, 40.0)):
+        m = v["mask"][0] > 0
+        bf, bb = (np.ascontiguousarray(v["input"][c:c + 3].transpose(1, 2, 0)) for c in (3, 6))
+        want = sample_arrays(_resize(v["image"] * m[..., None], 32), _resize(m.astype(np.float32), 32) > 0.5,
+                             _resize_normals(bf, 32), _resize_normals(bb, 32))["input"]
+        got = downsample_input(torch.from_numpy(v["input"][None]))[0].numpy()
+        assert got.shape == (9, 32, 32)
+        np.testing.assert_allclose(got, want, atol=1e-6)
+
+
+def test_untrained_local_enhancer_is_the_upsampled_global_prediction(pair, tmp_path):
+    """Its last layer starts at zero, so an enhancer whose global half holds a global generator's
+    weights predicts, through the stage at twice the size, what that generator did upsampled."""
+    from stages.normals.infer import predict_normals
+    from stages.normals.network import LocalEnhancer, build_generator
+
+    torch.manual_seed(1)
+    g = GlobalGenerator(LOCAL.global_part())
+    pg = ckpt.save_checkpoint(tmp_path / "g.pt", g, meta={"size": 32})
+    enh = build_generator(LOCAL)
+    assert isinstance(enh, LocalEnhancer) and LOCAL.multiple == 8
+    enh.global_.load_state_dict(g.state_dict())
+    pl = ckpt.save_checkpoint(tmp_path / "l.pt", enh, meta={"size": 64})
+    assert isinstance(ckpt.load_checkpoint(pl).build(), LocalEnhancer)       # the config round-trips
+    for v in NormalDataset([pair], 64).fixed_views((0.0, 90.0)):
+        m = v["mask"][0] > 0
+        bf, bb = (np.ascontiguousarray(v["input"][c:c + 3].transpose(1, 2, 0)) for c in (3, 6))
+        a = predict_normals(v["image"], m, bf, bb, str(pg), mirror=False)
+        b = predict_normals(v["image"], m, bf, bb, str(pl), mirror=False)
+        for x, y in zip(a, b):
+            np.testing.assert_allclose(x, y, atol=2e-5)
+    with pytest.raises(ValueError, match="half of ngf"):
+        NetConfig(ngf=8, local_ngf=3)
+    with pytest.raises(ValueError, match="multiples of 8"):
+        enh(torch.zeros(1, 9, 36, 36))
+
+
+def test_local_enhancer_trains_its_branch_from_a_global_checkpoint(pair, tmp_path):
+    """--local-ngf with --init of a global generator: the global half is that generator and stays
+    frozen (--freeze-global), the local branch learns (its loss falls on two samples)."""
+    from stages.normals.train import export, train
+
+    people = ([pair], [pair])
+    first = export(str(train(_cfg(tmp_path / "g", size=32, ngf=8), people=people, quiet=True)), str(tmp_path / "g.pt"))
+    cfg = _cfg(tmp_path / "l", size=64, ngf=8, local_ngf=4, local_blocks=1, init=str(first), steps=30, lr=2e-3,
+               log_every=1)
+    out = ckpt.load_checkpoint(train(cfg, people=people, quiet=True))
+    assert out.config == LOCAL and out.meta["size"] == 64
+    g = ckpt.load_checkpoint(first)
+    for k, t in g.model.items():
+        assert torch.equal(out.model["global_." + k].float(), t.float()), k       # frozen
+    assert any(float(out.model[k].abs().max()) > 0 for k in out.model if k.startswith("up.") and "weight" in k)
+    with open(tmp_path / "l" / "log.csv") as f:
+        losses = [float(r["loss"]) for r in csv.DictReader(f) if r["loss"]]
+    assert np.mean(losses[-5:]) < np.mean(losses[:5])
+    with pytest.raises(InputError, match="global half"):
+        train(_cfg(tmp_path / "x", size=64, local_ngf=3, ngf=6, init=str(first)), people=people, quiet=True)

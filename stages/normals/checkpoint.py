@@ -3,7 +3,8 @@
 Layout (only tensors, dicts, lists, str, int, float, bool, None, so the safe unpickler reads it)::
 
     {"format": "spectral-human/normals", "version": 1,
-     "config": {ngf, n_down, n_blocks, prior_skip, max_channels},     # NetConfig
+     "config": {ngf, n_down, n_blocks, prior_skip, max_channels,      # NetConfig (local_*: the
+                local_ngf, local_blocks},                               #  local enhancer; may be absent)
      "model": generator state dict,
      "step": int,                                                      # optimiser steps done
      "optimizer": state dict | None, "disc": state dict | None, "disc_optimizer": ... | None,
@@ -23,10 +24,11 @@ from pathlib import Path
 from typing import Any
 
 import torch
+from torch import nn
 
 from pipeline.errors import InputError
 
-from .network import GlobalGenerator, NetConfig
+from .network import NetConfig, build_generator
 
 FORMAT = "spectral-human/normals"
 VERSION = 1
@@ -46,15 +48,16 @@ class Checkpoint:
     torch_rng: torch.Tensor | None = None
     meta: dict[str, Any] = field(default_factory=dict)
 
-    def build(self, device: str | torch.device = "cpu") -> GlobalGenerator:
-        """A generator of the stored shape with the stored weights, in eval mode.
+    def build(self, device: str | torch.device = "cpu") -> nn.Module:
+        """A generator of the stored shape (:func:`~stages.normals.network.build_generator`) with
+        the stored weights, in eval mode.
 
         Raises
         ------
         InputError
             When the weights do not fit the declared network (a mismatched checkpoint).
         """
-        net = GlobalGenerator(self.config)
+        net = build_generator(self.config)
         try:
             net.load_state_dict(self.model, strict=True)
         except RuntimeError as exc:
@@ -64,7 +67,7 @@ class Checkpoint:
         return net.to(device).eval()
 
 
-def save_checkpoint(path: str | Path, model: GlobalGenerator, *, step: int = 0,
+def save_checkpoint(path: str | Path, model: nn.Module, *, step: int = 0,
                     optimizer: torch.optim.Optimizer | None = None, disc: torch.nn.Module | None = None,
                     disc_optimizer: torch.optim.Optimizer | None = None, meta: dict[str, Any] | None = None,
                     with_rng: bool = True, half: bool = False) -> Path:

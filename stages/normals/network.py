@@ -21,12 +21,20 @@ body; where the prior is empty (background or loose clothing) it must predict th
 
 H and W must be multiples of ``2 ** n_down``.
 
+With ``local_ngf`` > 0 the generator is pix2pixHD's two-scale one (:class:`LocalEnhancer`): the
+global generator runs on the input reduced 2 x 2 (exactly as the stage reduces a crop for it,
+:func:`downsample_input`) and a local branch at the full resolution adds its features to the
+global's last feature map, so the fine detail of the full-resolution image (wrinkles, the rim)
+reaches the output instead of being lost to the upsampling. Its output is a residual on the
+upsampled global prediction whose last layer starts at zero: an untrained enhancer predicts
+exactly what upsampling the global generator's output did (:func:`build_generator`).
+
 Reference: Wang et al. 2018, "High-Resolution Image Synthesis and Semantic Manipulation with
-Conditional GANs" (pix2pixHD), the ``GlobalGenerator``; the paper's §3.2 eq. (1).
+Conditional GANs" (pix2pixHD), the ``GlobalGenerator`` and ``LocalEnhancer``; the paper's §3.2 eq. (1).
 """
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass, fields
+from dataclasses import asdict, dataclass, fields, replace
 from typing import Any
 
 import torch
@@ -42,7 +50,9 @@ class NetConfig:
     """Shape of a :class:`GlobalGenerator` (stored in every checkpoint).
 
     pix2pixHD's global generator is ``ngf=64, n_down=4, n_blocks=9`` (~45 M parameters);
-    the shipped CPU checkpoint uses a reduced width.
+    the shipped CPU checkpoint uses a reduced width. ``local_ngf`` > 0 adds pix2pixHD's local
+    enhancer (:class:`LocalEnhancer`, its ``ngf`` half the global's as in pix2pixHD, so the two
+    feature maps add) with ``local_blocks`` residual blocks; 0 = the global generator alone.
     """
 
     ngf: int = 64
@@ -50,12 +60,18 @@ class NetConfig:
     n_blocks: int = 9
     prior_skip: bool = True
     max_channels: int = 1024
+    local_ngf: int = 0
+    local_blocks: int = 3
 
     def __post_init__(self) -> None:
-        for name in ("ngf", "n_down", "n_blocks", "max_channels"):
+        for name in ("ngf", "n_down", "n_blocks", "max_channels", "local_ngf", "local_blocks"):
             v = getattr(self, name)
-            if not isinstance(v, int) or isinstance(v, bool) or v < (1 if name != "n_blocks" else 0):
-                raise ValueError(f"NetConfig.{name} must be a positive int, got {v!r}")
+            low = 0 if name in ("n_blocks", "local_ngf", "local_blocks") else 1
+            if not isinstance(v, int) or isinstance(v, bool) or v < low:
+                raise ValueError(f"NetConfig.{name} must be an int >= {low}, got {v!r}")
+        if self.local_ngf and 2 * self.local_ngf != min(self.ngf, self.max_channels):
+            raise ValueError(f"NetConfig.local_ngf must be half of ngf ({self.ngf}) so the local and global "
+                             f"features add, got {self.local_ngf}")
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -68,10 +84,14 @@ class NetConfig:
             raise ValueError(f"unknown network config keys {sorted(unknown)}; expected a subset of {sorted(known)}")
         return cls(**d)
 
+    def global_part(self) -> "NetConfig":
+        """The config of the global generator alone (the local fields at their defaults)."""
+        return replace(self, local_ngf=0, local_blocks=NetConfig.__dataclass_fields__["local_blocks"].default)
+
     @property
     def multiple(self) -> int:
         """Input H and W must be multiples of this."""
-        return 2 ** self.n_down
+        return 2 ** (self.n_down + (1 if self.local_ngf else 0))
 
 
 class ResnetBlock(nn.Module):
@@ -111,6 +131,14 @@ class GlobalGenerator(nn.Module):
         layers += [nn.ReflectionPad2d(3), nn.Conv2d(ch(0), OUT_CHANNELS, 7)]
         self.model = nn.Sequential(*layers)
 
+    def features(self, x: torch.Tensor) -> torch.Tensor:
+        """The last feature map, before the output convolution: (B, 9, H, W) -> (B, ngf, H, W)."""
+        return self.model[:-2](x)
+
+    def decode(self, feats: torch.Tensor, x: torch.Tensor) -> dict[str, torch.Tensor]:
+        """The output of :meth:`forward` from :meth:`features` of ``x``."""
+        return _head(self.model[-2:](feats), x, self.config.prior_skip)
+
     def forward(self, x: torch.Tensor) -> dict[str, torch.Tensor]:
         """Run the generator.
 
@@ -125,18 +153,107 @@ class GlobalGenerator(nn.Module):
             ``front``, ``back`` : (B, 3, H, W) unit normals (camera frame, not yet masked);
             ``mask_logits`` : (B, 2, H, W) logits of the front and back masks.
         """
-        if x.ndim != 4 or x.shape[1] != IN_CHANNELS:
-            raise ValueError(f"network input must be (B, {IN_CHANNELS}, H, W), got {tuple(x.shape)}")
-        m = self.config.multiple
-        if x.shape[2] % m or x.shape[3] % m:
-            raise ValueError(f"network input H and W must be multiples of {m}, got {tuple(x.shape[2:])}")
-        y = self.model(x)
-        raw = torch.tanh(y[:, :6])
-        if self.config.prior_skip:
-            raw = raw + x[:, 3:9]
-        front = F_.normalize(raw[:, 0:3], dim=1, eps=1e-6)
-        back = F_.normalize(raw[:, 3:6], dim=1, eps=1e-6)
-        return {"front": front, "back": back, "mask_logits": y[:, 6:8]}
+        _check_input(x, self.config.multiple)
+        return _head(self.model(x), x, self.config.prior_skip)
+
+
+def _check_input(x: torch.Tensor, m: int) -> None:
+    if x.ndim != 4 or x.shape[1] != IN_CHANNELS:
+        raise ValueError(f"network input must be (B, {IN_CHANNELS}, H, W), got {tuple(x.shape)}")
+    if x.shape[2] % m or x.shape[3] % m:
+        raise ValueError(f"network input H and W must be multiples of {m}, got {tuple(x.shape[2:])}")
+
+
+def _head(y: torch.Tensor, x: torch.Tensor, prior_skip: bool) -> dict[str, torch.Tensor]:
+    """Raw output (B, 8, H, W) -> unit front / back normals (prior added first) and mask logits."""
+    raw = torch.tanh(y[:, :6])
+    if prior_skip:
+        raw = raw + x[:, 3:9]
+    front = F_.normalize(raw[:, 0:3], dim=1, eps=1e-6)
+    back = F_.normalize(raw[:, 3:6], dim=1, eps=1e-6)
+    return {"front": front, "back": back, "mask_logits": y[:, 6:8]}
+
+
+def _unit(n: torch.Tensor) -> torch.Tensor:
+    """Rows of n (B, 3, H, W) at unit length; zero where |n| <= 1e-8 (numpy ``infer._unit``)."""
+    nrm = torch.linalg.vector_norm(n, dim=1, keepdim=True)
+    return torch.where(nrm > 1e-8, n / nrm.clamp_min(1e-8), torch.zeros_like(n))
+
+
+def downsample_input(x: torch.Tensor) -> torch.Tensor:
+    """The network input of the picture reduced 2 x 2: (B, 9, H, W) -> (B, 9, H/2, W/2).
+
+    The same arithmetic as the stage's reduction of a crop (``infer._resize`` of the masked
+    uint8 image, the mask averaged and thresholded at 0.5, ``infer._resize_normals`` of the body
+    renders), so the global generator of a :class:`LocalEnhancer` sees what it would see run
+    alone at the lower resolution. The mask is read back from the RGB channels: they are 0
+    exactly off the person (``dataset.sample_arrays``), and never 0 on it (a uint8 value
+    maps to k / 127.5 - 1, which is never 0).
+    """
+    rgb = x[:, 0:3]
+    m = (rgb != 0).any(dim=1, keepdim=True).to(x.dtype)
+    m_low = (F_.avg_pool2d(m, 2) > 0.5).to(x.dtype)
+    img = torch.round((rgb + 1.0) * 127.5) * m                     # the masked uint8 image
+    rgb_low = (torch.round(F_.avg_pool2d(img, 2)) / 127.5 - 1.0) * m_low
+    out = [rgb_low]
+    for n in (x[:, 3:6], x[:, 6:9]):
+        support = (n.abs().sum(dim=1, keepdim=True) > 0).to(x.dtype)
+        keep = F_.avg_pool2d(support, 2) > 0.5
+        out.append(torch.where(keep, _unit(F_.avg_pool2d(n, 2)), torch.zeros((), dtype=x.dtype)))
+    return torch.cat(out, dim=1)
+
+
+class LocalEnhancer(nn.Module):
+    """pix2pixHD's two-scale generator: the global generator at H/2 plus a local branch at H.
+
+    ``local = up(blocks(down(x) + G.features(downsample_input(x))))`` (pix2pixHD's
+    ``LocalEnhancer``: 7x7 conv, one 3x3 stride-2 conv to the global's width, residual blocks,
+    one 3x3 stride-2 deconv, 7x7 conv to 8 channels), and the output is the global generator's
+    prediction upsampled bilinearly (pixel centres aligned, as ``infer._upsample``) plus
+    ``local``: normals renormalised, mask logits added. The last convolution starts at zero, so
+    before training the enhancer gives exactly the upsampled global prediction.
+
+    Parameters
+    ----------
+    config : NetConfig
+        With ``local_ngf`` > 0.
+    """
+
+    def __init__(self, config: NetConfig):
+        super().__init__()
+        if not config.local_ngf:
+            raise ValueError("LocalEnhancer needs NetConfig.local_ngf > 0")
+        self.config = config
+        self.global_ = GlobalGenerator(config.global_part())
+        lf = config.local_ngf
+        self.down = nn.Sequential(nn.ReflectionPad2d(3), nn.Conv2d(IN_CHANNELS, lf, 7), nn.InstanceNorm2d(lf),
+                                  nn.ReLU(True), nn.Conv2d(lf, 2 * lf, 3, stride=2, padding=1),
+                                  nn.InstanceNorm2d(2 * lf), nn.ReLU(True))
+        out = nn.Conv2d(lf, OUT_CHANNELS, 7)
+        nn.init.zeros_(out.weight)
+        nn.init.zeros_(out.bias)
+        self.up = nn.Sequential(*[ResnetBlock(2 * lf) for _ in range(config.local_blocks)],
+                                nn.ConvTranspose2d(2 * lf, lf, 3, stride=2, padding=1, output_padding=1),
+                                nn.InstanceNorm2d(lf), nn.ReLU(True), nn.ReflectionPad2d(3), out)
+
+    def forward(self, x: torch.Tensor) -> dict[str, torch.Tensor]:
+        """Run both scales; the same input and output as :meth:`GlobalGenerator.forward`."""
+        _check_input(x, self.config.multiple)
+        x_low = downsample_input(x)
+        grad = torch.is_grad_enabled() and any(p.requires_grad for p in self.global_.parameters())
+        with torch.set_grad_enabled(grad):          # a frozen global generator keeps no graph
+            g = self.global_.features(x_low)
+            low = self.global_.decode(g, x_low)
+        d = self.up(self.down(x) + g)
+        up = lambda t: F_.interpolate(t, scale_factor=2, mode="bilinear", align_corners=False)  # noqa: E731
+        return {"front": _unit(up(low["front"]) + d[:, 0:3]), "back": _unit(up(low["back"]) + d[:, 3:6]),
+                "mask_logits": up(low["mask_logits"]) + d[:, 6:8]}
+
+
+def build_generator(config: NetConfig) -> nn.Module:
+    """The generator a config declares: :class:`LocalEnhancer` when ``local_ngf`` > 0, else
+    :class:`GlobalGenerator`."""
+    return LocalEnhancer(config) if config.local_ngf else GlobalGenerator(config)
 
 
 def count_parameters(model: nn.Module) -> int:

@@ -75,7 +75,12 @@ class TrainConfig:
     workers: int = 0               # processes rendering batches ahead (0 = in the training process)
     prefetch: int = 4              # batches rendered ahead per worker
     init: str = ""                 # start from this checkpoint's weights (same network; a fresh optimiser,
-                                   # step 0): fine-tuning a shipped (exported) checkpoint, which has no optimiser
+                                   # step 0): fine-tuning a shipped (exported) checkpoint, which has no optimiser;
+                                   # with local_ngf > 0 it may also be a global generator, whose weights fill the
+                                   # enhancer's global half
+    local_ngf: int = 0             # > 0: pix2pixHD's local enhancer at ``size``, the global generator at size / 2
+    local_blocks: int = 3
+    freeze_global: bool = True     # with local_ngf > 0: train the local branch only (the global half stays as --init)
 
 
 def _progress(step: int, total: int, t0: float, start: int, msg: str) -> None:
@@ -224,7 +229,7 @@ def train(cfg: TrainConfig, resume: bool = False, people: tuple | None = None, q
     from .infer import run_network
     from .losses import (LossWeights, VGGPerceptual, angular_error_deg, feature_matching, generator_loss,
                          load_vgg19_features, lsgan_loss)
-    from .network import GlobalGenerator, MultiscaleDiscriminator, NetConfig, count_parameters
+    from .network import MultiscaleDiscriminator, NetConfig, build_generator, count_parameters
 
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
@@ -239,9 +244,11 @@ def train(cfg: TrainConfig, resume: bool = False, people: tuple | None = None, q
     val_views = NormalDataset(val_people, cfg.size).fixed_views(cfg.val_yaws) if val_people else []
 
     torch.manual_seed(cfg.seed)
-    net = GlobalGenerator(NetConfig(ngf=cfg.ngf, n_down=cfg.n_down, n_blocks=cfg.n_blocks,
-                                    prior_skip=cfg.prior_skip)).to(dev)
-    opt = torch.optim.Adam(net.parameters(), lr=cfg.lr, betas=(0.5, 0.999))
+    net = build_generator(NetConfig(ngf=cfg.ngf, n_down=cfg.n_down, n_blocks=cfg.n_blocks, prior_skip=cfg.prior_skip,
+                                    local_ngf=cfg.local_ngf, local_blocks=cfg.local_blocks)).to(dev)
+    if cfg.local_ngf and cfg.freeze_global:
+        net.global_.requires_grad_(False)
+    opt = torch.optim.Adam([q for q in net.parameters() if q.requires_grad], lr=cfg.lr, betas=(0.5, 0.999))
     disc = opt_d = None
     if cfg.gan:
         disc = MultiscaleDiscriminator().to(dev)
@@ -257,11 +264,16 @@ def train(cfg: TrainConfig, resume: bool = False, people: tuple | None = None, q
     ck_path = out / "last.pt"
     if cfg.init and not resume:
         ick = load_checkpoint(cfg.init)
-        if ick.config != net.config:
+        target = net
+        if cfg.local_ngf and ick.config == net.global_.config:
+            target = net.global_                                  # a global generator fills the enhancer's global half
+        if ick.config != target.config:
             from pipeline.errors import InputError
-            raise InputError(cfg.init, f"checkpoint network {ick.config} differs from the run's {net.config}")
-        net.load_state_dict(ick.build("cpu").state_dict())       # float16 weights come back as float32
-        say(f"initialised from {cfg.init} (its step {ick.step}); a fresh optimiser at step 0")
+            raise InputError(cfg.init, f"checkpoint network {ick.config} differs from the run's {net.config}"
+                                       + (f" and from its global half {net.global_.config}" if cfg.local_ngf else ""))
+        target.load_state_dict(ick.build("cpu").state_dict())    # float16 weights come back as float32
+        say(f"initialised {'the global half ' if target is not net else ''}from {cfg.init} (its step {ick.step}); "
+            f"a fresh optimiser at step 0")
     if resume:
         ck = load_checkpoint(ck_path)
         if ck.config != net.config:
@@ -285,7 +297,7 @@ def train(cfg: TrainConfig, resume: bool = False, people: tuple | None = None, q
     net = net.to(memory_format=torch.channels_last)
     if disc is not None:
         disc = disc.to(memory_format=torch.channels_last)
-    say(f"normals network: {count_parameters(net):,} parameters, {len(ds)} training / {len(val_people)} held-out "
+    say(f"normals network: {count_parameters(net):,} trained parameters, {len(ds)} training / {len(val_people)} held-out "
         f"people, {cfg.size}^2, device {dev}, {torch.get_num_threads()} threads, precision {precision}, "
         f"GAN {'on' if disc is not None else 'off'}, {cfg.workers} render workers")
     say(f"perceptual loss {perceptual}")
