@@ -88,7 +88,7 @@ stages:
     - stages/normals/stage.py
     - stages/normals/train.py
     - stages/normals/weights/README.md
-    - stages/normals/weights/normals_256.pt
+    - stages/normals/weights/normals_512.pt
     - dvc/prepare.json
     - dvc/body.json
     params:

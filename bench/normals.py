@@ -19,8 +19,9 @@ never trained on by either checkpoint, and the 8 bundled ``synthetic`` people), 
     oracle @ S   the ground truth rendered at S and upsampled to R: the error of resolution alone
     body prior   the body model's normals alone at R (pixels it does not cover face the camera)
 
-``--old`` defaults to the checkpoint shipped before the 256^2 network (``normals_small.pt`` of
-commit 658ee29, read from git), ``--new`` to the shipped one. Prints a table and writes
+``--old`` defaults to the checkpoint shipped before the 512^2 local enhancer (the 256^2 global
+generator ``normals_256.pt`` of commit 03828ea, read from git; the 128^2 ``normals_small.pt`` is
+``658ee29:stages/normals/weights/normals_small.pt``), ``--new`` to the shipped one. Prints a table and writes
 ``bench/results/normals.json``.
 """
 from __future__ import annotations
@@ -35,7 +36,7 @@ import numpy as np
 
 from bench.common import print_table, write_results
 
-OLD_DEFAULT = "658ee29:stages/normals/weights/normals_small.pt"
+OLD_DEFAULT = "03828ea:stages/normals/weights/normals_256.pt"
 YAWS = (0.0, 90.0, 180.0, 270.0)
 
 

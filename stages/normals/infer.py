@@ -25,7 +25,7 @@ from pathlib import Path
 import numpy as np
 
 WEIGHTS_DIR = Path(__file__).parent / "weights"
-DEFAULT_CHECKPOINT = WEIGHTS_DIR / "normals_256.pt"
+DEFAULT_CHECKPOINT = WEIGHTS_DIR / "normals_512.pt"
 FILL = 0.9          # fraction of the crop side the person's silhouette box spans (training framing)
 
 _MODELS: dict = {}

@@ -5,7 +5,7 @@
     python -m stages.normals.train train --out DIR --resume          # continue DIR/last.pt
     python -m stages.normals.train generate --count 40 --out cache/train_people [--seed 1000]
     python -m stages.normals.train evaluate --checkpoint CK --data meshes:cache/val_people
-    python -m stages.normals.train export --checkpoint DIR/last.pt --out stages/normals/weights/normals_256.pt
+    python -m stages.normals.train export --checkpoint DIR/last.pt --out stages/normals/weights/normals_512.pt
 
 A training run folder holds ``config.json``, ``log.csv`` (one row per ``--log-every`` steps,
 validation errors every ``--ckpt-every``), ``grids/step_XXXXXX.png`` (rows = samples; columns =
