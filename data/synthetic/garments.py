@@ -199,13 +199,19 @@ def union(meshes: list[tuple[np.ndarray, np.ndarray]]) -> tuple[np.ndarray, np.n
     """
     import manifold3d as m3d
 
+    # manifold3d < 4 returns a Manifold whose status() names the problem; 4.0 raises
+    # ManifoldError from the constructor instead. Both become the same ValueError.
+    raised = (m3d.ManifoldError,) if hasattr(m3d, "ManifoldError") else ()
     solids = []
-    for V, F in meshes:
+    for i, (V, F) in enumerate(meshes):
         mesh = m3d.Mesh(vert_properties=np.ascontiguousarray(V, dtype=np.float32),
                         tri_verts=np.ascontiguousarray(F, dtype=np.uint32))
-        s = m3d.Manifold(mesh).as_original()
+        try:
+            s = m3d.Manifold(mesh).as_original()
+        except raised as e:
+            raise ValueError(f"mesh {i} of the union is not a manifold solid: {e}") from e
         if s.status() != m3d.Error.NoError:
-            raise ValueError(f"mesh is not a manifold solid: {s.status()}")
+            raise ValueError(f"mesh {i} of the union is not a manifold solid: {s.status()}")
         solids.append(s)
     out = m3d.Manifold.batch_boolean(solids, m3d.OpType.Add)
     mesh = out.to_mesh()
