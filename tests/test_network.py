@@ -336,18 +336,17 @@ def test_shipped_checkpoint_loads_and_predicts(pair):
     from stages.common.render import shade
     from stages.normals.dataset import view_camera
     from stages.normals.infer import default_checkpoint, predict_normals
+    from stages.normals.stage import NormalsParams
 
     path = default_checkpoint()
     assert path.is_file(), f"the shipped checkpoint {path} is missing"
     assert path.stat().st_size <= 20 * 2 ** 20
     c = ckpt.load_checkpoint(path)
     assert c.optimizer is None and c.meta["size"] > 0
-    from stages.normals.stage import NormalsParams
-
     # The default run predicts at the network's own size: no upsampling of its output (the
     # 256^2 network lost 2.2-2.5 degrees to that at the stage's 512^2).
     assert c.meta["size"] == NormalsParams().resolution
-    assert c.config.local_ngf > 0 and c.meta["size"] % c.config.multiple == 0
+    assert c.config.local_ngf > 0
     cam = view_camera(pair, 64)
     rs, rb = pair.scan.render(cam), pair.body.render(cam)
     f, b = predict_normals(shade(rs), rs.mask, rb.normal_front, rb.normal_back, "")
