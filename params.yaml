@@ -103,7 +103,6 @@ complete:
   fast_rel_width: 0.2
   fast_damping: lanczos
   factor: auto
-  factor_precision: single
   rows: p
   bulge_threshold: 0.5
   bulge_fix: plane

@@ -354,62 +354,6 @@ def test_factor_cholmod_matches_superlu():
         Factor(A, backend="pardiso")
 
 
-def test_factor_single_precision_and_its_fallback():
-    """precision="single" solves with CHOLMOD's float32 factor, to float32's accuracy; a matrix
-    whose float32 solve misses the residual bound is factored again in double, says why, and
-    then solves to double's accuracy; SuperLU ignores the request (double); a bad value is an
-    error."""
-    pytest.importorskip("cholespy")
-    from stages.complete.factor import SINGLE_RESIDUAL, Factor
-
-    V, F = _bumpy(3)
-    L, M = cotan_laplacian(V, F)
-    A = (L + sp.diags(3.0 * M.diagonal())).tocsc()
-    rng = np.random.default_rng(3)
-    B = rng.standard_normal((len(V), 3))
-    single = Factor(A, precision="single")
-    assert (single.backend, single.precision) == ("cholmod", "single")
-    x = single.solve(B)
-    assert x.dtype == np.float64 and x.shape == B.shape
-    res = np.linalg.norm(A @ x - B) / np.linalg.norm(B)
-    assert 1e-9 < res < 1e-5                          # float32 rounding: not double's, but close
-    assert single.precision == "single" and single.fallback == ""
-    # SPD matrices of condition ~1e6 (float32 factors them, but its solve misses the bound) and
-    # ~1e12 (float32's factorisation is not even positive definite): both end in double CHOLMOD
-    n = 200
-    Q = np.linalg.qr(rng.standard_normal((n, n)))[0]
-    b = rng.standard_normal(n)
-    for top, why in ((6, "single-precision residual"), (12, "not positive definite")):
-        bad = sp.csc_matrix((Q * np.logspace(0, top, n)) @ Q.T)
-        f = Factor(bad, precision="single")
-        y = f.solve(b)
-        assert (f.backend, f.precision) == ("cholmod", "double") and why in f.fallback
-        assert np.linalg.norm(bad @ y - b) / np.linalg.norm(b) < SINGLE_RESIDUAL
-        assert np.allclose(y, Factor(bad).solve(b), rtol=0, atol=1e-9 * np.abs(y).max())
-    lu = Factor(A, backend="superlu", precision="single")
-    assert (lu.backend, lu.precision) == ("superlu", "double")
-    with pytest.raises(ValueError, match="precision must be one of"):
-        Factor(A, precision="half")
-
-
-def test_shift_invert_filter_single_precision_and_constant():
-    """The fast filter with single-precision solves gives the double one's coordinates to ~1e-6
-    of the shape's size, far from the origin too (the filter runs on the centred signal), and a
-    constant signal comes back whole (lambda = 0 is in every k-band)."""
-    pytest.importorskip("cholespy")
-    V, F = _bumpy(3)
-    L, M = cotan_laplacian(V, F)
-    area = surface_area(V, F)
-    far = V + [40.0, -25.0, 300.0]
-    d = H.band_limit_shift_invert(L, M, far, 30, area)
-    s = H.band_limit_shift_invert(L, M, far, 30, area, precision="single")
-    assert (d.precision, s.precision) == ("double", "single")
-    assert np.abs(s.X - d.X).max() < 1e-5 * np.ptp(V)
-    assert np.allclose(d.X - [40.0, -25.0, 300.0], H.band_limit_shift_invert(L, M, V, 30, area).X, atol=1e-9)
-    const = np.tile([2.0, -1.0, 0.5], (len(V), 1))
-    assert np.abs(H.band_limit_shift_invert(L, M, const, 30, area).X - const).max() < 1e-12
-
-
 def test_factor_without_cholespy_falls_back_to_superlu(monkeypatch):
     """Without the cholespy package "auto" factors with SuperLU (the same solution) and
     "cholmod" is an error saying what to install."""

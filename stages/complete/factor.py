@@ -21,13 +21,6 @@ factorisation and the solves matter. Two back-ends:
              rounding: the sums are taken in another order).
 
 Both give the same solution to rounding (~1e-14 relative); the tests compare them.
-
-``precision="single"`` (CHOLMOD only) factors and solves in float32, the right-hand sides cast
-down and the solutions back up: on p00_skirt (AMD EPYC, one thread) factor 1.18 s against 1.62,
-a 3-column solve 24 ms against 38 (cholespy's reference BLAS does the supernodes' dense work,
-which float32 halves), relative residual 2.4e-6 against 1.4e-14. The first solve's residual is
-checked (one product with A); above ``SINGLE_RESIDUAL`` the factor is redone in float64 and
-the solve repeated, so an ill-conditioned A costs time, never accuracy beyond that bound.
 """
 from __future__ import annotations
 
@@ -42,10 +35,6 @@ from stages.common.native import bind
 
 SOURCE = Path(__file__).with_name("lu_solve.c")
 BACKENDS = ("auto", "cholmod", "superlu")
-PRECISIONS = ("double", "single")
-SINGLE_RESIDUAL = 1e-4
-"""Largest relative residual ``|A x - b| / |b|`` of a single-precision solve before the factor
-falls back to float64 (a well-conditioned float32 Cholesky gives ~1e-6)."""
 
 
 def _cholespy():
@@ -91,40 +80,23 @@ class Factor:
         solve, True = the kernel or RuntimeError
     backend : "auto" (CHOLMOD for a symmetric A when ``cholespy`` is installed and A is
         positive definite, else SuperLU), "cholmod" (CHOLMOD or an error) or "superlu"
-    precision : "double", or "single" (CHOLMOD's float32 factor, the first solve checked
-        against ``SINGLE_RESIDUAL``; SuperLU always runs in double)
 
     Attributes
     ----------
     backend : "cholmod" or "superlu", the one used
-    precision : "double" or "single", the one the solves use now
-    fallback : why a single-precision factor was redone in double ("" when it was not)
     """
 
-    def __init__(self, A, symmetric: bool = True, native: bool | None = None, backend: str = "auto",
-                 precision: str = "double"):
+    def __init__(self, A, symmetric: bool = True, native: bool | None = None, backend: str = "auto"):
         if backend not in BACKENDS:
             raise ValueError(f"backend must be one of {BACKENDS}, got {backend!r}")
-        if precision not in PRECISIONS:
-            raise ValueError(f"precision must be one of {PRECISIONS}, got {precision!r}")
         A = sp.csc_matrix(A, dtype=np.float64)
         if A.ndim != 2 or A.shape[0] != A.shape[1]:
             raise ValueError(f"A must be square, got {A.shape}")
         self.n = A.shape[0]
         self._chol = None
         self._fn = None
-        self._A = None
-        self.precision = "double"
-        self.fallback = ""
         if backend != "superlu" and symmetric:
-            if precision == "single":
-                self._chol = self._cholmod(A, required=False, single=True)
-                if self._chol is not None:
-                    self._A, self.precision = A, "single"
-                elif _cholespy() is not None:
-                    self.fallback = "the float32 factorisation is not positive definite"
-            if self._chol is None:
-                self._chol = self._cholmod(A, required=backend == "cholmod")
+            self._chol = self._cholmod(A, required=backend == "cholmod")
         elif backend == "cholmod":
             raise ValueError("backend 'cholmod' needs symmetric=True (a Cholesky factorisation)")
         self.backend = "cholmod" if self._chol is not None else "superlu"
@@ -144,7 +116,7 @@ class Factor:
             self._pc = np.ascontiguousarray(self.lu.perm_c, np.int32)
 
     @staticmethod
-    def _cholmod(A, required: bool, single: bool = False):
+    def _cholmod(A, required: bool):
         mod = _cholespy()
         if mod is None:
             if required:
@@ -156,10 +128,10 @@ class Factor:
             if required:
                 raise ValueError(f"backend 'cholmod' takes at most 2^31 - 1 entries, got {A.nnz}")
             return None
-        cls, dt = (mod.CholeskySolverF, np.float32) if single else (mod.CholeskySolverD, np.float64)
         try:
-            return cls(A.shape[0], np.ascontiguousarray(A.indptr, np.int32), np.ascontiguousarray(A.indices, np.int32),
-                       np.ascontiguousarray(A.data, dt), mod.MatrixType.CSC)
+            return mod.CholeskySolverD(A.shape[0], np.ascontiguousarray(A.indptr, np.int32),
+                                       np.ascontiguousarray(A.indices, np.int32),
+                                       np.ascontiguousarray(A.data, np.float64), mod.MatrixType.CSC)
         except ValueError as e:                   # "Matrix is not positive definite!"
             if required:
                 raise ValueError(f"backend 'cholmod' needs a positive definite matrix: {e}") from e
@@ -177,22 +149,8 @@ class Factor:
             raise ValueError(f"B must be ({self.n},) or ({self.n}, k), got {B.shape}")
         if self._chol is not None:
             B2 = np.ascontiguousarray(B.reshape(self.n, -1))
-            if self.precision == "double":
-                X = np.empty_like(B2)
-                self._chol.solve(B2, X)
-                return X.reshape(B.shape)
-            B32 = B2.astype(np.float32)
-            X32 = np.empty_like(B32)
-            self._chol.solve(B32, X32)
-            X = X32.astype(np.float64)
-            if self._A is not None:             # the first single-precision solve: check it
-                A, self._A = self._A, None
-                nb = float(np.linalg.norm(B2))
-                res = float(np.linalg.norm(A @ X - B2)) / nb if nb > 0 else 0.0
-                if not res <= SINGLE_RESIDUAL:
-                    self.fallback = f"single-precision residual {res:.2g} > {SINGLE_RESIDUAL:g}"
-                    self._chol, self.precision = self._cholmod(A, required=True), "double"
-                    return self.solve(B)
+            X = np.empty_like(B2)
+            self._chol.solve(B2, X)
             return X.reshape(B.shape)
         if self._fn is None:
             return self.lu.solve(np.ascontiguousarray(B))

@@ -74,8 +74,6 @@ class ChebyshevProjection:
     lambda_max : float, upper bound of the spectrum used for the mapping to [-1, 1]
     coefficients : (d + 1,) float64, damped Chebyshev coefficients of the step filter
     factor : the factorisation's back-end ("cholmod", "superlu"; "" when none was needed)
-    precision : the solves' precision ("double", "single"; "" when no factorisation was needed)
-    fallback : why single precision was given up for double ("" when it was not)
     """
 
     X: np.ndarray
@@ -83,8 +81,6 @@ class ChebyshevProjection:
     lambda_max: float
     coefficients: np.ndarray = field(repr=False)
     factor: str = ""
-    precision: str = ""
-    fallback: str = ""
 
     @property
     def degree(self) -> int:
@@ -322,8 +318,7 @@ def band_limit_fast(L, M, X: np.ndarray, k: int, area: float, rel_width: float =
 
 def band_limit_shift_invert(L, M, X: np.ndarray, k: int, area: float, rel_width: float = 0.1,
                             damping: str = "jackson", degree: int | None = None,
-                            native: bool | None = None, factor: str = "auto",
-                            precision: str = "double") -> ChebyshevProjection:
+                            native: bool | None = None, factor: str = "auto") -> ChebyshevProjection:
     """Fast k-band reconstruction (eq. 6) by a Chebyshev filter of the shift-inverted operator.
 
     ``S = (L + c M)^-1 M`` has the eigenvalues ``mu = 1 / (lambda + c)`` in (0, 1/c] with the same
@@ -339,12 +334,7 @@ def band_limit_shift_invert(L, M, X: np.ndarray, k: int, area: float, rel_width:
     One sparse factorisation of ``L + c M`` (SPD), then d pairs of triangular solves
     (:class:`.factor.Factor`: ``factor`` "auto" = CHOLMOD where cholespy is installed, else
     SuperLU; "cholmod" / "superlu" to choose; ``native`` picks SuperLU's compiled solves: None
-    where the kernel builds, False SuperLU's own; ``precision`` "single": CHOLMOD in float32,
-    :class:`.factor.Factor`).
-    The filter runs on ``X`` minus its mass-weighted mean, added back after: the constant is the
-    eigenvector of lambda = 0, which every k-band keeps whole, whereas the damped step's value
-    there is 1 - 3e-4 (Lanczos, degree 32); and single-precision solves then round relative to
-    the shape's size, not to its distance from the origin.
+    where the kernel builds, False SuperLU's own).
     ``ChebyshevProjection.lambda_max`` holds ``1 / c``, the top of the mu interval.
     """
     L, m = _check_LM(L, M)
@@ -355,11 +345,9 @@ def band_limit_shift_invert(L, M, X: np.ndarray, k: int, area: float, rel_width:
     kappa = 2.0 if damping == "jackson" else 1.0
     d = degree if degree is not None else int(np.ceil(2.0 * kappa * np.pi / rel_width))
     coef = step_coefficients(0.5 / c, 1.0 / c, d, damping, keep="above")
-    lu = Factor((L + sp.diags(c * m)).tocsc(), native=native, backend=factor, precision=precision)
+    lu = Factor((L + sp.diags(c * m)).tocsc(), native=native, backend=factor)
     X = np.asarray(X, dtype=np.float64)
-    X2 = X.reshape(L.shape[0], -1)
-    mean = (m @ X2) / m.sum()
-    X2 = np.ascontiguousarray(X2 - mean)
+    X2 = np.ascontiguousarray(X.reshape(L.shape[0], -1))
 
     def B(Y):                       # 2 c S - I
         return 2.0 * c * lu.solve(m[:, None] * Y) - Y
@@ -369,5 +357,4 @@ def band_limit_shift_invert(L, M, X: np.ndarray, k: int, area: float, rel_width:
     for cj in coef[2:]:
         T0, T1 = T1, 2.0 * B(T1) - T0
         Y += cj * T1
-    Y += mean
-    return ChebyshevProjection(Y.reshape(X.shape), c, 1.0 / c, coef, lu.backend, lu.precision, lu.fallback)
+    return ChebyshevProjection(Y.reshape(X.shape), c, 1.0 / c, coef, lu.backend)

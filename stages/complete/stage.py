@@ -100,13 +100,6 @@ class CompleteParams:
         (CHOLMOD through cholespy where installed, a dependency of the project: factor ~1.0 s
         and 12 ms a solve on p00_skirt against SuperLU's 1.3 s + 0.2 s of set-up and 26 ms;
         the same mesh to ~1e-14), "cholmod" or "superlu" (the reference).
-    factor_precision : "single" (CHOLMOD's factor and solves in float32, its first solve checked
-        and the factor redone in double above a relative residual of 1e-4; SuperLU stays double,
-        :mod:`stages.complete.factor`) or "double". Single, because the filter's output is a
-        smooth shape that float32's 1e-6 relative rounding does not move: on the 8 bundled people
-        (network normals) ``ours`` Chamfer to the scan within 4e-4 cm of double's, Normal
-        within 3e-5, the same zero self-intersections; on p00_skirt the stage's mesh 6e-7 cm
-        from double's, in ~2/3 of the factorisation's and solves' time.
     rows : "p" (square system) or "ring" (the paper's over-determined least squares).
     bulge_threshold : point-to-plane threshold of the bulge test in mean edge lengths (0 = off).
     bulge_fix : "plane" (a bulge moves along its normal onto its 1-ring plane, by at most
@@ -134,7 +127,6 @@ class CompleteParams:
     fast_rel_width: float = 0.2
     fast_damping: Literal["jackson", "lanczos"] = "lanczos"
     factor: Literal["auto", "cholmod", "superlu"] = "auto"
-    factor_precision: Literal["double", "single"] = "single"
     rows: Literal["p", "ring"] = "p"
     bulge_threshold: float = 0.5
     bulge_fix: Literal["plane", "average"] = "plane"
@@ -177,9 +169,9 @@ class Variant:
 
 
 def band_limit(V, L, M, k: int, mode: str, area: float, band: int = 200, rel_width: float = 0.1,
-               damping: str = "jackson", factor: str = "auto", precision: str = "double") -> Spectral:
+               damping: str = "jackson", factor: str = "auto") -> Spectral:
     """k-band reconstruction of the coordinates ``V`` (n, 3) in the given mode (eq. 6);
-    ``factor`` / ``precision``: the fast mode's factorisation back-end and precision."""
+    ``factor``: the fast mode's factorisation back-end."""
     t0 = time.perf_counter()
     if mode == "exact":
         h = H.manifold_harmonics(L, M, k, band=band)
@@ -188,16 +180,12 @@ def band_limit(V, L, M, k: int, mode: str, area: float, band: int = 200, rel_wid
         return Spectral(Xk, h.eigenvalues, C, time.perf_counter() - t0, {"bands": h.bands})
     if mode in ("fast", "fast_plain"):
         if mode == "fast":
-            f = H.band_limit_shift_invert(L, M, V, k, area, rel_width=rel_width, damping=damping, factor=factor,
-                                          precision=precision)
+            f = H.band_limit_shift_invert(L, M, V, k, area, rel_width=rel_width, damping=damping, factor=factor)
         else:
             f = H.band_limit_fast(L, M, V, k, area, rel_width=rel_width, damping=damping)
         info = {"cutoff": f.cutoff, "lambda_max": f.lambda_max, "degree": f.degree, "damping": damping}
         if f.factor:
             info["factor"] = f.factor
-            info["precision"] = f.precision
-            if f.fallback:
-                info["precision_fallback"] = f.fallback
         return Spectral(f.X, np.zeros(0), f.coefficients, time.perf_counter() - t0, info)
     raise ValueError(f"mode must be 'exact', 'fast' or 'fast_plain', got {mode!r}")
 
@@ -236,7 +224,7 @@ def complete_variants(V: np.ndarray, F: np.ndarray, region: np.ndarray, params: 
     if {"ours", "direct"} & set(params.variants):
         L, M = cotan_laplacian(V, F)
         spec = band_limit(V, L, M, params.k, params.mode, surface_area(V, F), params.band,
-                          params.fast_rel_width, params.fast_damping, params.factor, params.factor_precision)
+                          params.fast_rel_width, params.fast_damping, params.factor)
     for name in params.variants:
         t0 = time.perf_counter()
         if name == "linear":
