@@ -354,6 +354,19 @@ def test_factor_cholmod_matches_superlu():
         Factor(A, backend="pardiso")
 
 
+def test_shift_invert_filter_keeps_the_constant():
+    """The fast filter commutes with a translation and gives a constant signal back whole
+    (lambda = 0 is in every k-band; the damped step alone would scale it by 1 - 3e-4)."""
+    V, F = _bumpy(3)
+    L, M = cotan_laplacian(V, F)
+    area = surface_area(V, F)
+    shift = np.array([40.0, -25.0, 300.0])
+    assert np.allclose(H.band_limit_shift_invert(L, M, V + shift, 30, area).X - shift,
+                       H.band_limit_shift_invert(L, M, V, 30, area).X, rtol=0, atol=1e-9)
+    const = np.tile([2.0, -1.0, 0.5], (len(V), 1))
+    assert np.abs(H.band_limit_shift_invert(L, M, const, 30, area).X - const).max() < 1e-12
+
+
 def test_factor_without_cholespy_falls_back_to_superlu(monkeypatch):
     """Without the cholespy package "auto" factors with SuperLU (the same solution) and
     "cholmod" is an error saying what to install."""

@@ -335,6 +335,9 @@ def band_limit_shift_invert(L, M, X: np.ndarray, k: int, area: float, rel_width:
     (:class:`.factor.Factor`: ``factor`` "auto" = CHOLMOD where cholespy is installed, else
     SuperLU; "cholmod" / "superlu" to choose; ``native`` picks SuperLU's compiled solves: None
     where the kernel builds, False SuperLU's own).
+    The filter runs on ``X`` minus its mass-weighted mean, added back after: the constant is the
+    eigenvector of lambda = 0, which every k-band keeps whole, whereas the damped step's value
+    there is 1 - 3e-4 (Lanczos, degree 32).
     ``ChebyshevProjection.lambda_max`` holds ``1 / c``, the top of the mu interval.
     """
     L, m = _check_LM(L, M)
@@ -347,7 +350,9 @@ def band_limit_shift_invert(L, M, X: np.ndarray, k: int, area: float, rel_width:
     coef = step_coefficients(0.5 / c, 1.0 / c, d, damping, keep="above")
     lu = Factor((L + sp.diags(c * m)).tocsc(), native=native, backend=factor)
     X = np.asarray(X, dtype=np.float64)
-    X2 = np.ascontiguousarray(X.reshape(L.shape[0], -1))
+    X2 = X.reshape(L.shape[0], -1)
+    mean = (m @ X2) / m.sum()
+    X2 = np.ascontiguousarray(X2 - mean)
 
     def B(Y):                       # 2 c S - I
         return 2.0 * c * lu.solve(m[:, None] * Y) - Y
@@ -357,4 +362,5 @@ def band_limit_shift_invert(L, M, X: np.ndarray, k: int, area: float, rel_width:
     for cj in coef[2:]:
         T0, T1 = T1, 2.0 * B(T1) - T0
         Y += cj * T1
+    Y += mean
     return ChebyshevProjection(Y.reshape(X.shape), c, 1.0 / c, coef, lu.backend)
