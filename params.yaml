@@ -100,7 +100,7 @@ complete:
   k: 1000
   mode: fast
   band: 200
-  fast_rel_width: 0.2
+  fast_rel_width: 0.25
   fast_damping: lanczos
   factor: auto
   rows: p

@@ -27,7 +27,7 @@ and 2.7 GB on that person.)
 ``bulge_threshold`` = 0.5 mean edge lengths -- the edited strip's largest point-to-plane
 distance was 0.19-0.31 edge lengths for every k, the integrated front/back surface's own
 99.9th percentile 0.50, so the test only fires on real spikes;
-``mode`` = "fast" with ``fast_rel_width`` = 0.2 -- on p00_skirt 0.009 / 0.002 / 0.002 cm
+``mode`` = "fast" with ``fast_rel_width`` = 0.25 -- on p00_skirt 0.009 / 0.002 / 0.002 cm
 Chamfer from "exact" at k = 200 / 500 / 1000 in 12-17 s (at 0.1), where exact takes 126 / 356
 / 598 s; the width and the degree it sets are in the ``fast_damping`` paragraph;
 ``poisson_depth`` = 9 -- octree cells of ~5 mm at the 512^2 people's 1.8 m, about the input's
@@ -40,8 +40,9 @@ solves instead of Jackson's 126 at width 0.1; ~1 % overshoot next to the cutoff)
 (issue 15, 116 k vertices) ``ours`` is 0.0014 cm Chamfer from exact k = 1000 (over the
 interpolated vertices 0.0075), against 0.0012 (0.0065) with Jackson at 126 and 0.0017 (0.0094)
 with Jackson at 63 (``fast_rel_width`` 0.2); Lanczos at 32 terms 0.0020 (0.0108). The width
-0.2 (32 solves) was chosen for the one-person target of issue 15, measured again on the whole
-stage (bulge fix and untangling included) against the exact k = 1000 ``ours``:
+was widened for issue 15's time targets, 0.1 -> 0.2 (32 solves) -> 0.25 (26 solves), each step
+measured on the whole stage (bulge fix and untangling included) against the exact k = 1000
+``ours``:
 
     width  degree  Chamfer to exact  (interpolated)  to width 0.1   max move   stage CPU
     0.10     63       0.0014 cm        0.0052 cm          -           0.40 cm    3.98 s
@@ -50,10 +51,14 @@ stage (bulge fix and untangling included) against the exact k = 1000 ``ours``:
     0.25     26       0.0022           0.0082           0.0010        0.60       2.99
 
 (CPU of :func:`complete_variants` for ``ours``, load 7-8; 7 untangling rounds in every row; at
-0.2 the stage's mesh has 0 self-intersecting faces, watertight, one component); 0.2 is the
-widest that keeps this mesh within 1e-3 cm of the 0.1 default it replaced, and 5x inside the
-0.01 cm bound. On all 8 bundled people (the whole run, the same upstream artifacts, 0.1 against
-0.2): every variant 0 self-intersecting faces, watertight, one piece; ``ours`` 0.0009 cm mean
+0.2 and 0.25 the stage's mesh has 0 self-intersecting faces, watertight, one component). 0.25
+stays 4.5x inside issue 15's 0.01 cm bound (measured again at 1a49837: 0.00219 cm against
+0.00198 at 0.2 and 0.00244 at 0.3) and moves no evaluated mean beyond the protocol's sampling
+noise (the 8 bundled people against 0.2, ``ours``: network normals Chamfer +0.0002 cm, P2S
+-0.00001, Normal -0.000001; ground-truth normals +0.0002 / -0.00007 / -0.00001; per person up
+to 0.007 cm, the sampled points moving with the mesh); at 0.3 the network normals' Chamfer
+mean rose by 0.0017 cm. Before, 0.1 against 0.2 on all 8 bundled people (the whole run, the
+same upstream artifacts): every variant 0 self-intersecting faces, watertight, one piece; ``ours`` 0.0009 cm mean
 (max 0.0015) vertex-to-surface Chamfer from the 0.1 mesh, ``direct`` 0.0017 (0.0022); the
 evaluation's Chamfer to the scan (1000 samples) moves by up to 0.0053 cm per person for
 ``ours`` (mean over the 8: 0.2459 -> 0.2461 cm) and 0.0095 for ``direct`` (0.2444 -> 0.2464);
@@ -124,7 +129,7 @@ class CompleteParams:
     k: int = 1000
     mode: Literal["exact", "fast", "fast_plain"] = "fast"
     band: int = 200
-    fast_rel_width: float = 0.2
+    fast_rel_width: float = 0.25
     fast_damping: Literal["jackson", "lanczos"] = "lanczos"
     factor: Literal["auto", "cholmod", "superlu"] = "auto"
     rows: Literal["p", "ring"] = "p"
