@@ -169,15 +169,26 @@ def _head(y: torch.Tensor, x: torch.Tensor, prior_skip: bool) -> dict[str, torch
     raw = torch.tanh(y[:, :6])
     if prior_skip:
         raw = raw + x[:, 3:9]
-    front = F_.normalize(raw[:, 0:3], dim=1, eps=1e-6)
-    back = F_.normalize(raw[:, 3:6], dim=1, eps=1e-6)
+    front, back = raw[:, 0:3], raw[:, 3:6]
+    front = front / torch.sqrt(_square_norm(front).clamp_min(1e-12))  # F.normalize(dim=1, eps=1e-6)
+    back = back / torch.sqrt(_square_norm(back).clamp_min(1e-12))
     return {"front": front, "back": back, "mask_logits": y[:, 6:8]}
+
+
+def _square_norm(n: torch.Tensor) -> torch.Tensor:
+    """|n|^2 over the 3 channels of n (B, 3, H, W) -> (B, 1, H, W).
+
+    Spelled out: torch's CPU reduction over the channel dimension (``linalg.vector_norm(dim=1)``,
+    what ``F.normalize`` calls) strides across H x W planes and took 55 ms on a (2, 3, 512, 512)
+    batch against 0.5 ms here (2 threads), ~0.15 s of the normals stage at 512^2."""
+    a, b, c = n[:, 0:1], n[:, 1:2], n[:, 2:3]
+    return a * a + b * b + c * c
 
 
 def _unit(n: torch.Tensor) -> torch.Tensor:
     """Rows of n (B, 3, H, W) at unit length; zero where |n| <= 1e-8 (numpy ``infer._unit``)."""
-    nrm = torch.linalg.vector_norm(n, dim=1, keepdim=True)
-    return torch.where(nrm > 1e-8, n / nrm.clamp_min(1e-8), torch.zeros_like(n))
+    s = _square_norm(n)
+    return torch.where(s > 1e-16, n / torch.sqrt(s.clamp_min(1e-16)), torch.zeros_like(n))
 
 
 def downsample_input(x: torch.Tensor) -> torch.Tensor:
