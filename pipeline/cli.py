@@ -282,17 +282,21 @@ def dask_options(args: argparse.Namespace) -> DaskOptions | None:
 
 def cmd_run(args: argparse.Namespace) -> int:
     options = dask_options(args)
-    stages, params, adapter, samples, cache = _setup(args)
     with ExitStack() as stack:
-        # the local executor: the slowest imports (torch) start in a process of their own now,
-        # while the plan is made; that process runs the first task that needs them
+        # the local executor: the slowest imports (torch) start in a process of their own at once,
+        # while the stages load and the plan is made; that process runs the first task that needs
+        # them, and ends as soon as the params show that no stage does
         warm = None
         if options is None and not args.dry_run:
-            from .executor import start_warm
+            from .executor import start_warm_early
 
-            warm = start_warm(stages, params)
+            warm = start_warm_early()
             if warm is not None:
                 stack.callback(warm.close)
+        stages, params, adapter, samples, cache = _setup(args)
+        if warm is not None and not warm.needed(stages, params):
+            warm.close()
+            warm = None
         plan = make_plan(stages, params, samples, cache, adapter.name, until=args.until, force=args.force)
         return _run_plan(args, options, stages, params, adapter, plan, cache, warm)
 

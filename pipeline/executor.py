@@ -451,6 +451,10 @@ class WarmProcess:
         except (BrokenPipeError, OSError, ValueError):
             return False
 
+    def needed(self, stages: Mapping[str, Stage], params: Mapping[str, Any]) -> bool:
+        """Whether some stage preloads one of this process's modules with these params."""
+        return any(m in st.modules_to_preload(params[n]) for m in self.modules for n, st in stages.items())
+
     def close(self) -> None:
         """End the process when it took no task, at once: it holds no file and no lock, and may
         still be importing (a run with nothing to do must not wait for torch)."""
@@ -462,14 +466,28 @@ class WarmProcess:
             self.proc.join()
 
 
+def _importable(modules: tuple[str, ...]) -> list[str]:
+    """Those of ``modules`` that are installed and that this process has not imported."""
+    import importlib.util
+
+    return [m for m in modules if m not in sys.modules and importlib.util.find_spec(m) is not None]
+
+
 def start_warm(stages: Mapping[str, Stage], params: Mapping[str, Any],
                modules: tuple[str, ...] = WARM_MODULES) -> "WarmProcess | None":
     """A :class:`WarmProcess` for those of ``modules`` that some stage preloads with these params,
     that this process has not imported and that are installed; None when there are none."""
-    import importlib.util
+    want = [m for m in _importable(modules) if any(m in st.modules_to_preload(params[n]) for n, st in stages.items())]
+    return WarmProcess(tuple(want)) if want else None
 
-    want = [m for m in modules if m not in sys.modules and importlib.util.find_spec(m) is not None
-            and any(m in st.modules_to_preload(params[n]) for n, st in stages.items())]
+
+def start_warm_early(modules: tuple[str, ...] = WARM_MODULES) -> "WarmProcess | None":
+    """A :class:`WarmProcess` for ``modules`` (installed, not imported here) started before the
+    stages are even loaded, so that torch's import (1-2.4 s on the 2-core machine) overlaps the
+    runner's own start (~1 s of imports and planning) and not only the first tasks; the caller
+    closes it at once when :meth:`WarmProcess.needed` says no stage wants it. None when there is
+    nothing to import."""
+    want = _importable(modules)
     return WarmProcess(tuple(want)) if want else None
 
 

@@ -205,6 +205,31 @@ def test_unused_warm_process_ends_on_close(tmp_path):
     assert not w.take(("anything",))                  # a closed one takes no task
 
 
+def test_early_warm_process_is_kept_only_when_a_stage_needs_it(tmp_path):
+    """start_warm_early starts before any stage is loaded, with the installed modules alone;
+    ``needed`` says whether the loaded stages preload them (here stage_pre preloads the toy heavy
+    module, stage_a alone does not); an early process the runner then uses runs that task."""
+    import sys
+
+    from pipeline.executor import start_warm_early
+    from pipeline.runner import run_plan
+
+    sys.modules.pop("tests.toy_stages.heavy", None)
+    assert start_warm_early(modules=("not_a_module_anywhere",)) is None
+    stages, params, cache, plan = _pre_plan(tmp_path)
+    warm = start_warm_early(modules=("tests.toy_stages.heavy", "not_a_module_anywhere"))
+    try:
+        assert warm is not None and warm.modules == {"tests.toy_stages.heavy"}
+        only_a = {"a": stages["a"]}
+        assert warm.needed(stages, params) and not warm.needed(only_a, params)
+        assert run_plan(plan, stages, params, cache, jobs=1, warm=warm).ok
+    finally:
+        warm.close()
+    state, ran_in = (cache.artifact("pre", plan.tasks[("s1", "pre")].key) / "pre.txt").read_text().rsplit(" ", 1)
+    assert (state, int(ran_in)) == ("loaded", warm.proc.pid)
+    assert "tests.toy_stages.heavy" not in sys.modules
+
+
 def test_failure_is_isolated_and_reported(tmp_path):
     plan, res = toy(tmp_path, samples=("s1", "bad1", "s2"), jobs=2)
     assert not res.ok
