@@ -483,8 +483,8 @@ def start_warm(stages: Mapping[str, Stage], params: Mapping[str, Any],
 
 def start_warm_early(modules: tuple[str, ...] = WARM_MODULES) -> "WarmProcess | None":
     """A :class:`WarmProcess` for ``modules`` (installed, not imported here) started before the
-    stages are even loaded, so that torch's import (1-2.4 s on the 2-core machine) overlaps the
-    runner's own start (~1 s of imports and planning) and not only the first tasks; the caller
+    stages are even loaded, so that torch's import (seconds) overlaps the runner's own start
+    (its imports and the plan) and not only the first tasks; the caller
     closes it at once when :meth:`WarmProcess.needed` says no stage wants it. None when there is
     nothing to import."""
     want = _importable(modules)

@@ -356,7 +356,7 @@ def test_factor_cholmod_matches_superlu():
 
 def test_shift_invert_filter_keeps_the_constant():
     """The fast filter commutes with a translation and gives a constant signal back whole
-    (lambda = 0 is in every k-band; the damped step alone would scale it by 1 - 3e-4)."""
+    (lambda = 0 is in every k-band; the damped step alone would scale it by ~1 +- 4e-4)."""
     V, F = _bumpy(3)
     L, M = cotan_laplacian(V, F)
     area = surface_area(V, F)

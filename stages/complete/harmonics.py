@@ -337,7 +337,7 @@ def band_limit_shift_invert(L, M, X: np.ndarray, k: int, area: float, rel_width:
     where the kernel builds, False SuperLU's own).
     The filter runs on ``X`` minus its mass-weighted mean, added back after: the constant is the
     eigenvector of lambda = 0, which every k-band keeps whole, whereas the damped step's value
-    there is 1 - 3e-4 (Lanczos, degree 32).
+    there is 1 + 4e-4 (Lanczos, degree 26; 1 - 3e-4 at 32).
     ``ChebyshevProjection.lambda_max`` holds ``1 / c``, the top of the mu interval.
     """
     L, m = _check_LM(L, M)

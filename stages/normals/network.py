@@ -178,9 +178,9 @@ def _head(y: torch.Tensor, x: torch.Tensor, prior_skip: bool) -> dict[str, torch
 def _square_norm(n: torch.Tensor) -> torch.Tensor:
     """|n|^2 over the 3 channels of n (B, 3, H, W) -> (B, 1, H, W).
 
-    Spelled out: torch's CPU reduction over the channel dimension (``linalg.vector_norm(dim=1)``,
-    what ``F.normalize`` calls) strides across H x W planes and took 55 ms on a (2, 3, 512, 512)
-    batch against 0.5 ms here (2 threads), ~0.15 s of the normals stage at 512^2."""
+    Spelled out because torch's CPU reduction over the channel dimension
+    (``linalg.vector_norm(dim=1)``, what ``F.normalize`` calls) strides across the H x W planes
+    and is ~100x slower on a 512^2 batch (README, "What made it faster")."""
     a, b, c = n[:, 0:1], n[:, 1:2], n[:, 2:3]
     return a * a + b * b + c * c
 
