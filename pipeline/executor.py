@@ -453,7 +453,7 @@ class WarmProcess:
 
     def needed(self, stages: Mapping[str, Stage], params: Mapping[str, Any]) -> bool:
         """Whether some stage preloads one of this process's modules with these params."""
-        return any(m in st.modules_to_preload(params[n]) for m in self.modules for n, st in stages.items())
+        return any(_preloaded(m, stages, params) for m in self.modules)
 
     def close(self) -> None:
         """End the process when it took no task, at once: it holds no file and no lock, and may
@@ -464,6 +464,11 @@ class WarmProcess:
             if self.proc.is_alive():
                 self.proc.kill()
             self.proc.join()
+
+
+def _preloaded(module: str, stages: Mapping[str, Stage], params: Mapping[str, Any]) -> bool:
+    """Whether some stage preloads ``module`` with these params."""
+    return any(module in st.modules_to_preload(params[n]) for n, st in stages.items())
 
 
 def _importable(modules: tuple[str, ...]) -> list[str]:
@@ -477,7 +482,7 @@ def start_warm(stages: Mapping[str, Stage], params: Mapping[str, Any],
                modules: tuple[str, ...] = WARM_MODULES) -> "WarmProcess | None":
     """A :class:`WarmProcess` for those of ``modules`` that some stage preloads with these params,
     that this process has not imported and that are installed; None when there are none."""
-    want = [m for m in _importable(modules) if any(m in st.modules_to_preload(params[n]) for n, st in stages.items())]
+    want = [m for m in _importable(modules) if _preloaded(m, stages, params)]
     return WarmProcess(tuple(want)) if want else None
 
 

@@ -59,8 +59,8 @@ noise (the 8 bundled people against 0.2, ``ours``: network normals Chamfer +0.00
 to 0.007 cm, the sampled points moving with the mesh); at 0.3 the network normals' Chamfer
 mean rose by 0.0017 cm. Before, 0.1 against 0.2 on all 8 bundled people (the whole run, the
 same upstream artifacts): every variant 0 self-intersecting faces, watertight, one piece;
-``ours`` 0.0009 cm mean (max 0.0015) vertex-to-surface Chamfer from the 0.1 mesh, ``direct`` 0.0017 (0.0022); the
-evaluation's Chamfer to the scan (1000 samples) moves by up to 0.0053 cm per person for
+``ours`` 0.0009 cm mean (max 0.0015) vertex-to-surface Chamfer from the 0.1 mesh, ``direct``
+0.0017 (0.0022); the evaluation's Chamfer to the scan (1000 samples) moves by up to 0.0053 cm per person for
 ``ours`` (mean over the 8: 0.2459 -> 0.2461 cm) and 0.0095 for ``direct`` (0.2444 -> 0.2464);
 the largest vertex move per person 0.08-0.9 cm (``ours``);
 ``rows`` = "p" -- the square system; the paper's over-determined "ring" rows keep the linear
