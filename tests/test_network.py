@@ -163,6 +163,58 @@ def test_dataset_renders_inputs_and_targets(pair):
     assert not np.array_equal(b["input"], other["input"])
 
 
+def test_fitted_bodies_replace_the_prior_input_at_the_mixed_rate(tmp_path):
+    """A person with a fitted body gets it as the prior (channels 3-8) in about ``fitted_mix`` of
+    the views; image and targets stay the scan's; mix 0 gives exactly the batches of before."""
+    from stages.normals.dataset import Person, attach_fitted
+
+    s, b = _capsules()
+    shifted = (b[0] + np.array([0.06, 0.0, 0.0]), b[1], None)     # a fit off by 6 cm sideways
+    plain, fitted = MeshPair(s, b), MeshPair(s, b, fitted=shifted)
+    base = NormalDataset([plain], 32).batch(step=1, batch_size=16, seed=0)
+    same = NormalDataset([fitted], 32).batch(step=1, batch_size=16, seed=0)     # mix 0 (the default)
+    assert all(np.array_equal(base[k], same[k]) for k in base)
+    mixed = NormalDataset([fitted], 32, Augment(fitted_mix=0.5)).batch(step=1, batch_size=16, seed=0)
+    changed = np.array([not np.array_equal(mixed["input"][i, 3:], base["input"][i, 3:]) for i in range(16)])
+    assert 3 <= changed.sum() <= 13                                 # about half, from the rng
+    for k in ("target_front", "target_back", "mask"):              # the views and what is learnt stay
+        np.testing.assert_array_equal(mixed[k], base[k])
+    np.testing.assert_array_equal(mixed["input"][:, :3], base["input"][:, :3])
+    always = NormalDataset([fitted], 32, Augment(fitted_mix=1.0)).batch(step=1, batch_size=4, seed=0)
+    ref = MeshPair(s, shifted)                                      # the fitted body as the only body
+    from stages.normals.dataset import render_sample, view_camera
+    cam = view_camera(ref, 32)
+    assert np.array_equal(render_sample(fitted, cam, fitted=True)["input"], render_sample(ref, cam)["input"])
+    assert not np.array_equal(always["input"][:, 3:], base["input"][:4, 3:])
+    with pytest.raises(ValueError, match="fitted_mix"):
+        Augment(fitted_mix=1.5)
+    with pytest.raises(ValueError, match="fitted body"):
+        render_sample(plain, cam, fitted=True)
+    (tmp_path / "anna_body.ply").write_bytes(b"")
+    people, n = attach_fitted([Person("anna", "a.ply", "a_body.ply"), Person("bert", "b.ply", "b_body.ply")], tmp_path)
+    assert n == 1 and people[0].fitted.endswith("anna_body.ply") and people[1].fitted == ""
+    with pytest.raises(InputError, match="fitted bodies"):
+        attach_fitted(people, tmp_path / "none")
+
+
+def test_fits_are_copied_from_the_body_stage_cache_by_sample_and_dataset(tmp_path):
+    from pipeline.io import write_json
+    from stages.normals.train import copy_fits
+
+    cache, dst = tmp_path / "cache", tmp_path / "fits"
+    dst.mkdir()
+    for key, sample, spec, has_body in (("k1", "anna", "meshes:/a", True), ("k2", "bert", "meshes:/a", False),
+                                        ("k3", "cleo", "meshes:/other", True), ("k4", "dora", "meshes:/a", True)):
+        d = cache / "body" / key
+        d.mkdir(parents=True)
+        write_json(d / "meta.json", {"stage": "body", "sample": sample, "dataset": spec})
+        if has_body:
+            (d / "body.ply").write_text(f"ply of {sample}")
+    n = copy_fits(cache, "meshes:/a", {"anna", "bert", "cleo"}, dst)
+    assert n == 1 and sorted(p.name for p in dst.iterdir()) == ["anna_body.ply"]   # no fit, other dataset, not asked
+    assert (dst / "anna_body.ply").read_text() == "ply of anna"
+
+
 def test_people_in_folder(mesh_folder, tmp_path):
     ps = people_in_folder(mesh_folder)
     assert [p.name for p in ps] == ["anna", "bert", "cleo"]

@@ -10,7 +10,11 @@ with its body prior (the naked body-model fit). One training sample is one rando
 
 Augmentation (per sample, drawn from a generator seeded by ``(seed, step)``, so a resumed run
 sees exactly the batches it would have seen): rotation about the vertical axis (``yaw``), scale
-and shift of the framing, light direction, grey albedo or a jitter of the scan's vertex colours.
+and shift of the framing, light direction, grey albedo or a jitter of the scan's vertex colours,
+and, for a person with a *fitted* body (the ``body`` stage's fit to a render of the scan, the
+prior a photo gets), that body instead of the true one as the prior input with probability
+``fitted_mix``: the network then learns to read the clothed shape from the image where the
+prior is off, as it is for every photo (the targets stay the scan's normals).
 
 Arrays of one sample (float32, (C, H, W) channel-first like torch; see :func:`render_sample`):
 ``input`` (9, S, S) = RGB in [-1, 1] with background 0, body front normals, body back normals;
@@ -39,6 +43,7 @@ class Person:
     up: str = "z"          # the frame of the meshes (``dataset.json`` of a ``meshes:`` folder)
     front: str = "-y"
     scale: float = 1.0     # multiplies coordinates into metres
+    fitted: str = ""       # a body fitted to a render of the scan (same frame as ``body``), or ""
 
 
 @dataclass(frozen=True)
@@ -50,6 +55,8 @@ class Augment:
     shift : image-centre shift, as a fraction of the frame size, in [-shift, shift].
     light_spread : the light direction is (x, y, 1) normalised, x, y in [-spread, spread].
     albedo : grey albedo range (used when the scan has no vertex colours).
+    fitted_mix : probability that a person with a fitted body gets it as the prior input of a view
+        (drawn from a stream of its own, so the views themselves do not change with it).
     """
 
     yaw_deg: float = 180.0
@@ -57,6 +64,11 @@ class Augment:
     shift: float = 0.04
     light_spread: float = 1.0
     albedo: tuple[float, float] = (0.45, 0.9)
+    fitted_mix: float = 0.0
+
+    def __post_init__(self) -> None:
+        if not 0.0 <= self.fitted_mix <= 1.0:
+            raise ValueError(f"fitted_mix must be in [0, 1], got {self.fitted_mix}")
 
     @classmethod
     def none(cls) -> "Augment":
@@ -107,6 +119,20 @@ def people_from_spec(spec: str) -> list[Person]:
     return sorted(seen.values(), key=lambda p: p.name)
 
 
+def attach_fitted(people: list[Person], folder: str | Path) -> tuple[list[Person], int]:
+    """Give each person whose fitted body ``folder/<name>_body.ply`` exists that body.
+
+    Returns the new list and how many people got one. The folder is what
+    ``stages.normals.train fits`` writes (the ``body`` stage run on the scans' renders).
+    """
+    folder = Path(folder)
+    if not folder.is_dir():
+        raise InputError(folder, "expected a folder of fitted bodies <name>_body.ply (stages.normals.train fits)")
+    out = [dataclasses.replace(p, fitted=str(folder / f"{p.name}_body.ply"))
+           if (folder / f"{p.name}_body.ply").is_file() else p for p in people]
+    return out, sum(1 for p in out if p.fitted)
+
+
 def split_people(people: list[Person], n_val: int) -> tuple[list[Person], list[Person]]:
     """Hold out the last ``n_val`` people (by name) for validation: (train, val)."""
     if n_val < 0 or n_val >= len(people):
@@ -134,7 +160,8 @@ def _load(path: str) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
 class MeshPair:
     """The renderers (BVHs built once) of one person's scan and body."""
 
-    def __init__(self, scan: tuple, body: tuple, up: str = "z", front: str = "-y", scale: float = 1.0):
+    def __init__(self, scan: tuple, body: tuple, up: str = "z", front: str = "-y", scale: float = 1.0,
+                 fitted: tuple | None = None):
         from stages.common.render import Renderer
 
         Vs, Fs, Cs = scan
@@ -142,13 +169,15 @@ class MeshPair:
         Vs, Vb = np.asarray(Vs, np.float64) * scale, np.asarray(Vb, np.float64) * scale
         self.scan = Renderer(Vs, Fs, Cs)
         self.body = Renderer(Vb, Fb)
+        self.fitted = None if fitted is None else Renderer(np.asarray(fitted[0], np.float64) * scale, fitted[1])
         self.bmin, self.bmax = Vs.min(0), Vs.max(0)
         self.up, self.front = up, front
         self.has_colors = Cs is not None
 
     @classmethod
     def from_person(cls, p: Person) -> "MeshPair":
-        return cls(_load(p.scan), _load(p.body), p.up, p.front, p.scale)
+        return cls(_load(p.scan), _load(p.body), p.up, p.front, p.scale,
+                   fitted=_load(p.fitted) if p.fitted else None)
 
 
 def view_camera(pair: MeshPair, size: int, yaw_deg: float = 0.0, scale: float = 1.0,
@@ -161,12 +190,15 @@ def view_camera(pair: MeshPair, size: int, yaw_deg: float = 0.0, scale: float = 
 
 
 def render_sample(pair: MeshPair, camera: Camera, light=DEFAULT_LIGHT, albedo: float = 0.7,
-                  color_gain: float | None = None) -> dict[str, np.ndarray]:
-    """One training sample (module docstring) through ``camera``; also ``image`` (S, S, 3) uint8."""
+                  color_gain: float | None = None, fitted: bool = False) -> dict[str, np.ndarray]:
+    """One training sample (module docstring) through ``camera``; also ``image`` (S, S, 3) uint8.
+    ``fitted``: the prior input is the pair's fitted body (it must have one), not the true body."""
     from stages.common.render import shade
 
+    if fitted and pair.fitted is None:
+        raise ValueError("render_sample(fitted=True) needs a MeshPair with a fitted body")
     rs = pair.scan.render(camera)
-    rb = pair.body.render(camera)
+    rb = (pair.fitted if fitted else pair.body).render(camera)
     colors = None
     if rs.color is not None and color_gain is not None:
         colors = np.clip(rs.color.astype(np.float32) * color_gain, 0, 255).astype(np.uint8)
@@ -227,8 +259,10 @@ class NormalDataset:
             self._pairs[i] = MeshPair.from_person(p)
         return self._pairs[i]
 
-    def random_sample(self, i: int, rng: np.random.Generator) -> dict[str, np.ndarray]:
-        """An augmented view of person ``i`` (draws from ``rng`` in a fixed order)."""
+    def random_sample(self, i: int, rng: np.random.Generator,
+                      prior_rng: np.random.Generator | None = None) -> dict[str, np.ndarray]:
+        """An augmented view of person ``i`` (draws from ``rng`` in a fixed order; the choice of
+        the fitted body from ``prior_rng``, a stream of its own, so the views stay as they were)."""
         a = self.augment
         yaw = rng.uniform(-a.yaw_deg, a.yaw_deg)
         scale = rng.uniform(*a.scale)
@@ -237,9 +271,11 @@ class NormalDataset:
         albedo = rng.uniform(*a.albedo)
         gain = rng.uniform(0.7, 1.2)
         pair = self.pair(i)
+        fitted = (pair.fitted is not None and a.fitted_mix > 0 and prior_rng is not None
+                  and prior_rng.uniform() < a.fitted_mix)
         cam = view_camera(pair, self.size, yaw, scale, shift)
         return render_sample(pair, cam, light=(lxy[0], lxy[1], 1.0), albedo=albedo,
-                             color_gain=gain if pair.has_colors else None)
+                             color_gain=gain if pair.has_colors else None, fitted=fitted)
 
     def batch(self, step: int, batch_size: int, seed: int) -> dict[str, np.ndarray]:
         """The batch of training step ``step``: a function of (seed, step) only.
@@ -248,8 +284,9 @@ class NormalDataset:
         ``target_back``, ``mask``) and ``image`` (B, S, S, 3) uint8.
         """
         rng = np.random.default_rng([int(seed), int(step)])
+        prior_rng = np.random.default_rng([int(seed), int(step), 1])
         idx = rng.integers(0, len(self.people), batch_size)
-        samples = [self.random_sample(int(i), rng) for i in idx]
+        samples = [self.random_sample(int(i), rng, prior_rng) for i in idx]
         return {k: np.stack([s[k] for s in samples]) for k in samples[0]}
 
     def fixed_views(self, yaws: tuple[float, ...] = (0.0,), light=DEFAULT_LIGHT) -> list[dict[str, np.ndarray]]:

@@ -34,7 +34,7 @@ from typing import Any
 
 import numpy as np
 
-SUBCOMMANDS = ("train", "generate", "evaluate", "export")
+SUBCOMMANDS = ("train", "generate", "fits", "evaluate", "export")
 LOG_FIELDS = ("step", "seconds", "loss", "l_normal", "l_perceptual", "l_mask", "l_adv", "l_fm", "l_disc",
               "body_silhouette_l1", "val_front_deg", "val_back_deg")
 
@@ -81,6 +81,8 @@ class TrainConfig:
     local_ngf: int = 0             # > 0: pix2pixHD's local enhancer at ``size``, the global generator at size / 2
     local_blocks: int = 3
     freeze_global: bool = True     # with local_ngf > 0: train the local branch only (the global half stays as --init)
+    fitted: str = ""               # folder of fitted bodies <name>_body.ply (``fits``): priors a photo would get
+    fitted_mix: float = 0.0        # probability a training view of a person with a fitted body uses it
 
 
 def _progress(step: int, total: int, t0: float, start: int, msg: str) -> None:
@@ -119,13 +121,18 @@ def grid_image(batch: dict[str, np.ndarray], front: np.ndarray, back: np.ndarray
 
 
 def _people(cfg: TrainConfig):
-    from .dataset import people_from_spec, split_people
+    """(train, val) people; the training people get their fitted bodies when ``cfg.fitted`` is set
+    (validation keeps the true bodies, so its error stays comparable across runs)."""
+    from .dataset import attach_fitted, people_from_spec, split_people
 
     people = people_from_spec(cfg.data)
     if cfg.val_data:
-        return people, people_from_spec(cfg.val_data)
-    n_val = min(cfg.n_val, len(people) - 1)
-    return split_people(people, n_val)
+        train, val = people, people_from_spec(cfg.val_data)
+    else:
+        train, val = split_people(people, min(cfg.n_val, len(people) - 1))
+    if cfg.fitted:
+        train, _ = attach_fitted(train, cfg.fitted)
+    return train, val
 
 
 def _device(name: str):
@@ -240,7 +247,8 @@ def train(cfg: TrainConfig, resume: bool = False, people: tuple | None = None, q
     dev = _device(cfg.device)
 
     train_people, val_people = people if people is not None else _people(cfg)
-    ds = NormalDataset(train_people, cfg.size, Augment(yaw_deg=cfg.yaw_deg))
+    augment = Augment(yaw_deg=cfg.yaw_deg, fitted_mix=cfg.fitted_mix)
+    ds = NormalDataset(train_people, cfg.size, augment)
     val_views = NormalDataset(val_people, cfg.size).fixed_views(cfg.val_yaws) if val_people else []
 
     torch.manual_seed(cfg.seed)
@@ -342,7 +350,7 @@ def train(cfg: TrainConfig, resume: bool = False, people: tuple | None = None, q
     stop = cfg.steps if until is None else min(until, cfg.steps)
     fetch = None
     if cfg.workers > 0:
-        fetch = _Prefetcher(train_people, cfg.size, Augment(yaw_deg=cfg.yaw_deg), cfg.batch, cfg.seed,
+        fetch = _Prefetcher(train_people, cfg.size, augment, cfg.batch, cfg.seed,
                             cfg.workers, cfg.prefetch)
 
     def autocast():
@@ -535,6 +543,55 @@ def evaluate(checkpoint: str, data: str, size: int = 0, yaws: tuple[float, ...] 
              "seconds": r["seconds"] / max(n_views, 1)} for k, r in recs.items()]
 
 
+def collect_fits(data: str, out: str, cache: str = "cache", jobs: int = 2) -> tuple[int, int]:
+    """Fitted bodies for training: the pipeline's ``prepare`` and ``body`` stages on the scans of
+    ``data`` (a ``<name>.ply`` + ``<name>_body.ply`` folder) *without* their bodies, so the body
+    stage detects the person in prepare's render and fits the body model, as it does for a
+    photo; each fit is copied to ``out/<name>_body.ply`` (in the scan's frame, like the true
+    body). Resumes: the runner's cache keeps the fits done, and people already in ``out`` are
+    skipped. Returns (people fitted now, people without a fit: the body stage failed on them).
+    """
+    import subprocess
+
+    from .dataset import people_in_folder
+
+    dst = Path(out)
+    scans = dst / ".scans"              # the scans alone: a meshes: folder without _body files
+    scans.mkdir(parents=True, exist_ok=True)
+    todo = [p for p in people_in_folder(data) if not (dst / f"{p.name}_body.ply").is_file()]
+    if not todo:
+        return 0, 0
+    for p in todo:
+        link = scans / f"{p.name}.ply"
+        if not link.exists():
+            os.symlink(Path(p.scan).resolve(), link)
+    spec = f"meshes:{scans}"
+    subprocess.run([sys.executable, "-m", "pipeline", "run", spec, "--until", "body", "-j", str(jobs),
+                    "--cache", cache], check=False)
+    made = copy_fits(Path(cache), spec, {p.name for p in todo}, dst)
+    return made, len(todo) - made
+
+
+def copy_fits(cache: Path, spec: str, names: set[str], dst: Path) -> int:
+    """Copy the body stage's ``body.ply`` of each sample in ``names`` of dataset ``spec`` from the
+    runner's cache to ``dst/<name>_body.ply`` (written, then renamed); returns how many."""
+    import shutil
+
+    from pipeline.io import read_json
+
+    left, made = set(names), 0
+    for meta in sorted(Path(cache, "body").glob("*/meta.json")):
+        m = read_json(meta)
+        name, body = m.get("sample"), meta.parent / "body.ply"
+        if m.get("dataset") == spec and name in left and body.is_file():
+            part = dst / f".{name}_body.ply.part"
+            shutil.copyfile(body, part)
+            os.replace(part, dst / f"{name}_body.ply")     # never a half-written fit
+            left.discard(name)
+            made += 1
+    return made
+
+
 def export(checkpoint: str, out: str, half: bool = True) -> Path:
     """Copy a checkpoint without optimiser, discriminator and RNG state (the shippable weights),
     float16 by default (``half``: the shipped file stays under 20 MB)."""
@@ -576,6 +633,11 @@ def main(argv: list[str] | None = None) -> int:
     g.add_argument("--seed", type=int, default=1000)
     g.add_argument("--variety", action=argparse.BooleanOptionalAction, default=True,
                    help="training_spec (more poses, shorts, colours, patterns); --no-variety: random_spec")
+    f = sub.add_parser("fits", help="bodies fitted to renders of the training scans (--fitted of train)")
+    f.add_argument("--data", required=True, help="folder of <name>.ply + <name>_body.ply")
+    f.add_argument("--out", required=True, help="where <name>_body.ply fits go")
+    f.add_argument("--cache", default="cache", help="the pipeline cache the fits run in")
+    f.add_argument("-j", "--jobs", type=int, default=2)
     e = sub.add_parser("evaluate", help="angular error on held-out people vs body prior and oracle")
     e.add_argument("--checkpoint", default="", help="'' = the shipped checkpoint")
     e.add_argument("--data", default="synthetic")
@@ -594,6 +656,9 @@ def main(argv: list[str] | None = None) -> int:
         train(TrainConfig(**kw), resume=a.resume)
     elif a.cmd == "generate":
         generate(a.count, a.out, a.seed, variety=a.variety)
+    elif a.cmd == "fits":
+        made, failed = collect_fits(a.data, a.out, a.cache, a.jobs)
+        print(f"{made} fitted bodies written to {a.out}; {failed} people without a fit (see the body stage's logs)")
     elif a.cmd == "evaluate":
         import torch
 
