@@ -286,7 +286,8 @@ def test_stage_run_centres_a_fitted_prior_like_no_prior(tmp_path):
     cam, zf, zb = sphere_maps(80, 30.0)
     d = write_depth_folder(tmp_path / "depth", cam, zf + 1.0, zb - 2.0)
     centres = {}
-    for source, depth_mode in (("fitted", "box"), ("given", "box"), ("fitted", "prior"), ("fitted", "mean")):
+    for source, depth_mode in (("fitted", "box"), ("given", "box"), ("fitted", "prior"), ("fitted", "mean"),
+                               ("fitted", "none")):
         n = tmp_path / f"normals_{source}_{depth_mode}"
         n.mkdir()
         write_exr(n / "prior_front.exr", {"Z": (zf + 6.0).astype(np.float32)})
@@ -297,10 +298,12 @@ def test_stage_run_centres_a_fitted_prior_like_no_prior(tmp_path):
         run(Inputs(Sample("t", "s"), {"depth": d, "normals": n}),
             StitchParams(preview=False, fitted_prior_depth=depth_mode), out)
         js = read_json(out / "stitch.json")
-        assert js["anchor"]["prior"]
+        assert js["anchor"]["prior"] == (depth_mode != "none" or source == "given")
+        assert ("fitted_prior" in js["anchor"]) == (depth_mode == "none")
         m = read_ply(out / "holed.ply")
         centres[(source, depth_mode)] = (float(np.max(m.V[:, 2]) + np.min(m.V[:, 2])) / 2, js["anchor"]["center"])
     assert abs(centres[("fitted", "box")][0]) < 0.25 and centres[("fitted", "box")][1] == "0 prior + 1 box"
     assert abs(abs(centres[("given", "box")][0]) - 6.0) < 0.5 and centres[("given", "box")][1] == "prior"
     assert abs(centres[("fitted", "prior")][0] - centres[("given", "box")][0]) < 1e-6
     assert abs(centres[("fitted", "mean")][0] - centres[("given", "box")][0] / 2) < 0.25   # halfway
+    assert abs(centres[("fitted", "none")][0]) < 0.25 and centres[("fitted", "none")][1] == "box"   # as no prior

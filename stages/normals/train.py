@@ -309,6 +309,10 @@ def train(cfg: TrainConfig, resume: bool = False, people: tuple | None = None, q
         f"people, {cfg.size}^2, device {dev}, {torch.get_num_threads()} threads, precision {precision}, "
         f"GAN {'on' if disc is not None else 'off'}, {cfg.workers} render workers")
     say(f"perceptual loss {perceptual}")
+    if cfg.fitted:
+        n_fit = sum(1 for p in train_people if getattr(p, "fitted", ""))
+        say(f"fitted bodies from {cfg.fitted}: {n_fit} of {len(train_people)} training people have one; each of "
+            f"their views uses it as the prior with probability {cfg.fitted_mix:g}")
     write_json(out / "config.json", {**asdict(cfg), "perceptual": perceptual})
 
     log_path = out / "log.csv"

@@ -80,6 +80,14 @@ class StitchParams:
         (mediapipe, the fit, network normals), ``ours`` Chamfer mean / median on 16 held-out
         generated people, where it was chosen: prior 3.072 / 3.085, box 3.048 / 2.404, mean
         2.678 / 1.873 cm; on the 8 bundled renders in the README ("From the photo alone").
+        "none": stitch does not use a fitted body at all (the offsets as without a prior:
+        silhouette, contacts at ``fit_contact_noprior``, box centre). It is the better rule when
+        the normals do not come from a network that saw the fitted body: with ground-truth
+        normals, 16 held-out people, ``ours`` 0.987 cm against 1.341 with "mean" (the 8 bundled:
+        0.546 against 1.292; a fitted walker's legs stride a quarter as deep as the true ones,
+        and their regions follow); with the network's normals "mean" stays ahead, 2.208 against
+        2.626 held out (2.620 against 2.619 on the bundled 8): the network bends the maps towards
+        the body it is given, and the regions then fit that body best.
     fit_center : without a body prior, "box" (the z range centred on 0, as prepare frames the
         subject for an orthographic camera) or "none" (the largest front region keeps the depth
         stage's offset; always so for a perspective camera, whose origin is the eye).
@@ -101,7 +109,7 @@ class StitchParams:
     fit_contact: float = 1.0
     fit_contact_noprior: float = 3.0
     fit_center: Literal["box", "none"] = "box"
-    fitted_prior_depth: Literal["box", "mean", "prior"] = "mean"
+    fitted_prior_depth: Literal["none", "box", "mean", "prior"] = "mean"
     fit_rim_slope: float = 0.5
     discontinuity: Literal["jump", "weights", "both"] = "jump"
     jump: float = 10.0
@@ -202,7 +210,8 @@ def anchor_to_body(hf: np.ndarray, hb: np.ndarray, prior_front: np.ndarray, prio
     return hf + shift, hb + shift, {"rule": "body", "shift": global_shift, "pieces": pieces}
 
 
-# ``fitted_prior_depth`` -> the fitted body's share of the common depth (offsets.fit_offsets' prior_share)
+# ``fitted_prior_depth`` -> the fitted body's share of the common depth (offsets.fit_offsets' prior_share;
+# with "none" the fitted body is dropped before the fit, as if there were no prior)
 FITTED_PRIOR_SHARE = {"box": 0.0, "mean": 0.5, "prior": 1.0}
 
 
@@ -263,7 +272,8 @@ def stitch(height_front: np.ndarray, height_back: np.ndarray, camera: Camera, pa
     prior_front, prior_back : (H, W) float or None
         The body prior's heights, for ``params.anchor`` "fit" (:func:`fit_regions`) and "body"
         (:func:`anchor_to_body`).
-    prior_fitted : the prior is a body fitted to the photo (``params.fitted_prior_depth``)
+    prior_fitted : the prior is a body fitted to the photo (``params.fitted_prior_depth``; with
+        "none" it is not used here, and the offsets are fitted as without a prior)
 
     Returns
     -------
@@ -275,10 +285,13 @@ def stitch(height_front: np.ndarray, height_back: np.ndarray, camera: Camera, pa
         raise ValueError(f"depth maps must be ({camera.height}, {camera.width}) like the camera, "
                          f"got {hf.shape} and {hb.shape}")
     labels = (None, None)
+    dropped = prior_fitted and params.fitted_prior_depth == "none" and prior_front is not None
+    if dropped:
+        prior_front = prior_back = None
     if params.anchor == "fit":
         hf, hb2, labels, anchor, comps = fit_regions(
             hf, hb, camera, params, prior_front, prior_back,
-            prior_share=FITTED_PRIOR_SHARE[params.fitted_prior_depth] if prior_fitted else 1.0)
+            prior_share=FITTED_PRIOR_SHARE[params.fitted_prior_depth] if prior_fitted and not dropped else 1.0)
         bad = back_in_front(hf, hb2)
         hb2 = np.where(bad, np.nan, hb2)
         offs = [0.0]
@@ -301,7 +314,9 @@ def stitch(height_front: np.ndarray, height_back: np.ndarray, camera: Camera, pa
     pix = np.concatenate([pf, pb])
     stats = {"align": params.align if params.anchor != "fit" else None, "discontinuity": params.discontinuity,
              "jump": params.jump, "offset_median": float(np.median(offs)) if offs else 0.0, "components": comps,
-             "discarded_back": int(bad.sum()), "anchor": anchor, "front": sf, "back": sb,
+             "discarded_back": int(bad.sum()),
+             "anchor": {**anchor, "fitted_prior": "not used (stitch.fitted_prior_depth: none)"} if dropped else anchor,
+             "front": sf, "back": sb,
              "vertices": int(len(V)), "faces": int(len(F))}
     return Holed(V=V, F=F, side=side, pix=pix, stats=stats)
 
