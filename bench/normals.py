@@ -1,6 +1,6 @@
 """Benchmark of the normal network: held-out angular error, old and new checkpoints in one run.
 
-    .venv/bin/python -m bench.normals [--old PATH|REV:PATH] [--new PATH] [--gen DIR] [--size 512]
+    .venv/bin/python -m bench.normals [--old PATH|REV:PATH] [--new PATH] [--gen DIR] [--size 512] [--fitted DIR]
 
 For every checkpoint and every held-out set (the generated people a checkpoint was validated on,
 never trained on by either checkpoint, and the 8 bundled ``synthetic`` people), at yaw
@@ -18,6 +18,11 @@ never trained on by either checkpoint, and the 8 bundled ``synthetic`` people), 
                  from S to R, whose floor is ``oracle @ S`` below)
     oracle @ S   the ground truth rendered at S and upsampled to R: the error of resolution alone
     body prior   the body model's normals alone at R (pixels it does not cover face the camera)
+
+With ``--fitted DIR`` (``<name>_body.ply`` fits, ``python -m stages.normals.train fits``) each set
+whose people all have a fit there is scored again with the fitted body as the network's prior
+input ("..., fitted bodies, front view", yaw 0 only: the fits are of the front view, as a
+photo's is): the prior a photo gets, where the network must not trust it.
 
 ``--old`` defaults to the checkpoint shipped before the 512^2 local enhancer (the 256^2 global
 generator ``normals_256.pt`` of commit 03828ea, read from git; the 128^2 ``normals_small.pt`` is
@@ -58,8 +63,10 @@ def _fill(n: np.ndarray, sign: float) -> np.ndarray:
     return np.where((np.abs(n).sum(-1) > 0)[..., None], n, np.array([0, 0, sign], np.float32))
 
 
-def score(ck_path: Path, people: list, set_name: str, size_r: int) -> list[dict]:
-    """Rows of the table for one checkpoint on one list of people (see the module docstring)."""
+def score(ck_path: Path, people: list, set_name: str, size_r: int, fitted: bool = False,
+          yaws: tuple[float, ...] = YAWS) -> list[dict]:
+    """Rows of the table for one checkpoint on one list of people (see the module docstring);
+    ``fitted``: the people's fitted bodies are the prior input."""
     from stages.normals.dataset import NormalDataset
     from stages.normals.infer import _resize_normals, load_model, predict_normals, run_network, run_network_mirrored
     from stages.normals.losses import angular_error_deg
@@ -69,8 +76,8 @@ def score(ck_path: Path, people: list, set_name: str, size_r: int) -> list[dict]
     acc = {k: ([], []) for k in ("own @ S", "own mirrored @ S", "stage @ S", "stage @ R", "oracle @ S",
                                  "body prior")}
     secs = []
-    views_s = NormalDataset(people, S).fixed_views(YAWS)
-    views_r = NormalDataset(people, size_r).fixed_views(YAWS)
+    views_s = NormalDataset(people, S).fixed_views(yaws, fitted=fitted)
+    views_r = NormalDataset(people, size_r).fixed_views(yaws, fitted=fitted)
     for vs, vr in zip(views_s, views_r):
         ms = vs["mask"][0] > 0
         gfs, gbs = vs["target_front"].transpose(1, 2, 0), vs["target_back"].transpose(1, 2, 0)
@@ -103,7 +110,7 @@ def score(ck_path: Path, people: list, set_name: str, size_r: int) -> list[dict]
     for method, (fr, bk) in acc.items():
         if not fr:
             continue
-        rows.append({"checkpoint": ck_path.name, "S": S, "held_out": f"{set_name} ({len(people)} x {len(YAWS)} views)",
+        rows.append({"checkpoint": ck_path.name, "S": S, "held_out": f"{set_name} ({len(people)} x {len(yaws)} views)",
                      "method": method.replace("R", str(size_r)) if method.endswith("@ R") else method,
                      "front_deg": float(np.mean(fr)), "back_deg": float(np.mean(bk)),
                      "front_median_deg": float(np.median(fr)), "back_median_deg": float(np.median(bk)),
@@ -168,6 +175,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--gen", default="cache/train_people2", help="folder of the generated people")
     ap.add_argument("--size", type=int, default=512, help="the stage's resolution R")
     ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--json", default="normals", help="bench/results/<JSON>.json")
+    ap.add_argument("--fitted", default="", help="folder of fitted bodies <name>_body.ply: also score with them")
     ap.add_argument("--domain-picture", default="", help="only write this PNG (prepare's images beside training views)")
     a = ap.parse_args(argv)
     if a.domain_picture:
@@ -189,14 +198,24 @@ def main(argv: list[str] | None = None) -> int:
         else:
             print(f"no generated held-out people in {a.gen} (python -m stages.normals.train generate ...): "
                   "scoring the bundled people only")
+        if a.fitted:
+            from stages.normals.dataset import attach_fitted
+
+            for name, people in list(sets):
+                withfit, n = attach_fitted(people, a.fitted)
+                if n == len(people):
+                    sets.append((f"{name}, fitted bodies, front view", withfit))
+                else:
+                    print(f"{name}: {n} of {len(people)} people have a fit in {a.fitted}; not scored with fits")
         rows = []
         for ck in (old, new):
             for name, people in sets:
-                rows += score(ck, people, name, a.size)
+                fit = name.endswith("front view")     # the fits are of the front view, as of a photo
+                rows += score(ck, people, name, a.size, fitted=fit, yaws=(0.0,) if fit else YAWS)
     cols = ("checkpoint", "S", "held_out", "method", "front_deg", "back_deg", "front_median_deg",
             "back_median_deg", "loss_vs_own_deg", "s_per_view")
     print_table(rows, cols, title=f"normal network: mean angular error inside the mask (deg), stage at {a.size}^2")
-    print(write_results("normals", rows, {"old": a.old, "new": str(new), "size": a.size}))
+    print(write_results(a.json, rows, {"old": a.old, "new": str(new), "size": a.size, "fitted": a.fitted}))
     return 0
 
 

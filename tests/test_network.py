@@ -197,21 +197,17 @@ def test_fitted_bodies_replace_the_prior_input_at_the_mixed_rate(tmp_path):
         attach_fitted(people, tmp_path / "none")
 
 
-def test_fits_are_copied_from_the_body_stage_cache_by_sample_and_dataset(tmp_path):
-    from pipeline.io import write_json
+def test_fits_are_copied_by_name_and_never_half_written(tmp_path):
     from stages.normals.train import copy_fits
 
-    cache, dst = tmp_path / "cache", tmp_path / "fits"
+    src = tmp_path / "cache"
+    src.mkdir()
+    (src / "a.ply").write_text("ply of anna")
+    (src / "c.ply").write_text("ply of cleo")
+    dst = tmp_path / "fits"
     dst.mkdir()
-    for key, sample, spec, has_body in (("k1", "anna", "meshes:/a", True), ("k2", "bert", "meshes:/a", False),
-                                        ("k3", "cleo", "meshes:/other", True), ("k4", "dora", "meshes:/a", True)):
-        d = cache / "body" / key
-        d.mkdir(parents=True)
-        write_json(d / "meta.json", {"stage": "body", "sample": sample, "dataset": spec})
-        if has_body:
-            (d / "body.ply").write_text(f"ply of {sample}")
-    n = copy_fits(cache, "meshes:/a", {"anna", "bert", "cleo"}, dst)
-    assert n == 1 and sorted(p.name for p in dst.iterdir()) == ["anna_body.ply"]   # no fit, other dataset, not asked
+    n = copy_fits({"anna": src / "a.ply", "cleo": src / "c.ply"}, {"anna", "bert"}, dst)
+    assert n == 1 and sorted(p.name for p in dst.iterdir()) == ["anna_body.ply"]   # no fit, or not asked
     assert (dst / "anna_body.ply").read_text() == "ply of anna"
 
 

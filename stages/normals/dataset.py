@@ -289,14 +289,16 @@ class NormalDataset:
         samples = [self.random_sample(int(i), rng, prior_rng) for i in idx]
         return {k: np.stack([s[k] for s in samples]) for k in samples[0]}
 
-    def fixed_views(self, yaws: tuple[float, ...] = (0.0,), light=DEFAULT_LIGHT) -> list[dict[str, np.ndarray]]:
-        """Unaugmented views (evaluation): every person at every yaw, default light, albedo 0.7."""
+    def fixed_views(self, yaws: tuple[float, ...] = (0.0,), light=DEFAULT_LIGHT,
+                    fitted: bool = False) -> list[dict[str, np.ndarray]]:
+        """Unaugmented views (evaluation): every person at every yaw, default light, albedo 0.7;
+        ``fitted``: with each person's fitted body as the prior (every person must have one)."""
         out = []
         for i in range(len(self.people)):
             pair = self.pair(i)
             for yaw in yaws:
                 s = render_sample(pair, view_camera(pair, self.size, yaw), light=light, albedo=0.7,
-                                  color_gain=1.0 if pair.has_colors else None)
+                                  color_gain=1.0 if pair.has_colors else None, fitted=fitted)
                 s["yaw"] = np.float32(yaw)
                 s["person"] = i
                 out.append(s)

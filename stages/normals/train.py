@@ -572,27 +572,38 @@ def collect_fits(data: str, out: str, cache: str = "cache", jobs: int = 2) -> tu
     spec = f"meshes:{scans}"
     subprocess.run([sys.executable, "-m", "pipeline", "run", spec, "--until", "body", "-j", str(jobs),
                     "--cache", cache], check=False)
-    made = copy_fits(Path(cache), spec, {p.name for p in todo}, dst)
+    made = copy_fits(current_fits(spec, cache), {p.name for p in todo}, dst)
     return made, len(todo) - made
 
 
-def copy_fits(cache: Path, spec: str, names: set[str], dst: Path) -> int:
-    """Copy the body stage's ``body.ply`` of each sample in ``names`` of dataset ``spec`` from the
-    runner's cache to ``dst/<name>_body.ply`` (written, then renamed); returns how many."""
+def current_fits(spec: str, cache: str) -> dict[str, Path]:
+    """sample -> the ``body.ply`` the runner's plan holds for it now (the body stage's artifact at
+    the current code and params; stale fits of earlier params in the same cache are not taken)."""
+    from pipeline.cli import _plan, build_parser
+
+    args = build_parser().parse_args(["status", spec, "--cache", cache, "--until", "body"])
+    _, _, _, plan, cache_ = _plan(args)
+    from pipeline.runner import artifact_dirs
+
+    out = {}
+    for name in sorted({t.sample.name for t in plan.tasks.values()}):
+        d = artifact_dirs(plan, cache_, name).get("body")
+        if d is not None and (d / "body.ply").is_file():
+            out[name] = d / "body.ply"
+    return out
+
+
+def copy_fits(fits: dict[str, Path], names: set[str], dst: Path) -> int:
+    """Copy ``fits[name]`` of each name in ``names`` to ``dst/<name>_body.ply`` (written, then
+    renamed: never a half-written fit); returns how many."""
     import shutil
 
-    from pipeline.io import read_json
-
-    left, made = set(names), 0
-    for meta in sorted(Path(cache, "body").glob("*/meta.json")):
-        m = read_json(meta)
-        name, body = m.get("sample"), meta.parent / "body.ply"
-        if m.get("dataset") == spec and name in left and body.is_file():
-            part = dst / f".{name}_body.ply.part"
-            shutil.copyfile(body, part)
-            os.replace(part, dst / f"{name}_body.ply")     # never a half-written fit
-            left.discard(name)
-            made += 1
+    made = 0
+    for name in sorted(names & set(fits)):
+        part = dst / f".{name}_body.ply.part"
+        shutil.copyfile(fits[name], part)
+        os.replace(part, dst / f"{name}_body.ply")
+        made += 1
     return made
 
 
