@@ -211,6 +211,16 @@ def test_fits_are_copied_by_name_and_never_half_written(tmp_path):
     assert (dst / "anna_body.ply").read_text() == "ply of anna"
 
 
+def test_dataset_keeps_at_most_max_loaded_people_and_the_same_batches(mesh_folder):
+    ps = people_in_folder(mesh_folder)
+    full = NormalDataset(ps, 32).batch(step=2, batch_size=6, seed=0)
+    ds = NormalDataset(ps, 32, max_loaded=1)
+    small = ds.batch(step=2, batch_size=6, seed=0)
+    assert len(ds._pairs) == 1 and all(np.array_equal(full[k], small[k]) for k in full)
+    with pytest.raises(ValueError, match="max_loaded"):
+        NormalDataset(ps, 32, max_loaded=0)
+
+
 def test_people_in_folder(mesh_folder, tmp_path):
     ps = people_in_folder(mesh_folder)
     assert [p.name for p in ps] == ["anna", "bert", "cleo"]

@@ -238,15 +238,24 @@ class NormalDataset:
     size : int
         Square render size (a multiple of the network's ``2 ** n_down``).
     augment : Augment
+    max_loaded : int
+        People whose renderers are kept loaded (least recently used dropped first). Each holds two
+        or three Embree scenes; keeping all 432 training people with their fitted bodies (1296
+        scenes in one render worker) made Embree fail to build a scene after ~250 steps.
     """
 
-    def __init__(self, people: list, size: int, augment: Augment = Augment()):
+    def __init__(self, people: list, size: int, augment: Augment = Augment(), max_loaded: int = 160):
+        from collections import OrderedDict
+
         if not people:
             raise ValueError("NormalDataset needs at least one person")
+        if max_loaded < 1:
+            raise ValueError(f"max_loaded must be >= 1, got {max_loaded}")
         self.people = list(people)
         self.size = int(size)
         self.augment = augment
-        self._pairs: dict[int, MeshPair] = {}
+        self.max_loaded = int(max_loaded)
+        self._pairs: "OrderedDict[int, MeshPair]" = OrderedDict()
 
     def __len__(self) -> int:
         return len(self.people)
@@ -255,7 +264,11 @@ class NormalDataset:
         p = self.people[i]
         if isinstance(p, MeshPair):
             return p
-        if i not in self._pairs:
+        if i in self._pairs:
+            self._pairs.move_to_end(i)
+        else:
+            while len(self._pairs) >= self.max_loaded:
+                self._pairs.popitem(last=False)
             self._pairs[i] = MeshPair.from_person(p)
         return self._pairs[i]
 
