@@ -578,19 +578,23 @@ def collect_fits(data: str, out: str, cache: str = "cache", jobs: int = 2) -> tu
 
 def current_fits(spec: str, cache: str) -> dict[str, Path]:
     """sample -> the ``body.ply`` the runner's plan holds for it now (the body stage's artifact at
-    the current code and params; stale fits of earlier params in the same cache are not taken)."""
-    from pipeline.cli import _plan, build_parser
+    the current code and params; stale fits of earlier params in the same cache are not taken).
 
-    args = build_parser().parse_args(["status", spec, "--cache", cache, "--until", "body"])
-    _, _, _, plan, cache_ = _plan(args)
-    from pipeline.runner import artifact_dirs
+    Asks ``python -m pipeline manifest`` in a subprocess: importing the runner here would make
+    it part of the normals stage's code (every file of the stage's package and what it imports
+    defines the stage's cache key).
+    """
+    import json
+    import subprocess
+    import tempfile
 
-    out = {}
-    for name in sorted({t.sample.name for t in plan.tasks.values()}):
-        d = artifact_dirs(plan, cache_, name).get("body")
-        if d is not None and (d / "body.ply").is_file():
-            out[name] = d / "body.ply"
-    return out
+    with tempfile.TemporaryDirectory(prefix="fits-") as tmp:
+        out = Path(tmp) / "body.json"
+        subprocess.run([sys.executable, "-m", "pipeline", "manifest", spec, "body", str(out), "--cache", cache],
+                       check=True, capture_output=True)
+        manifest = json.loads(out.read_text())
+    return {name: Path(m["path"]) / "body.ply" for name, m in manifest.items()
+            if m.get("built") and (Path(m["path"]) / "body.ply").is_file()}
 
 
 def copy_fits(fits: dict[str, Path], names: set[str], dst: Path) -> int:
