@@ -286,12 +286,13 @@ def stitch(height_front: np.ndarray, height_back: np.ndarray, camera: Camera, pa
                          f"got {hf.shape} and {hb.shape}")
     labels = (None, None)
     dropped = prior_fitted and params.fitted_prior_depth == "none" and prior_front is not None
-    if dropped:
+    if dropped:                     # as if the sample had no prior
         prior_front = prior_back = None
+        prior_fitted = False
     if params.anchor == "fit":
         hf, hb2, labels, anchor, comps = fit_regions(
             hf, hb, camera, params, prior_front, prior_back,
-            prior_share=FITTED_PRIOR_SHARE[params.fitted_prior_depth] if prior_fitted and not dropped else 1.0)
+            prior_share=FITTED_PRIOR_SHARE[params.fitted_prior_depth] if prior_fitted else 1.0)
         bad = back_in_front(hf, hb2)
         hb2 = np.where(bad, np.nan, hb2)
         offs = [0.0]
