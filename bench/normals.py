@@ -191,26 +191,25 @@ def main(argv: list[str] | None = None) -> int:
     with tempfile.TemporaryDirectory() as tmp:
         new = Path(a.new) if a.new else default_checkpoint()
         old = resolve(a.old, Path(tmp))
-        sets = [("8 bundled synthetic", people_from_spec("synthetic"))]
+        sets = [("8 bundled synthetic", people_from_spec("synthetic"), False)]    # (name, people, fitted)
         gen = held_out_generated(new, Path(a.gen)) if Path(a.gen).is_dir() else []
         if gen:
-            sets.insert(0, (f"{len(gen)} generated held out", gen))
+            sets.insert(0, (f"{len(gen)} generated held out", gen, False))
         else:
             print(f"no generated held-out people in {a.gen} (python -m stages.normals.train generate ...): "
                   "scoring the bundled people only")
         if a.fitted:
             from stages.normals.dataset import attach_fitted
 
-            for name, people in list(sets):
+            for name, people, _ in list(sets):
                 withfit, n = attach_fitted(people, a.fitted)
                 if n == len(people):
-                    sets.append((f"{name}, fitted bodies, front view", withfit))
+                    sets.append((f"{name}, fitted bodies, front view", withfit, True))
                 else:
                     print(f"{name}: {n} of {len(people)} people have a fit in {a.fitted}; not scored with fits")
         rows = []
         for ck in (old, new):
-            for name, people in sets:
-                fit = name.endswith("front view")     # the fits are of the front view, as of a photo
+            for name, people, fit in sets:     # the fits are of the front view, as of a photo
                 rows += score(ck, people, name, a.size, fitted=fit, yaws=(0.0,) if fit else YAWS)
     cols = ("checkpoint", "S", "held_out", "method", "front_deg", "back_deg", "front_median_deg",
             "back_median_deg", "loss_vs_own_deg", "s_per_view")
