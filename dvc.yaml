@@ -76,6 +76,7 @@ stages:
     - pipeline/stage.py
     - stages/__init__.py
     - stages/common/__init__.py
+    - stages/common/layers.py
     - stages/common/meshcheck.py
     - stages/common/native.py
     - stages/common/render.py
@@ -207,6 +208,7 @@ stages:
     - stages/common/preview.py
     - stages/common/render.py
     - stages/complete/__init__.py
+    - stages/complete/carve.py
     - stages/complete/editing.py
     - stages/complete/factor.py
     - stages/complete/harmonics.py

@@ -72,6 +72,9 @@ stitch:
   fit_contact_noprior: 3.0
   fit_center: box
   fitted_prior_depth: mean
+  fit_layered_gap: 0.05
+  fit_layered_rim: 0.03
+  fit_layered_tight: 0.02
   fit_rim_slope: 0.5
   discontinuity: jump
   jump: 10.0

@@ -311,3 +311,55 @@ def test_pair_normal_equations_match_the_sparse_reference():
     N0, y0 = pair_normal_equations_reference(c1, c2, v1, v2, b, w, n)
     assert np.allclose(N, N0, rtol=1e-12, atol=1e-12) and np.allclose(y, y0, rtol=1e-12, atol=1e-12)
     assert np.allclose(N, N.T)
+
+
+def two_limbs_scene(n=64, R=8.0, apart=20.0):
+    """Orthographic maps (pixel size 1) of two horizontal cylinders one behind the other (legs
+    seen from the side: axis along x, |x| < 25, y = 0, radius R, at z = +apart and -apart): the
+    front map sees the near one, the back map the far one, the body's gap lies between them.
+
+    Returns camera, true front and back heights, the body's first entry / last exit (the
+    cylinders themselves) and its gap (near limb's exit, far limb's entry)."""
+    cam = Camera(width=n, height=n, pixel_size=1.0)
+    x, y = cam.pixel_xy()
+    a = np.sqrt(np.clip(R ** 2 - y ** 2, 0, None))
+    on = (np.abs(y) < R) & (np.abs(x) < 25)
+    nan = lambda z: np.where(on, z, np.nan)
+    return cam, nan(apart + a), nan(-apart - a), nan(apart + a), nan(-apart - a), (nan(apart - a), nan(-apart + a))
+
+
+def test_two_limbs_one_behind_the_other_keep_their_depths_when_layered():
+    """Front and back meet at the rim for one limb; for two limbs the body's gap says they do
+    not: the layered fit puts each map on its own limb, the mid-surface fit collapses them."""
+    cam, tf, tb, pf, pb, gap = two_limbs_scene()
+    rf, rb = depth_regions(tf, 1.0), depth_regions(tb, 1.0)
+    hf, hb = tf - 13.0, tb + 21.0                              # integration's free offsets
+    mask = np.isfinite(hf) & np.isfinite(hb)
+    rim = rim_samples(np.where(mask, hf, np.nan), np.where(mask, hb, np.nan), mask)
+    args = (hf, hb, rf.labels, rb.labels, rim.pix, rim.rim_f, rim.rim_b, 1.0, pf - 1.0, pb + 1.0)
+    lay = fit_offsets(*args, gap_near=gap[0], gap_far=gap[1], layered_gap=5.0, layered_rim=3)
+    ef = hf + lay.front[rf.labels] - tf
+    eb = hb + lay.back[rb.labels] - tb
+    assert np.nanmedian(np.abs(ef)) < 1.5 and np.nanmedian(np.abs(eb)) < 1.5   # the body's 1 px, not 40
+    assert lay.terms["layered"]["count"] == 2 * int(mask.sum()) and "silhouette" not in lay.terms
+    mid = fit_offsets(*args)                                    # without the gap: collapsed at the rim
+    assert np.nanmedian(np.abs(hf + mid.front[rf.labels] - tf)) > 10.0
+    # a gap shorter than layered_gap changes nothing
+    short = fit_offsets(*args, gap_near=gap[0], gap_far=gap[1], layered_gap=100.0, layered_rim=3)
+    assert np.allclose(short.front, mid.front) and np.allclose(short.back, mid.back)
+
+
+def test_tight_gap_drops_the_layers_under_loose_clothing():
+    from stages.stitch.stage import tight_gap
+
+    mask = np.zeros((40, 40), bool)
+    mask[5:35, 5:35] = True                                     # a wide skirt
+    body = np.zeros_like(mask)
+    body[10:30, 8:14] = body[10:30, 26:32] = True               # two legs inside it, and one leg
+    mask[5:35, 24:35] = False
+    mask[10:30, 26:32] = True                                   # that the garment does not cover
+    body_mask = body
+    g = (np.where(body, 5.0, np.nan), np.where(body, -5.0, np.nan))
+    near, far = tight_gap(g, mask, body_mask, 1.0, 2.0)
+    assert np.isfinite(near[10:30, 26:32]).all()                # bare: kept
+    assert np.isnan(near[12:28, 9:13]).all()                    # deep inside the skirt: dropped

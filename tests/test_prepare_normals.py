@@ -12,7 +12,7 @@ import trimesh
 from data.adapters import open_dataset
 from pipeline.camera import Camera
 from pipeline.errors import InputError
-from pipeline.io import (read_json, normals_to_png, read_exr_channel, read_mask, read_ply, read_png, write_exr,
+from pipeline.io import (read_json, normals_to_png, read_exr, read_exr_channel, read_mask, read_ply, read_png, write_exr,
                          write_json, write_mask, write_ply, write_png)
 from pipeline.stage import Inputs, Sample
 from stages.common.render import render
@@ -150,6 +150,11 @@ def test_normals_writes_the_body_prior_depth(mesh_prep, tmp_path):
     assert body.sum() < scan.mask.sum() and not np.any(body & ~scan.mask)  # the body is inside
     assert np.all(zf[body] < scan.depth_front[body]) and np.all(zb[body] > scan.depth_back[body])
     assert np.all(zf[body] > zb[body])
+    # prior_gap.exr: the largest empty stretch between two parts of the body; the body here is
+    # one convex capsule, so no ray finds one (two bodies: tests/test_render.py's layer tests)
+    g = read_exr(out / "prior_gap.exr")
+    assert g["near"].shape == zf.shape and g["far"].shape == zf.shape
+    assert not np.isfinite(g["near"]).any() and not np.isfinite(g["far"]).any()
 
 
 def test_normals_face_normals_option(mesh_prep, tmp_path):

@@ -318,3 +318,56 @@ def test_first_hits_equal_front_hits_with_one_cast(sphere):
         assert len(a.pixels) > 1000
         assert np.array_equal(a.pixels, b.pixels) and np.array_equal(a.face, b.face)
         assert np.allclose(a.bary, b.bary) and np.allclose(a.normal, b.normal)
+
+
+# --------------------------------------------------------------------------- every hit along a ray
+def _boxes(*centres_y, size=(0.2, 0.1, 0.2)):
+    """Boxes at world y = each centre (the camera of look_from_front looks along +y: z_c = -y)."""
+    parts = []
+    for c in centres_y:
+        b = trimesh.creation.box(size)
+        b.apply_translation((0.0, c, 0.0))
+        parts.append(b)
+    return trimesh.util.concatenate(parts)
+
+
+@pytest.mark.parametrize("projection", ["orthographic", "perspective"])
+def test_ray_layers_and_the_gap_between_two_limbs(projection):
+    from stages.common.layers import largest_gap, ray_layers
+
+    m = _boxes(-0.2, 0.2)                       # two slabs 0.1 thick, 0.3 of empty space between
+    if projection == "orthographic":
+        cam = Camera.look_from_front(48, 48, m.vertices.min(0), m.vertices.max(0))
+    else:                                       # the eye looks along -z: the slabs along z, 2 m away
+        m.vertices[:] = m.vertices[:, [0, 2, 1]]
+        m.faces[:] = m.faces[:, ::-1]           # the axis swap mirrors the mesh: keep it outward
+        cam = _perspective(48, 48, 2.0, 60.0)
+    r = Renderer(m.vertices, m.faces)
+    L = ray_layers(r, cam)
+    rr = r.render(cam)
+    v, u = 24, 24
+    hits = L.depth[:, v, u][np.isfinite(L.depth[:, v, u])]
+    assert len(hits) == 4 and list(L.entering[:4, v, u]) == [1, -1, 1, -1]
+    assert np.isclose(hits[0], rr.depth_front[v, u], atol=1e-5) and np.isclose(hits[-1], rr.depth_back[v, u], atol=1e-5)
+    near, far = largest_gap(L, cam)
+    assert np.isclose(near[v, u], hits[1]) and np.isclose(far[v, u], hits[2])
+    if projection == "orthographic":
+        assert np.allclose(hits, [0.25, 0.15, -0.15, -0.25], atol=1e-6)
+        assert np.isfinite(near).sum() == rr.mask.sum()      # every pixel of the pair sees the gap
+
+
+def test_largest_gap_counts_inside_by_winding():
+    """Two boxes that overlap (a self-intersecting body) are one stretch: no gap between them;
+    a third one behind leaves the longest gap."""
+    from stages.common.layers import largest_gap, ray_layers
+
+    m = _boxes(-0.05, 0.0, 0.3)                 # the first two overlap by half
+    cam = Camera.look_from_front(32, 32, m.vertices.min(0), m.vertices.max(0))
+    L = ray_layers(Renderer(m.vertices, m.faces), cam)
+    near, far = largest_gap(L, cam)
+    assert np.nanmax(near - far) == pytest.approx(0.2, abs=1e-6)    # from y = 0.05 to y = 0.25
+    ok = np.isfinite(near)
+    assert ok.any() and (L.entering[:6][:, ok] == np.array([1, 1, -1, -1, 1, -1])[:, None]).all()
+    assert np.array_equal(near[ok], L.depth[3][ok]) and np.array_equal(far[ok], L.depth[4][ok])
+    with pytest.raises(ValueError, match="max_layers"):
+        ray_layers(Renderer(m.vertices, m.faces), cam, max_layers=0)

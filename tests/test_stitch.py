@@ -307,3 +307,34 @@ def test_stage_run_centres_a_fitted_prior_like_no_prior(tmp_path):
     assert abs(centres[("fitted", "prior")][0] - centres[("given", "box")][0]) < 1e-6
     assert abs(centres[("fitted", "mean")][0] - centres[("given", "box")][0] / 2) < 0.25   # halfway
     assert abs(centres[("fitted", "none")][0]) < 0.25 and centres[("fitted", "none")][1] == "box"   # as no prior
+
+
+def test_stage_run_reads_the_prior_gap_and_names_a_bad_one(tmp_path):
+    """prior_gap.exr beside the prior makes the gap's pixels layered (stitch.json's terms);
+    one without the 'near' / 'far' channels is an error naming the file."""
+    cam, zf, zb = sphere_maps(80, 30.0)
+    d = write_depth_folder(tmp_path / "depth", cam, zf + 1.0, zb - 2.0)
+    n = tmp_path / "normals"
+    n.mkdir()
+    write_exr(n / "prior_front.exr", {"Z": (zf - 1.0).astype(np.float32)})
+    write_exr(n / "prior_back.exr", {"Z": (zb + 1.0).astype(np.float32)})
+    write_json(n / "normals.json", {"source": "render"})
+    params = StitchParams(preview=False, fit_layered_gap=5.0, fit_layered_tight=1e9)
+    out = tmp_path / "plain"
+    out.mkdir()
+    run(Inputs(Sample("t", "s"), {"depth": d, "normals": n}), params, out)
+    assert "layered" not in read_json(out / "stitch.json")["anchor"]["terms"]
+    # a (made-up) gap of 20 units along every ray of the sphere's middle
+    core = np.isfinite(zf) & (np.abs(zf) > 25.0)
+    write_exr(n / "prior_gap.exr", {"near": np.where(core, 10.0, np.nan).astype(np.float32),
+                                    "far": np.where(core, -10.0, np.nan).astype(np.float32)})
+    out = tmp_path / "gap"
+    out.mkdir()
+    run(Inputs(Sample("t", "s"), {"depth": d, "normals": n}), params, out)
+    terms = read_json(out / "stitch.json")["anchor"]["terms"]
+    assert terms["layered"]["count"] == 2 * int(core.sum())
+    write_exr(n / "prior_gap.exr", {"Z": np.zeros((80, 80), np.float32)})
+    out = tmp_path / "bad"
+    out.mkdir()
+    with pytest.raises(InputError, match="prior_gap.exr.*'near' and 'far'"):
+        run(Inputs(Sample("t", "s"), {"depth": d, "normals": n}), params, out)

@@ -30,6 +30,9 @@ Every map is written at ``resolution`` rows; the camera is prepare's camera resc
     prior_front.exr, prior_back.exr      when the sample has a body prior (body.ply): its depth
                                          through the same camera (channel "Z", NaN off the body),
                                          read by the depth stage when depth.prior_weight > 0
+    prior_gap.exr                        with them: channels "near" and "far", the depth where the
+                                         longest empty stretch of each ray between two parts of
+                                         the body begins and ends (NaN: no gap), for stitch
 """
 from __future__ import annotations
 
@@ -44,6 +47,7 @@ from pipeline.errors import ConfigError, InputError
 from pipeline.io import (normals_to_png, read_exr_channel, read_json, read_mask, read_ply, read_png, write_exr,
                          write_json, write_mask, write_png)
 from pipeline.stage import Inputs, stage
+from stages.common.layers import largest_gap, ray_layers
 from stages.common.render import Renderer
 
 
@@ -209,12 +213,15 @@ def sample_mask_path(prep: Path, body: Path) -> Path:
 
 
 def _render_body(body_dir: Path, cam: Camera, params: NormalsParams):
-    """The body prior (the body stage's body.ply) rendered through ``cam``, or None when the sample has none."""
+    """The body prior (the body stage's body.ply) rendered through ``cam`` and the largest gap
+    along each ray (:func:`stages.common.layers.largest_gap`), or (None, None) when the sample
+    has none."""
     body = body_dir / "body.ply"
     if not body.is_file():
-        return None
+        return None, None
     b = read_ply(body)
-    return Renderer(b.V, b.F).render(cam, smooth=params.smooth_normals)
+    renderer = Renderer(b.V, b.F)
+    return renderer.render(cam, smooth=params.smooth_normals), largest_gap(ray_layers(renderer, cam), cam)
 
 
 def _from_network(prep: Path, body_dir: Path, cam: Camera, params: NormalsParams, rb):
@@ -268,7 +275,7 @@ def _preload(params: NormalsParams) -> tuple[str, ...]:
 @stage(name="normals", after=("prepare", "body"), params=NormalsParams,
        outputs=("normal_front.exr", "normal_back.exr", "mask_front.png", "mask_back.png", "normal_front.png",
                 "normal_back.png", "camera.json", "preview.png", "normals.json", "prior_front.exr?",
-                "prior_back.exr?"),
+                "prior_back.exr?", "prior_gap.exr?"),
        preload=_preload)
 def run(inputs: Inputs, params: NormalsParams, out: Path) -> None:
     """Front and back normal maps from the oracle render, the sample's files, or a network."""
@@ -277,7 +284,7 @@ def run(inputs: Inputs, params: NormalsParams, out: Path) -> None:
     # predates the stage) reads prepare's folder, where a body given with the sample lies
     body_dir = inputs.dirs.get("body", prep)
     cam = rescale_camera(Camera.load(prep / "camera.json"), params.resolution)
-    rb = _render_body(body_dir, cam, params)  # once: the network's input and the depth prior
+    rb, gap = _render_body(body_dir, cam, params)  # once: the network's input and the depth prior
     if params.source == "render":
         nf, nb, mf, mb = _from_render(prep, cam, params)
     elif params.source == "files":
@@ -300,3 +307,5 @@ def run(inputs: Inputs, params: NormalsParams, out: Path) -> None:
     if rb is not None:  # the body prior's depth, for depth.prior_weight > 0 (ECON's d-BiNI)
         for side, z in (("front", rb.depth_front), ("back", rb.depth_back)):
             write_exr(out / f"prior_{side}.exr", {"Z": np.where(rb.mask, z, np.nan).astype(np.float32)})
+        # the empty space between two limbs along each ray (stitch keeps their maps apart there)
+        write_exr(out / "prior_gap.exr", {"near": gap[0].astype(np.float32), "far": gap[1].astype(np.float32)})

@@ -15,6 +15,15 @@ values (weighted) is minimised by iteratively reweighted least squares::
                 the mid-surface matches the body's: clothing thickens a body about as much in
                 front as behind; an L1 fit is a median, so loose garments on a minority of
                 pixels do not count
+    layered     (every pixel whose body ray passes through two parts of the body with at least
+                ``layered_gap`` of empty space between them: a leg behind a leg seen from the
+                side, an arm held away from the body)
+                c_f[r] + z_f - p_f   and   c_b[s] + z_b - p_b                     weight w_p each
+                the front map sees the nearer part and the back map the farther one, so each
+                follows its own part of the body instead of the mid-surface (which would put
+                both halfway); the silhouette residuals next to such pixels (within
+                ``layered_rim`` pixels) are dropped, as the two maps there belong to different
+                limbs and do not meet
     contact     (every grid edge between two regions of one map)
                 c[r1] - c[r2]                                              weight w_c
                 a region keeps the step BiNI gave it unless the other evidence outweighs it
@@ -115,7 +124,9 @@ def fit_offsets(height_front: np.ndarray, height_back: np.ndarray, labels_front:
                 labels_back: np.ndarray, rim_pixels: np.ndarray, rim_front: np.ndarray, rim_back: np.ndarray,
                 pixel: float, prior_front: np.ndarray | None = None, prior_back: np.ndarray | None = None,
                 w_silhouette: float = 1.0, w_prior: float = 0.1, w_contact: float = 1.0,
-                center: str = "box", iterations: int = 60, prior_share: float = 1.0) -> OffsetFit:
+                center: str = "box", iterations: int = 60, prior_share: float = 1.0,
+                gap_near: np.ndarray | None = None, gap_far: np.ndarray | None = None,
+                layered_gap: float = 0.0, layered_rim: int = 0) -> OffsetFit:
     """Robust offsets of every region of both maps (module docstring).
 
     Parameters
@@ -136,6 +147,13 @@ def fit_offsets(height_front: np.ndarray, height_back: np.ndarray, labels_front:
                                                centre's, the prior fixing the regions' relative
                                                offsets only (a body fitted to a photo, whose depth
                                                is the fit's guess); in between, a blend of the two
+    gap_near, gap_far : (H, W) float or None   heights where the body ray's largest gap begins
+                                               and ends (:func:`stages.common.layers.largest_gap`),
+                                               NaN without one; with the prior only
+    layered_gap : float                        a gap at least this long (heights' units) makes a
+                                               pixel layered (module docstring); 0: none is
+    layered_rim : int                          silhouette residuals within this many pixels of a
+                                               layered pixel are dropped
 
     Returns
     -------
@@ -168,20 +186,35 @@ def fit_offsets(height_front: np.ndarray, height_back: np.ndarray, labels_front:
         wts.append(np.full(m, w, np.float64))
         kinds.append(np.full(m, kind))
 
+    have_prior = prior_front is not None and prior_back is not None
+    layered = np.zeros(shape, bool)
+    if have_prior and gap_near is not None and gap_far is not None and layered_gap > 0:
+        gn = _check("gap_near", gap_near, shape, "float").astype(np.float64)
+        gf = _check("gap_far", gap_far, shape, "float").astype(np.float64)
+        with np.errstate(invalid="ignore"):
+            layered = np.isfinite(gn) & np.isfinite(gf) & (gn - gf >= layered_gap)
     # silhouette: c_f[r] - c_b[s] = rim_b - rim_f
     pix = np.asarray(rim_pixels, np.int64)
     rf_, rb_ = lf.ravel()[pix], lb.ravel()[pix]
     okr = (rf_ >= 0) & (rb_ >= 0) & np.isfinite(rim_front) & np.isfinite(rim_back)
+    if layered.any() and len(pix):
+        from scipy import ndimage as ndi
+
+        near = ndi.binary_dilation(layered, iterations=max(int(layered_rim), 0)) if layered_rim > 0 else layered
+        okr &= ~near.ravel()[pix]
     add("silhouette", [(rf_[okr], 1.0), (nf + rb_[okr], -1.0)],
         np.asarray(rim_back)[okr] - np.asarray(rim_front)[okr], w_silhouette)
-    have_prior = prior_front is not None and prior_back is not None
     if have_prior:
         pf = _check("prior_front", prior_front, shape, "float").astype(np.float64)
         pb = _check("prior_back", prior_back, shape, "float").astype(np.float64)
         ok = np.isfinite(pf) & np.isfinite(pb) & np.isfinite(hf) & np.isfinite(hb) & (lf >= 0) & (lb >= 0)
         have_prior = bool(ok.any())
         if have_prior:
-            add("prior", [(lf[ok], 0.5), (nf + lb[ok], 0.5)], ((pf + pb) - (hf + hb))[ok] / 2, w_prior)
+            mid, lay = ok & ~layered, ok & layered
+            add("prior", [(lf[mid], 0.5), (nf + lb[mid], 0.5)], ((pf + pb) - (hf + hb))[mid] / 2, w_prior)
+            # one unknown each: written as two halves of it, as every residual has two terms
+            add("layered", [(lf[lay], 0.5), (lf[lay], 0.5)], (pf - hf)[lay], w_prior)
+            add("layered", [(nf + lb[lay], 0.5), (nf + lb[lay], 0.5)], (pb - hb)[lay], w_prior)
     for lab, off in ((lf, 0), (lb, nf)):
         a, b = region_contacts(lab)
         add("contact", [(off + a, 1.0), (off + b, -1.0)], np.zeros(len(a)), w_contact)
@@ -224,7 +257,7 @@ def fit_offsets(height_front: np.ndarray, height_back: np.ndarray, labels_front:
     xc = np.concatenate([cf, cb])
     r = v1 * xc[c1] + v2 * xc[c2] - b
     terms = {}
-    for k in ("silhouette", "prior", "contact"):
+    for k in ("silhouette", "prior", "layered", "contact"):
         sel = kind == k
         if sel.any():
             terms[k] = {"count": int(sel.sum()), "weight": float(w0[sel].sum()),

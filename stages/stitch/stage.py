@@ -91,6 +91,20 @@ class StitchParams:
     fit_center : without a body prior, "box" (the z range centred on 0, as prepare frames the
         subject for an orthographic camera) or "none" (the largest front region keeps the depth
         stage's offset; always so for a perspective camera, whose origin is the eye).
+    fit_layered_gap : where the body prior's ray passes through two parts of the body with at
+        least this much empty space between them (metres; 0 = off), the front map's region
+        follows the nearer part's depth and the back map's the farther one's, instead of both
+        the mid-surface, and the contour there does not couple them (:mod:`.offsets`,
+        "layered"). 0.05: a shorter gap may be filled by the two limbs' clothing (not swept);
+        on the 8 bundled people it took ``ours`` from 0.246 to 0.232 cm Chamfer mean with
+        ground-truth normals (the network's: 0.700 to 0.693) and from 2.598 to 1.978 seen from
+        the side (README, "Seen from the side").
+    fit_layered_rim : contour pixels within this distance (metres) of such a pixel are not
+        coupled (the clothed outline lies outside the body's).
+    fit_layered_tight : only where the clothing is tight: a pixel is layered only if it is at
+        most this much farther (metres) from the outline of the person than from the outline of
+        the body prior (bare or tight limbs; a skirt over two legs is not two limbs, its maps
+        are the garment's).
     fit_rim_slope : a contour pixel couples front and back only where one of the surfaces falls
         towards it faster than this (pixels per pixel): a rim; where both still face the camera
         it is a wall (a sole, a hem seen edge-on), where front and back do not meet.
@@ -110,6 +124,9 @@ class StitchParams:
     fit_contact_noprior: float = 3.0
     fit_center: Literal["box", "none"] = "box"
     fitted_prior_depth: Literal["none", "box", "mean", "prior"] = "mean"
+    fit_layered_gap: float = 0.05
+    fit_layered_rim: float = 0.03
+    fit_layered_tight: float = 0.02
     fit_rim_slope: float = 0.5
     discontinuity: Literal["jump", "weights", "both"] = "jump"
     jump: float = 10.0
@@ -215,8 +232,18 @@ def anchor_to_body(hf: np.ndarray, hb: np.ndarray, prior_front: np.ndarray, prio
 FITTED_PRIOR_SHARE = {"box": 0.0, "mean": 0.5, "prior": 1.0}
 
 
+def tight_gap(gap, mask: np.ndarray, body_mask: np.ndarray, pixel: float, tight: float):
+    """``gap`` (near, far) with NaN where the clothing is not tight: where a pixel lies more than
+    ``tight`` (metres) farther inside the person's silhouette ``mask`` than inside the body's
+    ``body_mask`` (``stitch.fit_layered_tight``)."""
+    from scipy import ndimage as ndi
+
+    loose = (ndi.distance_transform_edt(mask) - ndi.distance_transform_edt(body_mask)) * pixel > tight
+    return tuple(np.where(loose, np.nan, np.asarray(g, np.float64)) for g in gap)
+
+
 def fit_regions(hf: np.ndarray, hb: np.ndarray, camera: Camera, params: StitchParams, prior_front=None,
-                prior_back=None, prior_share: float = 1.0):
+                prior_back=None, prior_share: float = 1.0, gap=None):
     """anchor "fit": regions of both maps, their offsets fitted (:mod:`.offsets`) and applied.
 
     Returns (hf, hb) moved, (labels_front, labels_back) (H, W) int64, the anchor stats and the
@@ -232,12 +259,18 @@ def fit_regions(hf: np.ndarray, hb: np.ndarray, camera: Camera, params: StitchPa
     turns = np.maximum(rim.slope_f, rim.slope_b) >= params.fit_rim_slope * pix    # a rim, not a wall
     have = prior_front is not None and prior_back is not None
     w_contact = params.fit_contact if have else params.fit_contact_noprior
+    if have and gap is not None:
+        gap = tight_gap(gap, mask, np.isfinite(np.asarray(prior_front, np.float64)), pix, params.fit_layered_tight)
     fit = fit_offsets(hf, hb, rf.labels, rb.labels, rim.pix[turns], rim.rim_f[turns], rim.rim_b[turns], pix,
                       np.asarray(prior_front, np.float64) if have else None,
                       np.asarray(prior_back, np.float64) if have else None,
                       w_prior=params.fit_prior, w_contact=w_contact,
                       center=params.fit_center if camera.projection == "orthographic" else "none",
-                      prior_share=prior_share)
+                      prior_share=prior_share,
+                      gap_near=None if gap is None or not have else np.asarray(gap[0], np.float64),
+                      gap_far=None if gap is None or not have else np.asarray(gap[1], np.float64),
+                      layered_gap=params.fit_layered_gap,
+                      layered_rim=int(round(params.fit_layered_rim / pix)))
     hf2 = hf + np.where(rf.labels >= 0, fit.front[np.maximum(rf.labels, 0)], np.nan)
     hb2 = hb + np.where(rb.labels >= 0, fit.back[np.maximum(rb.labels, 0)], np.nan)
     comps = ([{"side": "front", "label": i, "pixels": int(n), "offset": float(o)}
@@ -258,7 +291,7 @@ def fit_regions(hf: np.ndarray, hb: np.ndarray, camera: Camera, params: StitchPa
 
 def stitch(height_front: np.ndarray, height_back: np.ndarray, camera: Camera, params: StitchParams = StitchParams(),
            weights_front=None, weights_back=None, prior_front=None, prior_back=None,
-           prior_fitted: bool = False) -> Holed:
+           prior_fitted: bool = False, prior_gap=None) -> Holed:
     """Align, clean and triangulate the front and back maps (paper §3.2).
 
     Parameters
@@ -272,6 +305,9 @@ def stitch(height_front: np.ndarray, height_back: np.ndarray, camera: Camera, pa
     prior_front, prior_back : (H, W) float or None
         The body prior's heights, for ``params.anchor`` "fit" (:func:`fit_regions`) and "body"
         (:func:`anchor_to_body`).
+    prior_gap : (near, far) pair of (H, W) float or None
+        Heights where the prior's largest gap along each ray begins and ends (NaN: none), for
+        ``params.fit_layered_gap``.
     prior_fitted : the prior is a body fitted to the photo (``params.fitted_prior_depth``; with
         "none" it is not used here, and the offsets are fitted as without a prior)
 
@@ -292,7 +328,8 @@ def stitch(height_front: np.ndarray, height_back: np.ndarray, camera: Camera, pa
     if params.anchor == "fit":
         hf, hb2, labels, anchor, comps = fit_regions(
             hf, hb, camera, params, prior_front, prior_back,
-            prior_share=FITTED_PRIOR_SHARE[params.fitted_prior_depth] if prior_fitted else 1.0)
+            prior_share=FITTED_PRIOR_SHARE[params.fitted_prior_depth] if prior_fitted else 1.0,
+            gap=None if dropped else prior_gap)
         bad = back_in_front(hf, hb2)
         hb2 = np.where(bad, np.nan, hb2)
         offs = [0.0]
@@ -363,9 +400,16 @@ def run(inputs: Inputs, params: StitchParams, out: Path) -> None:
                 raise InputError(n / f"prior_{s}.exr", f"prior depth must be ({camera.height}, {camera.width}), "
                                                        f"got {z.shape}")
             priors[s] = heights_from_depth(z, camera)
+    gap = None
+    if priors["front"] is not None and (n / "prior_gap.exr").is_file():
+        g = read_exr(n / "prior_gap.exr")
+        if "near" not in g or "far" not in g or g["near"].shape != (camera.height, camera.width):
+            raise InputError(n / "prior_gap.exr", f"expected channels 'near' and 'far' of ({camera.height}, "
+                                                  f"{camera.width}), got {sorted(g)}")
+        gap = (heights_from_depth(g["near"], camera), heights_from_depth(g["far"], camera))
     fitted = priors["front"] is not None and read_provenance(n).get("prior_source") == "fitted"
     holed = stitch(maps["front"], maps["back"], camera, params, weights["front"], weights["back"],
-                   priors["front"], priors["back"], prior_fitted=fitted)
+                   priors["front"], priors["back"], prior_fitted=fitted, prior_gap=gap)
     W = camera.width
     write_ply(out / "holed.ply", holed.V, holed.F,
               vertex={"side": holed.side, "pix_v": (holed.pix // W).astype(np.int32),
