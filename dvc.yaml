@@ -221,6 +221,7 @@ stages:
     - stages/complete/untangle.py
     - stages/interpolate/__init__.py
     - stages/interpolate/quality.py
+    - dvc/normals.json
     - dvc/stitch.json
     - dvc/interpolate.json
     params:

@@ -115,6 +115,8 @@ complete:
   poisson_scale: 1.5
   edit_tears: false
   untangle: true
+  carve: false
+  carve_margin: 0.015
   self_intersections: true
   preview: true
 evaluate:

@@ -153,8 +153,8 @@ def test_normals_writes_the_body_prior_depth(mesh_prep, tmp_path):
     # prior_gap.exr: the largest empty stretch between two parts of the body; the body here is
     # one convex capsule, so no ray finds one (two bodies: tests/test_render.py's layer tests)
     g = read_exr(out / "prior_gap.exr")
-    assert g["near"].shape == zf.shape and g["far"].shape == zf.shape
-    assert not np.isfinite(g["near"]).any() and not np.isfinite(g["far"]).any()
+    assert sorted(g) == ["far", "far_0", "far_1", "far_2", "near", "near_0", "near_1", "near_2"]
+    assert all(c.shape == zf.shape and not np.isfinite(c).any() for c in g.values())
 
 
 def test_normals_face_normals_option(mesh_prep, tmp_path):

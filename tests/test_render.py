@@ -371,3 +371,19 @@ def test_largest_gap_counts_inside_by_winding():
     assert np.array_equal(near[ok], L.depth[3][ok]) and np.array_equal(far[ok], L.depth[4][ok])
     with pytest.raises(ValueError, match="max_layers"):
         ray_layers(Renderer(m.vertices, m.faces), cam, max_layers=0)
+
+
+def test_gaps_in_order_lists_every_gap_nearest_first():
+    from stages.common.layers import gaps_in_order, largest_gap, ray_layers
+
+    m = _boxes(-0.3, 0.0, 0.25)                 # three slabs: gaps of 0.2 and 0.15 along the ray
+    cam = Camera.look_from_front(32, 32, m.vertices.min(0), m.vertices.max(0))
+    L = ray_layers(Renderer(m.vertices, m.faces), cam)
+    near, far = gaps_in_order(L, cam, 3)
+    v, u = 16, 16
+    assert np.allclose(near[:2, v, u] - far[:2, v, u], [0.2, 0.15], atol=1e-6) and np.isnan(near[2, v, u])
+    assert near[0, v, u] > near[1, v, u]                         # nearest first (orthographic: larger z)
+    big_near, big_far = largest_gap(L, cam)
+    assert big_near[v, u] == near[0, v, u] and big_far[v, u] == far[0, v, u]
+    with pytest.raises(ValueError, match="count"):
+        gaps_in_order(L, cam, 0)

@@ -97,3 +97,31 @@ def largest_gap(layers: Layers, camera: Camera) -> tuple[np.ndarray, np.ndarray]
         ok = (inside == 0) & (e[k] == -1) & (e[k + 1] == 1) & np.isfinite(length) & (length > best)
         near[ok], far[ok], best[ok] = z[k][ok], z[k + 1][ok], length[ok]
     return near, far
+
+
+def gaps_in_order(layers: Layers, camera: Camera, count: int = 3) -> tuple[np.ndarray, np.ndarray]:
+    """The first ``count`` empty stretches of each ray between two stretches inside the mesh,
+    nearest first (winding as in :func:`largest_gap`): an arm held out beside the torso, seen
+    from the side, has two (near arm to torso, torso to far arm).
+
+    Returns
+    -------
+    near, far : (count, H, W) float64
+        Where the k-th gap begins and ends (camera conventions); NaN where the ray has fewer.
+    """
+    if count < 1:
+        raise ValueError(f"count must be >= 1, got {count}")
+    z, e = layers.depth, layers.entering.astype(np.int64)
+    L, H, W = z.shape
+    near = np.full((count, H, W), np.nan)
+    far = np.full((count, H, W), np.nan)
+    inside = np.zeros((H, W), np.int64)
+    seen = np.zeros((H, W), np.int64)
+    for k in range(L - 1):
+        inside = inside + e[k]
+        ok = (inside == 0) & (e[k] == -1) & (e[k + 1] == 1)
+        for j in range(count):
+            sel = ok & (seen == j)
+            near[j][sel], far[j][sel] = z[k][sel], z[k + 1][sel]
+        seen = seen + ok
+    return near, far

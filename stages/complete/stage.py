@@ -121,6 +121,14 @@ class CompleteParams:
     untangle : where an edit of p (``ours``, ``direct``) made faces intersect, blend the points
         of p there back towards the interpolated mesh until none do
         (:mod:`stages.complete.untangle`; what it did goes into complete.json).
+    carve : carve the empty space the body prior shows between two limbs out of ``ours``,
+        ``linear`` and ``direct`` (:mod:`stages.complete.carve`; needs the normals stage's
+        prior_gap.exr, an orthographic camera). Off by default: on the 8 bundled people seen
+        from the side it takes ``ours`` from 1.978 to 1.443 cm Chamfer mean (``poisson`` 1.729)
+        and from the front from 0.232 to 0.225 (ground-truth normals), but the cut leaves
+        handles where it opens the strip in several places (genus up to 50 where the scans have
+        0) and up to 5 self-intersecting faces, which issue 14 forbids (README, "Seen from the side").
+    carve_margin : how far (metres) into the gap each limb's clothing may reach.
     self_intersections : count each variant's self-intersecting faces (pymeshlab) into complete.json.
     preview : write previews.
     """
@@ -141,6 +149,8 @@ class CompleteParams:
     poisson_scale: float = 1.5
     edit_tears: bool = False
     untangle: bool = True
+    carve: bool = False
+    carve_margin: float = 0.015
     self_intersections: bool = True
     preview: bool = True
 
@@ -325,13 +335,67 @@ def _input_surface(path: Path, mesh) -> tuple[dict | None, int | None]:
         return None, None
 
 
+def _carve_inputs(inputs: Inputs, camera_path: Path):
+    """(camera, gaps near (k, H, W), gaps far, body first, body last) for ``params.carve``,
+    heights of the orthographic camera frame; None when the sample has no body gap map or the
+    camera is not orthographic."""
+    from pipeline.camera import Camera
+    from pipeline.io import read_exr, read_exr_channel
+
+    n = inputs.dirs.get("normals")
+    if n is None or not (n / "prior_gap.exr").is_file() or not camera_path.is_file():
+        return None
+    cam = Camera.load(camera_path)
+    if cam.projection != "orthographic":
+        return None
+    g = read_exr(n / "prior_gap.exr")
+    k = sorted(int(c[5:]) for c in g if c.startswith("near_") and c[5:].isdigit())
+    if not k or any(f"far_{j}" not in g for j in k):
+        raise InputError(n / "prior_gap.exr", f"expected channels near_k and far_k (the gaps in ray order), "
+                                              f"got {sorted(g)}")
+    near = np.stack([g[f"near_{j}"] for j in k]).astype(np.float64)
+    far = np.stack([g[f"far_{j}"] for j in k]).astype(np.float64)
+    first = read_exr_channel(n / "prior_front.exr", "Z").astype(np.float64)
+    last = read_exr_channel(n / "prior_back.exr", "Z").astype(np.float64)
+    return cam, near, far, first, last
+
+
+def carve_variant(var: Variant, carve_in, params: CompleteParams) -> tuple[Variant, dict]:
+    """The variant with the body's gaps carved out (:mod:`.carve`) and what the cut did; the
+    carved vertices (new ones, of the cut) join the completed region."""
+    from pipeline.camera import Camera
+    from stages.common.render import Renderer
+
+    from .carve import carve_mesh, carve_pixels, gap_slab, union
+
+    t0 = time.perf_counter()
+    cam, near, far, first, last = carve_in
+    here = Camera(width=cam.width, height=cam.height, pixel_size=cam.pixel_size, center=cam.center)
+    r = Renderer(var.V, var.F).render(here, smooth=False)
+    slabs, pixels = [], 0
+    for k in range(len(near)):                   # every gap along the ray, each its own slab
+        G, top, bottom = carve_pixels(r.mask, r.depth_front.astype(np.float64), r.depth_back.astype(np.float64),
+                                      near[k], far[k], first, last, cam.pixel_size, margin=params.carve_margin)
+        slabs.append(gap_slab(G, top, bottom, cam))
+        pixels += int(G.sum())
+    CV, CF = union(slabs)
+    if len(CF) == 0:
+        return var, {"carved": False, "pixels": pixels}
+    c = carve_mesh(var.V, var.F, CV, CF)
+    region = c.source < 0
+    if var.region is not None:
+        region |= np.where(c.source >= 0, var.region[np.maximum(c.source, 0)], False)
+    out = Variant(c.V, c.F, region, np.zeros(0, np.int64), var.seconds + time.perf_counter() - t0, var.untangled)
+    return out, {"carved": True, "pixels": pixels, **c.stats, "seconds": time.perf_counter() - t0}
+
+
 def _preload(params: CompleteParams) -> tuple[str, ...]:
     """Libraries the runner may import while earlier tasks run (the self-intersection check and
     the Poisson baseline; CHOLMOD for the fast filter)."""
     return ("pymeshlab", "cholespy") if params.mode == "fast" and params.factor != "superlu" else ("pymeshlab",)
 
 
-@stage(name="complete", after=("stitch", "interpolate"), params=CompleteParams,
+@stage(name="complete", after=("normals", "stitch", "interpolate"), params=CompleteParams,
        outputs=("spectral.npz", "complete.json"),
        preload=_preload)
 def run(inputs: Inputs, params: CompleteParams, out: Path) -> None:
@@ -373,6 +437,15 @@ def run(inputs: Inputs, params: CompleteParams, out: Path) -> None:
     spacing = mean_edge_length(mesh.V, mesh.F, closed=True)     # checked watertight above
     variants, spec = complete_variants(mesh.V, mesh.F, edit, params, holed,
                                        base_clean=None if base_sel is None else base_sel == 0, mean_edge=spacing)
+    carved = {}
+    carve_in = _carve_inputs(inputs, inputs["interpolate"] / "camera.json") if params.carve else None
+    if carve_in is not None:
+        for name in ("ours", "linear", "direct"):
+            if name in variants:
+                try:
+                    variants[name], carved[name] = carve_variant(variants[name], carve_in, params)
+                except ValueError as exc:       # the mesh as completed stays; the log says why
+                    carved[name] = {"carved": False, "error": str(exc)}
     log = {"k": params.k, "mode": params.mode, "rows": params.rows, "mean_edge": spacing,
            "edited": int(edit.sum()),
            "bulge_threshold_rel": params.bulge_threshold,
@@ -393,13 +466,17 @@ def run(inputs: Inputs, params: CompleteParams, out: Path) -> None:
     for name, var in variants.items():
         d = out / name
         d.mkdir()
-        vert = {"interpolated": region.astype(np.uint8)} if var.region is not None else None
+        # a carved variant has its own flags (the cut's vertices are completed ones)
+        flags = var.region if var.region is not None and len(var.region) != len(region) else region
+        vert = {"interpolated": flags.astype(np.uint8)} if var.region is not None else None
         write_ply(d / "complete.ply", var.V, var.F, vertex=vert, float64=True)
         entry = {"variant": name, "k": params.k if name in ("ours", "direct") else None,
                  "seconds": var.seconds, "vertices": int(len(var.V)), "faces": int(len(var.F)),
                  "watertight_manifold": _watertight(var, mesh), "surface": _surface(var, mesh, shared, base_sel, params),
                  "untangled": var.untangled}
-        if name == "ours":
+        if name in carved:
+            entry["carve"] = carved[name]
+        if name == "ours" and len(var.V) == len(mesh.V):
             entry.update(threshold=log["bulge_threshold"], reset=int(len(var.reset)), reset_vertices=var.reset.tolist(),
                          max_anchor_move_rel=float(np.abs(var.V[~region] - mesh.V[~region]).max() / diag))
         log["variants"][name] = entry

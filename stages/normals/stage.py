@@ -32,7 +32,9 @@ Every map is written at ``resolution`` rows; the camera is prepare's camera resc
                                          read by the depth stage when depth.prior_weight > 0
     prior_gap.exr                        with them: channels "near" and "far", the depth where the
                                          longest empty stretch of each ray between two parts of
-                                         the body begins and ends (NaN: no gap), for stitch
+                                         the body begins and ends (NaN: no gap), for stitch;
+                                         "near_k" / "far_k" (k = 0, 1, 2) the same of the first
+                                         three such stretches in ray order, for complete.carve
 """
 from __future__ import annotations
 
@@ -47,7 +49,7 @@ from pipeline.errors import ConfigError, InputError
 from pipeline.io import (normals_to_png, read_exr_channel, read_json, read_mask, read_ply, read_png, write_exr,
                          write_json, write_mask, write_png)
 from pipeline.stage import Inputs, stage
-from stages.common.layers import largest_gap, ray_layers
+from stages.common.layers import gaps_in_order, largest_gap, ray_layers
 from stages.common.render import Renderer
 
 
@@ -213,15 +215,16 @@ def sample_mask_path(prep: Path, body: Path) -> Path:
 
 
 def _render_body(body_dir: Path, cam: Camera, params: NormalsParams):
-    """The body prior (the body stage's body.ply) rendered through ``cam`` and the largest gap
-    along each ray (:func:`stages.common.layers.largest_gap`), or (None, None) when the sample
-    has none."""
+    """The body prior (the body stage's body.ply) rendered through ``cam`` and its gaps along
+    each ray (((near, far) of :func:`stages.common.layers.largest_gap`), (near, far) of the first
+    three, :func:`stages.common.layers.gaps_in_order`), or (None, None) when the sample has none."""
     body = body_dir / "body.ply"
     if not body.is_file():
         return None, None
     b = read_ply(body)
     renderer = Renderer(b.V, b.F)
-    return renderer.render(cam, smooth=params.smooth_normals), largest_gap(ray_layers(renderer, cam), cam)
+    layers = ray_layers(renderer, cam)
+    return renderer.render(cam, smooth=params.smooth_normals), (largest_gap(layers, cam), gaps_in_order(layers, cam, 3))
 
 
 def _from_network(prep: Path, body_dir: Path, cam: Camera, params: NormalsParams, rb):
@@ -308,4 +311,9 @@ def run(inputs: Inputs, params: NormalsParams, out: Path) -> None:
         for side, z in (("front", rb.depth_front), ("back", rb.depth_back)):
             write_exr(out / f"prior_{side}.exr", {"Z": np.where(rb.mask, z, np.nan).astype(np.float32)})
         # the empty space between two limbs along each ray (stitch keeps their maps apart there)
-        write_exr(out / "prior_gap.exr", {"near": gap[0].astype(np.float32), "far": gap[1].astype(np.float32)})
+        # and the first three gaps in ray order (complete.carve cuts them all out)
+        (gn, gf), (kn, kf) = gap
+        chans = {"near": gn, "far": gf}
+        for k in range(len(kn)):
+            chans[f"near_{k}"], chans[f"far_{k}"] = kn[k], kf[k]
+        write_exr(out / "prior_gap.exr", {c: a.astype(np.float32) for c, a in chans.items()})
