@@ -342,6 +342,10 @@ def test_two_limbs_one_behind_the_other_keep_their_depths_when_layered():
     eb = hb + lay.back[rb.labels] - tb
     assert np.nanmedian(np.abs(ef)) < 1.5 and np.nanmedian(np.abs(eb)) < 1.5   # the body's 1 px, not 40
     assert lay.terms["layered"]["count"] == 2 * int(mask.sum()) and "silhouette" not in lay.terms
+    # told the clothing's thickness (the body lies 1 px inside each map), the fit is exact
+    worn = fit_offsets(*args, gap_near=gap[0], gap_far=gap[1], layered_gap=5.0, layered_rim=3, layered_cloth=1.0)
+    assert np.nanmax(np.abs(hf + worn.front[rf.labels] - tf)) < 1e-6
+    assert np.nanmax(np.abs(hb + worn.back[rb.labels] - tb)) < 1e-6
     mid = fit_offsets(*args)                                    # without the gap: collapsed at the rim
     assert np.nanmedian(np.abs(hf + mid.front[rf.labels] - tf)) > 10.0
     # a gap shorter than layered_gap changes nothing

@@ -18,10 +18,11 @@ values (weighted) is minimised by iteratively reweighted least squares::
     layered     (every pixel whose body ray passes through two parts of the body with at least
                 ``layered_gap`` of empty space between them: a leg behind a leg seen from the
                 side, an arm held away from the body)
-                c_f[r] + z_f - p_f   and   c_b[s] + z_b - p_b                     weight w_p each
+                c_f[r] + z_f - (p_f + t)   and   c_b[s] + z_b - (p_b - t)         weight w_p each
                 the front map sees the nearer part and the back map the farther one, so each
                 follows its own part of the body instead of the mid-surface (which would put
-                both halfway); the silhouette residuals next to such pixels (within
+                both halfway; t: the clothing, ``layered_cloth``); the silhouette residuals
+                next to such pixels (within
                 ``layered_rim`` pixels) are dropped, as the two maps there belong to different
                 limbs and do not meet
     contact     (every grid edge between two regions of one map)
@@ -126,7 +127,7 @@ def fit_offsets(height_front: np.ndarray, height_back: np.ndarray, labels_front:
                 w_silhouette: float = 1.0, w_prior: float = 0.1, w_contact: float = 1.0,
                 center: str = "box", iterations: int = 60, prior_share: float = 1.0,
                 gap_near: np.ndarray | None = None, gap_far: np.ndarray | None = None,
-                layered_gap: float = 0.0, layered_rim: int = 0) -> OffsetFit:
+                layered_gap: float = 0.0, layered_rim: int = 0, layered_cloth: float = 0.0) -> OffsetFit:
     """Robust offsets of every region of both maps (module docstring).
 
     Parameters
@@ -154,6 +155,9 @@ def fit_offsets(height_front: np.ndarray, height_back: np.ndarray, labels_front:
                                                pixel layered (module docstring); 0: none is
     layered_rim : int                          silhouette residuals within this many pixels of a
                                                layered pixel are dropped
+    layered_cloth : float                      a layered pixel's front lies this far in front of
+                                               the body's first entry, its back as far behind the
+                                               last exit (the clothing; heights' units)
 
     Returns
     -------
@@ -213,8 +217,8 @@ def fit_offsets(height_front: np.ndarray, height_back: np.ndarray, labels_front:
             mid, lay = ok & ~layered, ok & layered
             add("prior", [(lf[mid], 0.5), (nf + lb[mid], 0.5)], ((pf + pb) - (hf + hb))[mid] / 2, w_prior)
             # one unknown each: written as two halves of it, as every residual has two terms
-            add("layered", [(lf[lay], 0.5), (lf[lay], 0.5)], (pf - hf)[lay], w_prior)
-            add("layered", [(nf + lb[lay], 0.5), (nf + lb[lay], 0.5)], (pb - hb)[lay], w_prior)
+            add("layered", [(lf[lay], 0.5), (lf[lay], 0.5)], (pf + layered_cloth - hf)[lay], w_prior)
+            add("layered", [(nf + lb[lay], 0.5), (nf + lb[lay], 0.5)], (pb - layered_cloth - hb)[lay], w_prior)
     for lab, off in ((lf, 0), (lb, nf)):
         a, b = region_contacts(lab)
         add("contact", [(off + a, 1.0), (off + b, -1.0)], np.zeros(len(a)), w_contact)

@@ -96,11 +96,16 @@ class StitchParams:
         follows the nearer part's depth and the back map's the farther one's, instead of both
         the mid-surface, and the contour there does not couple them (:mod:`.offsets`,
         "layered"). 0.05: a shorter gap may be filled by the two limbs' clothing (not swept);
-        on the 8 bundled people it took ``ours`` from 0.246 to 0.232 cm Chamfer mean with
-        ground-truth normals (the network's: 0.700 to 0.693) and from 2.598 to 1.978 seen from
-        the side (README, "Seen from the side").
+        on the 8 bundled people (with ``fit_layered_cloth`` 0.01) it took ``ours`` from 0.246 to
+        0.233 cm Chamfer mean with ground-truth normals (the network's: 0.700 to 0.698) and from
+        2.598 to 1.951 seen from the side (README, "Seen from the side").
     fit_layered_rim : contour pixels within this distance (metres) of such a pixel are not
         coupled (the clothed outline lies outside the body's).
+    fit_layered_cloth : on those pixels the front map lies this far (metres) in front of the
+        body and the back map as far behind it (the clothing's thickness; the mid-surface rule
+        needs none, as it cancels). Chosen on the 16 held-out generated people seen from the
+        front (ground-truth normals, ``ours`` Chamfer mean): 0.4261 / 0.4169 / 0.4157 / 0.4178
+        cm at 0 / 0.005 / 0.01 / 0.02, against 0.4164 without the layered pixels.
     fit_layered_tight : only where the clothing is tight: a pixel is layered only if it is at
         most this much farther (metres) from the outline of the person than from the outline of
         the body prior (bare or tight limbs; a skirt over two legs is not two limbs, its maps
@@ -127,6 +132,7 @@ class StitchParams:
     fit_layered_gap: float = 0.05
     fit_layered_rim: float = 0.03
     fit_layered_tight: float = 0.02
+    fit_layered_cloth: float = 0.01
     fit_rim_slope: float = 0.5
     discontinuity: Literal["jump", "weights", "both"] = "jump"
     jump: float = 10.0
@@ -270,7 +276,8 @@ def fit_regions(hf: np.ndarray, hb: np.ndarray, camera: Camera, params: StitchPa
                       gap_near=None if gap is None or not have else np.asarray(gap[0], np.float64),
                       gap_far=None if gap is None or not have else np.asarray(gap[1], np.float64),
                       layered_gap=params.fit_layered_gap,
-                      layered_rim=int(round(params.fit_layered_rim / pix)))
+                      layered_rim=int(round(params.fit_layered_rim / pix)),
+                      layered_cloth=params.fit_layered_cloth)
     hf2 = hf + np.where(rf.labels >= 0, fit.front[np.maximum(rf.labels, 0)], np.nan)
     hb2 = hb + np.where(rb.labels >= 0, fit.back[np.maximum(rb.labels, 0)], np.nan)
     comps = ([{"side": "front", "label": i, "pixels": int(n), "offset": float(o)}
