@@ -124,10 +124,10 @@ class CompleteParams:
     carve : carve the empty space the body prior shows between two limbs out of ``ours``,
         ``linear`` and ``direct`` (:mod:`stages.complete.carve`; needs the normals stage's
         prior_gap.exr, an orthographic camera). Off by default: on the 8 bundled people seen
-        from the side it takes ``ours`` from 1.978 to 1.443 cm Chamfer mean (``poisson`` 1.729)
-        and from the front from 0.232 to 0.225 (ground-truth normals), but the cut leaves
-        handles where it opens the strip in several places (genus up to 50 where the scans have
-        0) and up to 5 self-intersecting faces, which issue 14 forbids (README, "Seen from the side").
+        from the side it takes ``ours`` from 1.951 to 1.446 cm Chamfer mean (``poisson`` 1.740)
+        and from the front from 0.233 to 0.225 (ground-truth normals), but the cut leaves
+        handles where it opens the strip in several places (genus up to 51 where the scans have
+        0) and up to 8 self-intersecting faces, which issue 14 forbids (README, "Seen from the side").
     carve_margin : how far (metres) into the gap each limb's clothing may reach.
     self_intersections : count each variant's self-intersecting faces (pymeshlab) into complete.json.
     preview : write previews.
