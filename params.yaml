@@ -118,6 +118,7 @@ complete:
   untangle: true
   carve: false
   carve_margin: 0.015
+  carve_topology: keep
   self_intersections: true
   preview: true
 evaluate:

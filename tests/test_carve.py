@@ -86,43 +86,63 @@ def test_carve_pixels_cover_the_gap_reach_past_the_outline_and_spare_a_skirt():
     assert not G2.any()
 
 
-def test_stage_carves_the_slab_between_two_limbs(tmp_path):
-    """The stage with ``carve``: a closed slab spanning two limbs (what interpolate makes of them)
-    loses the space the body's gap shows; without the option it stays whole."""
-    n, s = 64, 0.01                                               # 1 cm pixels
+def _two_limb_folders(tmp_path, gap_x):
+    """interpolate / stitch / normals folders for a closed slab spanning two limbs (what
+    interpolate makes of them: 0.50 x 0.16 x 0.56 m, 1 cm pixels), the body's gap (z from
+    -0.12 to 0.12) over the pixels with x < ``gap_x``."""
+    n, s = 64, 0.01
     cam = Camera(width=n, height=n, pixel_size=s)
     slab = trimesh.creation.box((0.50, 0.16, 0.56)).subdivide().subdivide()   # z in [-0.28, 0.28]
     V, F = np.asarray(slab.vertices), np.asarray(slab.faces)
     flags = (np.abs(V[:, 2]) < 0.279).astype(np.uint8)            # the side walls: "interpolated"
     di, ds, dn = tmp_path / "interpolate", tmp_path / "stitch", tmp_path / "normals"
     for d in (di, ds, dn):
-        d.mkdir()
+        d.mkdir(exist_ok=True)
     write_ply(di / "interpolated.ply", V, F, vertex={"interpolated": flags, "side": np.where(flags > 0, 2, 0).astype(np.uint8)})
     write_json(di / "camera.json", cam.to_json())
     x, y = cam.pixel_xy()
     on = (np.abs(x) < 0.25) & (np.abs(y) < 0.08)
+    gap = on & (x < gap_x)
     write_exr(dn / "prior_front.exr", {"Z": np.where(on, 0.28, np.nan).astype(np.float32)})
     write_exr(dn / "prior_back.exr", {"Z": np.where(on, -0.28, np.nan).astype(np.float32)})
-    chans = {"near": np.where(on, 0.12, np.nan), "far": np.where(on, -0.12, np.nan)}
+    chans = {"near": np.where(gap, 0.12, np.nan), "far": np.where(gap, -0.12, np.nan)}
     for k in range(3):
         chans[f"near_{k}"] = chans["near"] if k == 0 else np.full((n, n), np.nan)
         chans[f"far_{k}"] = chans["far"] if k == 0 else np.full((n, n), np.nan)
     write_exr(dn / "prior_gap.exr", {c: a.astype(np.float32) for c, a in chans.items()})
     write_json(dn / "normals.json", {"source": "render"})
-    inputs = Inputs(Sample("t", "s"), {"interpolate": di, "stitch": ds, "normals": dn})
-    out = {}
-    for carve in (False, True):
-        o = tmp_path / f"out_{carve}"
-        o.mkdir()
-        run(inputs, CompleteParams(variants=("linear",), carve=carve, carve_margin=0.01, preview=False), o)
-        m = read_ply(o / "linear" / "complete.ply")
-        out[carve] = (m, read_json(o / "complete.json")["variants"]["linear"])
+    return Inputs(Sample("t", "s"), {"interpolate": di, "stitch": ds, "normals": dn})
+
+
+def _run_linear(inputs, out, **kw):
+    out.mkdir()
+    run(inputs, CompleteParams(variants=("linear",), carve_margin=0.01, preview=False, **kw), out)
+    return read_ply(out / "linear" / "complete.ply"), read_json(out / "complete.json")["variants"]["linear"]
+
+
+def test_stage_carves_the_slab_between_two_limbs(tmp_path):
+    """The stage with ``carve``: a closed slab spanning two limbs joined at one end (x > 0.15,
+    the torso) loses the space the body's gap shows; without the option it stays whole."""
+    inputs = _two_limb_folders(tmp_path, gap_x=0.15)
     whole = 0.50 * 0.16 * 0.56
-    assert _volume(out[False][0].V, out[False][0].F) == pytest.approx(whole, rel=1e-6)
-    assert "carve" not in out[False][1]
-    m, entry = out[True]
-    # the gap 0.12 - 0.01 .. -0.12 + 0.01 (0.22 deep) over the limbs' pixels, cut through the ends
+    m0, e0 = _run_linear(inputs, tmp_path / "plain")
+    assert _volume(m0.V, m0.F) == pytest.approx(whole, rel=1e-6) and "carve" not in e0
+    m, entry = _run_linear(inputs, tmp_path / "carved", carve=True)
+    # the gap 0.12 - 0.01 .. -0.12 + 0.01 (0.22 deep) over most of the limbs' 0.40 x 0.16
     assert entry["carve"]["carved"] and entry["surface"]["watertight"] and entry["surface"]["components"] == 1
     assert entry["surface"]["genus"] == 0 and entry["surface"]["self_intersecting_faces"] == 0
-    assert _volume(m.V, m.F) < whole - 0.8 * 0.22 * 0.15 * 0.48
+    assert _volume(m.V, m.F) < whole - 0.8 * 0.22 * 0.16 * 0.35
     assert np.asarray(m.vertex["interpolated"]).any()
+
+
+def test_stage_does_not_cut_a_limb_off(tmp_path):
+    """A gap over the whole slab would cut it in two (the limbs joined by nothing but the
+    strip): with carve_topology "keep" (default) the mesh stays uncarved and the log says why;
+    with "any" the cut is made and the larger piece kept."""
+    inputs = _two_limb_folders(tmp_path, gap_x=1.0)
+    m, entry = _run_linear(inputs, tmp_path / "keep", carve=True)
+    assert not entry["carve"]["carved"] and "cut a piece off" in entry["carve"]["reason"]
+    assert _volume(m.V, m.F) == pytest.approx(0.50 * 0.16 * 0.56, rel=1e-6)
+    m2, e2 = _run_linear(inputs, tmp_path / "any", carve=True, carve_topology="any")
+    assert e2["carve"]["carved"] and e2["carve"]["dropped_m3"] > 0.01
+    assert _volume(m2.V, m2.F) < 0.5 * 0.50 * 0.16 * 0.56

@@ -20,7 +20,9 @@ A pixel is carved (:func:`carve_pixels`) where the mesh's own front and back lie
 the body's (tight clothing: a skirt over two legs is not two limbs, the space inside it is the
 garment's), and ``C`` reaches ``ring`` metres beyond those
 pixels, outside the mask and into its outer ``band`` (where the strip is), never into the
-mask's inner pixels that are not carved (the torso the arm hangs from). Each gap along the ray
+mask's inner pixels that are not carved (the torso the arm hangs from), and keeps ``keep_off``
+away from them: a torn wall of the mesh runs between such a pixel and a carved one, and a slab
+whose side grazes it perforates it into handles. Each gap along the ray
 (an arm beside the torso seen from the side has two) is a slab of its own; their union is cut. Parts of ``C`` that cut
 nothing out of the mesh's outline leave a closed hollow, which is dropped with every other
 shell but the largest.
@@ -48,7 +50,7 @@ class Carved:
 def carve_pixels(mask: np.ndarray, zf: np.ndarray, zb: np.ndarray, gap_near: np.ndarray, gap_far: np.ndarray,
                  first: np.ndarray, last: np.ndarray, pixel: float, margin: float = 0.015,
                  min_width: float = 0.01, cloth: float = 0.03, tight: float = 0.02, ring: float = 0.064,
-                 band: float = 0.048, close: int = 2) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+                 band: float = 0.048, close: int = 2, keep_off: float = 0.012) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """The pixels of the slab ``C`` and its heights (orthographic camera-frame z).
 
     Parameters
@@ -69,6 +71,9 @@ def carve_pixels(mask: np.ndarray, zf: np.ndarray, zb: np.ndarray, gap_near: np.
     band : float                       the mask's outer band (metres) that the ring may enter
     close : int                        morphological closing of the carved pixels (iterations),
                                        so that no sliver of the strip is left between them
+    keep_off : float                   distance (metres) kept from the mask's inner pixels that
+                                       are not carved: on p01_dress seen from the side, genus
+                                       50 at 0, 5 at 0.012, 3 at 0.03 (Chamfer 0.81 / 0.92 / 0.93)
 
     Returns
     -------
@@ -95,6 +100,9 @@ def carve_pixels(mask: np.ndarray, zf: np.ndarray, zb: np.ndarray, gap_near: np.
     dist = ndi.distance_transform_edt(~R) * pixel
     outer = ndi.distance_transform_edt(mask) * pixel <= band
     G = R | ((dist <= ring) & (~mask | outer))
+    if keep_off > 0:        # away from the mask's inner pixels it does not carve (a tear wall there)
+        inner = mask & ~G & ~outer
+        G &= ndi.distance_transform_edt(~inner) * pixel > keep_off
     return G, np.where(G, top, np.nan), np.where(G, bottom, np.nan)
 
 
@@ -198,6 +206,8 @@ def carve_mesh(V: np.ndarray, F: np.ndarray, CV: np.ndarray, CF: np.ndarray) -> 
     kept = d == 0.0
     stats = {"slab_faces": int(len(CF)), "slab_volume_m3": float(C.volume()),
              "removed_m3": float(A.volume() - vol[best]), "shells": int(n_sh),
-             "dropped_shells": int(n_sh - 1), "genus": int(genus)}
+             "dropped_shells": int(n_sh - 1), "genus": int(genus),
+             # pieces of the body the cut cut off (hollows have negative volume)
+             "dropped_m3": float(np.clip(np.delete(vol, best), 0, None).sum()), "kept_m3": float(vol[best])}
     V2[kept] = np.asarray(V, np.float64)[j[kept]]     # the input's own float64 positions
     return Carved(V=V2, F=F2, source=np.where(kept, j, -1).astype(np.int64), stats=stats)

@@ -123,12 +123,16 @@ class CompleteParams:
         (:mod:`stages.complete.untangle`; what it did goes into complete.json).
     carve : carve the empty space the body prior shows between two limbs out of ``ours``,
         ``linear`` and ``direct`` (:mod:`stages.complete.carve`; needs the normals stage's
-        prior_gap.exr, an orthographic camera). Off by default: on the 8 bundled people seen
-        from the side it takes ``ours`` from 1.951 to 1.446 cm Chamfer mean (``poisson`` 1.740)
-        and from the front from 0.233 to 0.225 (ground-truth normals), but the cut leaves
-        handles where it opens the strip in several places (genus up to 51 where the scans have
-        0) and up to 8 self-intersecting faces, which issue 14 forbids (README, "Seen from the side").
+        prior_gap.exr, an orthographic camera), guarded by ``carve_topology``. Off by default:
+        on the 8 bundled people from the front it moves ``ours`` by less than the protocol's
+        noise (ground-truth normals 0.2331 -> 0.2307 cm Chamfer mean, the network's 0.6975 ->
+        0.6966; Normal +0.0001) for 1-2.4 s more per variant; seen from the side 1.951 -> 1.839
+        (``poisson`` 1.740), and 1.452 with ``carve_topology`` "any", whose meshes then have
+        genus 1-6 on 6 of the 8 and up to 8 self-intersecting faces (README, "Seen from the side").
     carve_margin : how far (metres) into the gap each limb's clothing may reach.
+    carve_topology : "keep": a cut that raises the genus, makes faces intersect or cuts a piece
+        off is tried once more, farther from the torn walls, and else not made; "any": the
+        first cut stays (its largest shell).
     self_intersections : count each variant's self-intersecting faces (pymeshlab) into complete.json.
     preview : write previews.
     """
@@ -151,6 +155,7 @@ class CompleteParams:
     untangle: bool = True
     carve: bool = False
     carve_margin: float = 0.015
+    carve_topology: Literal["keep", "any"] = "keep"
     self_intersections: bool = True
     preview: bool = True
 
@@ -360,9 +365,24 @@ def _carve_inputs(inputs: Inputs, camera_path: Path):
     return cam, near, far, first, last
 
 
+def _genus(V: np.ndarray, F: np.ndarray) -> int:
+    """Genus of a closed, connected triangle mesh from its Euler characteristic."""
+    return int(1 - (len(V) - len(F) // 2) // 2)
+
+
+# keep_off of the tries of carve_variant: the slab's distance from the mask's pixels it does not
+# carve (the torn walls there); a wider one cuts less and leaves fewer slivers of wall to pierce
+CARVE_TRIES = (0.012, 0.03)
+
+
 def carve_variant(var: Variant, carve_in, params: CompleteParams) -> tuple[Variant, dict]:
     """The variant with the body's gaps carved out (:mod:`.carve`) and what the cut did; the
-    carved vertices (new ones, of the cut) join the completed region."""
+    carved vertices (new ones, of the cut) join the completed region.
+
+    With ``params.carve_topology`` "keep" a cut that raises the genus, makes faces intersect or
+    cuts a piece of the body off is tried again farther from the torn walls
+    (:data:`CARVE_TRIES`), and the variant stays uncarved when every try does (the log says
+    so); "any" takes the first cut."""
     from pipeline.camera import Camera
     from stages.common.render import Renderer
 
@@ -372,21 +392,35 @@ def carve_variant(var: Variant, carve_in, params: CompleteParams) -> tuple[Varia
     cam, near, far, first, last = carve_in
     here = Camera(width=cam.width, height=cam.height, pixel_size=cam.pixel_size, center=cam.center)
     r = Renderer(var.V, var.F).render(here, smooth=False)
-    slabs, pixels = [], 0
-    for k in range(len(near)):                   # every gap along the ray, each its own slab
-        G, top, bottom = carve_pixels(r.mask, r.depth_front.astype(np.float64), r.depth_back.astype(np.float64),
-                                      near[k], far[k], first, last, cam.pixel_size, margin=params.carve_margin)
-        slabs.append(gap_slab(G, top, bottom, cam))
-        pixels += int(G.sum())
-    CV, CF = union(slabs)
-    if len(CF) == 0:
-        return var, {"carved": False, "pixels": pixels}
-    c = carve_mesh(var.V, var.F, CV, CF)
-    region = c.source < 0
-    if var.region is not None:
-        region |= np.where(c.source >= 0, var.region[np.maximum(c.source, 0)], False)
-    out = Variant(c.V, c.F, region, np.zeros(0, np.int64), var.seconds + time.perf_counter() - t0, var.untangled)
-    return out, {"carved": True, "pixels": pixels, **c.stats, "seconds": time.perf_counter() - t0}
+    zf, zb = r.depth_front.astype(np.float64), r.depth_back.astype(np.float64)
+    genus_in = _genus(var.V, var.F)
+    tries = []
+    for keep_off in CARVE_TRIES if params.carve_topology == "keep" else CARVE_TRIES[:1]:
+        slabs, pixels = [], 0
+        for k in range(len(near)):               # every gap along the ray, each its own slab
+            G, top, bottom = carve_pixels(r.mask, zf, zb, near[k], far[k], first, last, cam.pixel_size,
+                                          margin=params.carve_margin, keep_off=keep_off)
+            slabs.append(gap_slab(G, top, bottom, cam))
+            pixels += int(G.sum())
+        CV, CF = union(slabs)
+        if len(CF) == 0:
+            return var, {"carved": False, "pixels": pixels, "reason": "no gap to carve"}
+        c = carve_mesh(var.V, var.F, CV, CF)
+        near_cut = (c.source < 0)[c.F].any(axis=1)
+        si = int(self_intersections(c.V, c.F, near_cut).sum()) if near_cut.any() else 0
+        tries.append({"keep_off": keep_off, "genus": c.stats["genus"], "self_intersecting_faces": si,
+                      "dropped_m3": c.stats["dropped_m3"]})
+        whole = c.stats["dropped_m3"] <= 0.01 * c.stats["kept_m3"]       # nothing cut off
+        if params.carve_topology == "any" or (c.stats["genus"] <= genus_in and si == 0 and whole):
+            region = c.source < 0
+            if var.region is not None:
+                region |= np.where(c.source >= 0, var.region[np.maximum(c.source, 0)], False)
+            out = Variant(c.V, c.F, region, np.zeros(0, np.int64), var.seconds + time.perf_counter() - t0,
+                          var.untangled)
+            return out, {"carved": True, "pixels": pixels, **c.stats, "keep_off": keep_off, "tries": tries,
+                         "seconds": time.perf_counter() - t0}
+    return var, {"carved": False, "tries": tries, "genus_before": genus_in, "seconds": time.perf_counter() - t0,
+                 "reason": f"every cut raised the genus above {genus_in}, made faces intersect or cut a piece off"}
 
 
 def _preload(params: CompleteParams) -> tuple[str, ...]:
