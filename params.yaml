@@ -74,7 +74,7 @@ stitch:
   fitted_prior_depth: mean
   fit_layered_gap: 0.05
   fit_layered_rim: 0.03
-  fit_layered_tight: 0.02
+  fit_layered_tight: 0.04
   fit_layered_cloth: 0.01
   fit_rim_slope: 0.5
   discontinuity: jump

@@ -96,9 +96,10 @@ class StitchParams:
         follows the nearer part's depth and the back map's the farther one's, instead of both
         the mid-surface, and the contour there does not couple them (:mod:`.offsets`,
         "layered"). 0.05: a shorter gap may be filled by the two limbs' clothing (not swept);
-        on the 8 bundled people (with ``fit_layered_cloth`` 0.01) it took ``ours`` from 0.246 to
-        0.233 cm Chamfer mean with ground-truth normals (the network's: 0.700 to 0.698) and from
-        2.598 to 1.951 seen from the side (README, "Seen from the side").
+        on the 8 bundled people (with ``fit_layered_cloth`` 0.01 and ``fit_layered_tight`` 0.04)
+        it took ``ours`` from 0.246 to 0.233 cm Chamfer mean with ground-truth normals (the
+        network's: 0.700 to 0.698) and from 2.598 to 1.684 seen from the side (README, "Seen
+        from the side").
     fit_layered_rim : contour pixels within this distance (metres) of such a pixel are not
         coupled (the clothed outline lies outside the body's).
     fit_layered_cloth : on those pixels the front map lies this far (metres) in front of the
@@ -109,7 +110,10 @@ class StitchParams:
     fit_layered_tight : only where the clothing is tight: a pixel is layered only if it is at
         most this much farther (metres) from the outline of the person than from the outline of
         the body prior (bare or tight limbs; a skirt over two legs is not two limbs, its maps
-        are the garment's).
+        are the garment's). Chosen on the 16 held-out generated people seen from the side
+        (ground-truth normals, ``ours`` Chamfer mean): 2.074 / 1.910 / 1.957 / 2.103 cm at 0.02 /
+        0.04 / 0.06 / 0.1, 2.183 without the test (2.600 without layered pixels); from the
+        front 0.4157 at 0.02 and 0.04, 0.4160 without.
     fit_rim_slope : a contour pixel couples front and back only where one of the surfaces falls
         towards it faster than this (pixels per pixel): a rim; where both still face the camera
         it is a wall (a sole, a hem seen edge-on), where front and back do not meet.
@@ -131,7 +135,7 @@ class StitchParams:
     fitted_prior_depth: Literal["none", "box", "mean", "prior"] = "mean"
     fit_layered_gap: float = 0.05
     fit_layered_rim: float = 0.03
-    fit_layered_tight: float = 0.02
+    fit_layered_tight: float = 0.04
     fit_layered_cloth: float = 0.01
     fit_rim_slope: float = 0.5
     discontinuity: Literal["jump", "weights", "both"] = "jump"
