@@ -123,12 +123,13 @@ class CompleteParams:
         (:mod:`stages.complete.untangle`; what it did goes into complete.json).
     carve : carve the empty space the body prior shows between two limbs out of ``ours``,
         ``linear`` and ``direct`` (:mod:`stages.complete.carve`; needs the normals stage's
-        prior_gap.exr, an orthographic camera), guarded by ``carve_topology``. Off by default:
-        on the 8 bundled people from the front it moves ``ours`` by less than the protocol's
-        noise (ground-truth normals 0.2331 -> 0.2307 cm Chamfer mean, the network's 0.6975 ->
-        0.6966; Normal +0.0001) for 1-2.4 s more per variant; seen from the side 1.951 -> 1.839
-        (``poisson`` 1.740), and 1.452 with ``carve_topology`` "any", whose meshes then have
-        genus 1-6 on 6 of the 8 and up to 8 self-intersecting faces (README, "Seen from the side").
+        prior_gap.exr, an orthographic camera), guarded by ``carve_topology``. Seen from the
+        side it takes ``ours`` on the 8 bundled people from 1.684 to 1.445 cm Chamfer mean
+        (``poisson`` 1.485), every mesh genus 0 and free of self-intersections. Off by default:
+        from the front it moves the means by less than the protocol's noise (ground-truth
+        normals 0.2331 -> 0.2307, the network's 0.6975 -> 0.6966) for 1-2.4 s more per carved
+        variant, which the one-person time of issue 15 (8.9 s of 10) cannot take (README,
+        "Seen from the side").
     carve_margin : how far (metres) into the gap each limb's clothing may reach.
     carve_topology : "keep": a cut that raises the genus, makes faces intersect or cuts a piece
         off is tried once more, farther from the torn walls, and else not made; "any": the
