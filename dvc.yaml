@@ -142,6 +142,7 @@ stages:
     - stages/__init__.py
     - stages/common/__init__.py
     - stages/common/keysets.py
+    - stages/common/layers.py
     - stages/common/meshcheck.py
     - stages/common/native.py
     - stages/common/preview.py
@@ -203,6 +204,7 @@ stages:
     - stages/common/__init__.py
     - stages/common/intersect.py
     - stages/common/keysets.py
+    - stages/common/layers.py
     - stages/common/meshcheck.py
     - stages/common/native.py
     - stages/common/preview.py

@@ -14,12 +14,14 @@ nearer), perspective ones the distance along the optical axis (smaller = nearer)
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from pipeline.camera import Camera
 
-from .render import Renderer
+if TYPE_CHECKING:                   # only a type here: stitch imports this module, not the renderer
+    from .render import Renderer
 
 
 @dataclass(frozen=True)
@@ -73,7 +75,8 @@ def ray_layers(renderer: Renderer, camera: Camera, max_layers: int = 8) -> Layer
 
 
 def largest_gap(layers: Layers, camera: Camera) -> tuple[np.ndarray, np.ndarray]:
-    """Per pixel the longest empty stretch of the ray between two stretches inside the mesh.
+    """Per pixel the longest empty stretch of the ray between two stretches inside the mesh
+    (the longest of :func:`gaps_in_order`; the nearest of equally long ones).
 
     Inside is counted by winding (entries minus exits along the ray), so a body whose limbs
     overlap a little (a self-intersecting prior) still counts as one stretch there.
@@ -84,19 +87,22 @@ def largest_gap(layers: Layers, camera: Camera) -> tuple[np.ndarray, np.ndarray]
         Depth where the gap begins (the nearer limb's exit) and ends (the farther limb's
         entry), camera conventions; NaN where the ray has no gap.
     """
-    z, e = layers.depth, layers.entering.astype(np.int64)
-    L, H, W = z.shape
+    near, far = gaps_in_order(layers, camera, max(len(layers.depth) // 2, 1))   # L hits: < L / 2 gaps
     sign = 1.0 if camera.projection == "orthographic" else -1.0   # nearer = larger z / smaller distance
-    near = np.full((H, W), np.nan)
-    far = np.full((H, W), np.nan)
-    best = np.zeros((H, W))
-    inside = np.zeros((H, W), np.int64)
-    for k in range(L - 1):
-        inside = inside + e[k]
-        length = sign * (z[k] - z[k + 1])
-        ok = (inside == 0) & (e[k] == -1) & (e[k + 1] == 1) & np.isfinite(length) & (length > best)
-        near[ok], far[ok], best[ok] = z[k][ok], z[k + 1][ok], length[ok]
-    return near, far
+    length = np.where(np.isfinite(near), sign * (near - far), -np.inf)
+    k = np.argmax(length, axis=0)[None]
+    some = np.take_along_axis(length, k, 0)[0] > 0
+    return (np.where(some, np.take_along_axis(near, k, 0)[0], np.nan),
+            np.where(some, np.take_along_axis(far, k, 0)[0], np.nan))
+
+
+def tight_pixels(mask: np.ndarray, body_mask: np.ndarray, pixel: float, tight: float) -> np.ndarray:
+    """(H, W) bool: pixels no more than ``tight`` (metres) deeper inside the person's silhouette
+    ``mask`` than inside the body prior's ``body_mask``: bare or tightly clothed limbs, where the
+    maps follow the body's parts (a skirt over two legs is one garment, its pixels are not tight)."""
+    from scipy import ndimage as ndi
+
+    return (ndi.distance_transform_edt(mask) - ndi.distance_transform_edt(body_mask)) * pixel <= tight
 
 
 def gaps_in_order(layers: Layers, camera: Camera, count: int = 3) -> tuple[np.ndarray, np.ndarray]:

@@ -82,12 +82,14 @@ def carve_pixels(mask: np.ndarray, zf: np.ndarray, zb: np.ndarray, gap_near: np.
     """
     from scipy import ndimage as ndi
 
+    from stages.common.layers import tight_pixels
+
     top = gap_near - margin
     bottom = gap_far + margin
     with np.errstate(invalid="ignore"):
         R = mask & np.isfinite(top) & np.isfinite(bottom) & (top - bottom >= min_width)
         R &= (zf - first <= cloth) & (last - zb <= cloth)
-    R &= (ndi.distance_transform_edt(mask) - ndi.distance_transform_edt(np.isfinite(first))) * pixel <= tight
+    R &= tight_pixels(mask, np.isfinite(first), pixel, tight)
     R0 = ndi.binary_opening(R, iterations=1)          # single pixels carve nothing useful
     if not R0.any():
         nan = np.full(mask.shape, np.nan)
@@ -177,9 +179,9 @@ def carve_mesh(V: np.ndarray, F: np.ndarray, CV: np.ndarray, CF: np.ndarray) -> 
     positions; those matching an input vertex exactly get its float64 position back):
     ``source`` names them.
     """
-    from scipy.sparse import coo_matrix
-    from scipy.sparse.csgraph import connected_components
     from scipy.spatial import cKDTree
+
+    from stages.interpolate.quality import component_labels, surface_report
 
     A = _manifold(V, F, "mesh")
     C = _manifold(CV, CF, "gap slab")
@@ -190,23 +192,23 @@ def carve_mesh(V: np.ndarray, F: np.ndarray, CV: np.ndarray, CF: np.ndarray) -> 
         raise ValueError("carving left nothing of the mesh")
     # shells: connected pieces of the surface; a hollow (a part of C that cut nothing out of
     # the outline) is a shell of negative volume; only the largest shell is kept
-    k = len(F2)
-    g = coo_matrix((np.ones(3 * k), (np.repeat(np.arange(k), 3), F2.ravel())), shape=(k, len(V2))).tocsr()
-    n_sh, lab = connected_components(g @ g.T, directed=False)
+    n_lab, vlab = component_labels(F2, len(V2))
+    lab = vlab[F2[:, 0]]
+    shells = int(len(np.unique(lab)))
     a_, b_, c_ = V2[F2[:, 0]], V2[F2[:, 1]], V2[F2[:, 2]]
-    vol = np.bincount(lab, np.einsum("ij,ij->i", a_, np.cross(b_, c_)) / 6.0, n_sh)
+    vol = np.bincount(lab, np.einsum("ij,ij->i", a_, np.cross(b_, c_)) / 6.0, n_lab)
     best = int(np.argmax(vol))
     F2 = F2[lab == best]
     used = np.unique(F2)
     remap = -np.ones(len(V2), np.int64)
     remap[used] = np.arange(len(used))
     V2, F2 = V2[used], remap[F2]
-    genus = 1 - (len(V2) - 3 * len(F2) // 2 + len(F2)) // 2
+    genus = surface_report(V2, F2, intersections=False)["genus"]
     d, j = cKDTree(np.asarray(V, np.float32).astype(np.float64)).query(V2)
     kept = d == 0.0
     stats = {"slab_faces": int(len(CF)), "slab_volume_m3": float(C.volume()),
-             "removed_m3": float(A.volume() - vol[best]), "shells": int(n_sh),
-             "dropped_shells": int(n_sh - 1), "genus": int(genus),
+             "removed_m3": float(A.volume() - vol[best]), "shells": shells,
+             "dropped_shells": shells - 1, "genus": int(genus),
              # pieces of the body the cut cut off (hollows have negative volume)
              "dropped_m3": float(np.clip(np.delete(vol, best), 0, None).sum()), "kept_m3": float(vol[best])}
     V2[kept] = np.asarray(V, np.float64)[j[kept]]     # the input's own float64 positions

@@ -366,11 +366,6 @@ def _carve_inputs(inputs: Inputs, camera_path: Path):
     return cam, near, far, first, last
 
 
-def _genus(V: np.ndarray, F: np.ndarray) -> int:
-    """Genus of a closed, connected triangle mesh from its Euler characteristic."""
-    return int(1 - (len(V) - len(F) // 2) // 2)
-
-
 # keep_off of the tries of carve_variant: the slab's distance from the mask's pixels it does not
 # carve (the torn walls there); a wider one cuts less and leaves fewer slivers of wall to pierce
 CARVE_TRIES = (0.012, 0.03)
@@ -394,7 +389,7 @@ def carve_variant(var: Variant, carve_in, params: CompleteParams) -> tuple[Varia
     here = Camera(width=cam.width, height=cam.height, pixel_size=cam.pixel_size, center=cam.center)
     r = Renderer(var.V, var.F).render(here, smooth=False)
     zf, zb = r.depth_front.astype(np.float64), r.depth_back.astype(np.float64)
-    genus_in = _genus(var.V, var.F)
+    genus_in = surface_report(var.V, var.F, intersections=False)["genus"]
     tries = []
     for keep_off in CARVE_TRIES if params.carve_topology == "keep" else CARVE_TRIES[:1]:
         slabs, pixels = [], 0

@@ -27,6 +27,7 @@ from pipeline.camera import Camera
 from pipeline.errors import InputError
 from pipeline.io import read_exr, read_exr_channel, write_json, write_ply, write_png
 from pipeline.stage import Inputs, stage
+from stages.common.layers import tight_pixels
 from stages.common.provenance import read_provenance
 
 from .align import align_back, back_in_front, rim_samples
@@ -246,9 +247,7 @@ def tight_gap(gap, mask: np.ndarray, body_mask: np.ndarray, pixel: float, tight:
     """``gap`` (near, far) with NaN where the clothing is not tight: where a pixel lies more than
     ``tight`` (metres) farther inside the person's silhouette ``mask`` than inside the body's
     ``body_mask`` (``stitch.fit_layered_tight``)."""
-    from scipy import ndimage as ndi
-
-    loose = (ndi.distance_transform_edt(mask) - ndi.distance_transform_edt(body_mask)) * pixel > tight
+    loose = ~tight_pixels(mask, body_mask, pixel, tight)
     return tuple(np.where(loose, np.nan, np.asarray(g, np.float64)) for g in gap)
 
 
