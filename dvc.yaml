@@ -218,6 +218,7 @@ stages:
     - stages/complete/laplacian.py
     - stages/complete/lu_solve.c
     - stages/complete/poisson.py
+    - stages/complete/silhouette.py
     - stages/complete/stage.py
     - stages/complete/synthetic.py
     - stages/complete/untangle.py

@@ -116,6 +116,8 @@ complete:
   poisson_scale: 1.5
   edit_tears: false
   untangle: true
+  silhouette_clamp: true
+  silhouette_margin: 0.0
   carve: false
   carve_margin: 0.015
   carve_topology: keep
