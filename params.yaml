@@ -75,6 +75,7 @@ stitch:
   fit_layered_gap: 0.05
   fit_layered_rim: 0.03
   fit_layered_tight: 0.04
+  fitted_layered: false
   fit_layered_cloth: 0.01
   fit_rim_slope: 0.5
   discontinuity: jump

@@ -331,8 +331,20 @@ def test_stage_run_reads_the_prior_gap_and_names_a_bad_one(tmp_path):
     out = tmp_path / "gap"
     out.mkdir()
     run(Inputs(Sample("t", "s"), {"depth": d, "normals": n}), params, out)
-    terms = read_json(out / "stitch.json")["anchor"]["terms"]
-    assert terms["layered"]["count"] == 2 * int(core.sum())
+    anchor = read_json(out / "stitch.json")["anchor"]
+    assert anchor["terms"]["layered"]["count"] == 2 * int(core.sum())
+    assert anchor["layered_from"] == "the body prior's gaps"
+    # a body fitted to the photo: its gaps are the fit's guess, not used unless fitted_layered
+    write_json(n / "normals.json", {"source": "network", "prior_source": "fitted"})
+    for fitted_layered in (False, True):
+        out = tmp_path / f"fitted_{fitted_layered}"
+        out.mkdir()
+        run(Inputs(Sample("t", "s"), {"depth": d, "normals": n}),
+            StitchParams(preview=False, fit_layered_gap=5.0, fit_layered_tight=1e9, fitted_layered=fitted_layered), out)
+        anchor = read_json(out / "stitch.json")["anchor"]
+        assert ("layered" in anchor["terms"]) == fitted_layered and anchor["prior"] is True
+        assert anchor["layered_from"].startswith("not used") != fitted_layered
+    write_json(n / "normals.json", {"source": "render"})
     write_exr(n / "prior_gap.exr", {"Z": np.zeros((80, 80), np.float32)})
     out = tmp_path / "bad"
     out.mkdir()

@@ -115,6 +115,12 @@ class StitchParams:
         (ground-truth normals, ``ours`` Chamfer mean): 2.074 / 1.910 / 1.957 / 2.103 cm at 0.02 /
         0.04 / 0.06 / 0.1, 2.183 without the test (2.600 without layered pixels); from the
         front 0.4157 at 0.02 and 0.04, 0.4160 without.
+    fitted_layered : also take layered pixels from a body fitted to the photo (off: only a given
+        body's gaps count). A fitted body's depth layout is the fit's guess (a walker's fitted
+        stride is a quarter as deep as the truth), and the legs' regions followed it: off took
+        the bundled people's photo-alone run from 2.642 to 2.620 cm Chamfer mean, with
+        ground-truth normals and the fitted bodies from 1.477 to 1.292, and left the 16 held-out
+        generated people's photo-alone run where it was (2.212 / 2.210).
     fit_rim_slope : a contour pixel couples front and back only where one of the surfaces falls
         towards it faster than this (pixels per pixel): a rim; where both still face the camera
         it is a wall (a sole, a hem seen edge-on), where front and back do not meet.
@@ -137,6 +143,7 @@ class StitchParams:
     fit_layered_gap: float = 0.05
     fit_layered_rim: float = 0.03
     fit_layered_tight: float = 0.04
+    fitted_layered: bool = False
     fit_layered_cloth: float = 0.01
     fit_rim_slope: float = 0.5
     discontinuity: Literal["jump", "weights", "both"] = "jump"
@@ -317,7 +324,7 @@ def stitch(height_front: np.ndarray, height_back: np.ndarray, camera: Camera, pa
         (:func:`anchor_to_body`).
     prior_gap : (near, far) pair of (H, W) float or None
         Heights where the prior's largest gap along each ray begins and ends (NaN: none), for
-        ``params.fit_layered_gap``.
+        ``params.fit_layered_gap``; not used for a fitted prior unless ``params.fitted_layered``.
     prior_fitted : the prior is a body fitted to the photo (``params.fitted_prior_depth``; with
         "none" it is not used here, and the offsets are fitted as without a prior)
 
@@ -339,7 +346,10 @@ def stitch(height_front: np.ndarray, height_back: np.ndarray, camera: Camera, pa
         hf, hb2, labels, anchor, comps = fit_regions(
             hf, hb, camera, params, prior_front, prior_back,
             prior_share=FITTED_PRIOR_SHARE[params.fitted_prior_depth] if prior_fitted else 1.0,
-            gap=None if dropped else prior_gap)
+            gap=None if dropped or (prior_fitted and not params.fitted_layered) else prior_gap)
+        if prior_gap is not None and not dropped:
+            anchor["layered_from"] = "not used: the prior is fitted (stitch.fitted_layered)" \
+                if prior_fitted and not params.fitted_layered else "the body prior's gaps"
         bad = back_in_front(hf, hb2)
         hb2 = np.where(bad, np.nan, hb2)
         offs = [0.0]
