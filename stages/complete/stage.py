@@ -6,7 +6,8 @@
         |-- L, M (cotangent, eqs. 4-5)  --  k-band reconstruction X_k (eq. 6, exact | fast)
         |       |-- ours    : delta_p <- (L X_k)_p, anchors = not p, least squares (eq. 7), bulge fix
         |       '-- direct  : x_p <- X_k[p]                       (paper Fig. 8a-b)
-        |           (both then untangled: points of p on a self-intersecting face blended back
+        |           (both then kept inside the person's outline, :mod:`.silhouette`, and
+        |            untangled: points of p on a self-intersecting face blended back
         |            towards M_L until none is left, :mod:`.untangle`; p = the strip and the filled
         |            points, the torn walls stay as interpolated unless ``edit_tears``)
         |-- linear  : the interpolated mesh as it is
