@@ -63,9 +63,7 @@ def mediapipe_landmarks(image: np.ndarray):
 def truth_landmarks(model, Vb_cam: np.ndarray, cam: Camera):
     """Keypoints from the true body through the compact model's regressor (the fallback)."""
     kp3 = model.regressor @ Vb_cam
-    s = cam.pixel_size
-    uv = np.stack([(kp3[:, 0] - cam.center[0]) / s + (cam.width - 1) / 2,
-                   -(kp3[:, 1] - cam.center[1]) / s + (cam.height - 1) / 2], 1)
+    uv = cam.project(kp3)[0]
     hip = 0.5 * (kp3[23] + kp3[24])
     return uv, model.kp_valid.astype(float), (kp3 - hip) * np.array([1.0, -1.0, -1.0])
 

@@ -41,13 +41,6 @@ def render_person(V, F, colors, resolution: int = 512):
     return cam, shade(r), r.mask
 
 
-def project(cam, P: np.ndarray) -> np.ndarray:
-    """(k, 3) camera-frame points -> (k, 2) pixel (u, v) of an orthographic camera."""
-    s = cam.pixel_size
-    return np.stack([(P[:, 0] - cam.center[0]) / s + (cam.width - 1) / 2,
-                     -(P[:, 1] - cam.center[1]) / s + (cam.height - 1) / 2], 1)
-
-
 def one(path: str, out_path: str, model) -> bool:
     """Render, detect and write one person's record; True when mediapipe found the person."""
     from stages.body.detect import detect_person
@@ -66,7 +59,7 @@ def one(path: str, out_path: str, model) -> bool:
            "keypoints": nan if det is None else det.keypoints,
            "visibility": np.zeros(33) if det is None else det.visibility,
            "world": np.full((33, 3), np.nan) if det is None or det.world is None else det.world,
-           "true_uv": project(cam, true_kp), "true_kp": true_kp,
+           "true_uv": cam.project(true_kp)[0], "true_kp": true_kp,
            "mask_bits": np.packbits(mask.ravel()), "shape": np.array(mask.shape),
            "pixel_size": np.float64(cam.pixel_size), "center": np.asarray(cam.center[:2], np.float64)}
     tmp = out_path + ".tmp.npz"

@@ -113,6 +113,30 @@ class Camera:
         d = np.stack([(u - K[0, 2]) / K[0, 0], -(v - K[1, 2]) / K[1, 1], -np.ones_like(u)], axis=-1).reshape(-1, 3)
         return np.zeros_like(d), d / np.linalg.norm(d, axis=1, keepdims=True)
 
+    def project(self, P: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(n, 3) camera-frame points -> their pixels (n, 2) as (u, v) and depths (n,) (the
+        conventions above: orthographic z, perspective the distance along the optical axis)."""
+        P = np.asarray(P, np.float64)
+        if self.projection == "orthographic":
+            s = self.pixel_size
+            return np.stack([(P[:, 0] - self.center[0]) / s + (self.width - 1) / 2,
+                             (self.center[1] - P[:, 1]) / s + (self.height - 1) / 2], axis=1), P[:, 2].copy()
+        K = self.Kmat
+        d = -P[:, 2]
+        return np.stack([K[0, 0] * P[:, 0] / d + K[0, 2], -K[1, 1] * P[:, 1] / d + K[1, 2]], axis=1), d
+
+    def unproject(self, uv: np.ndarray, depth: np.ndarray) -> np.ndarray:
+        """(n, 2) pixels (u, v) at depths (n,) -> (n, 3) camera-frame points (the inverse of
+        :meth:`project`; :meth:`backproject` for a whole map)."""
+        uv, depth = np.asarray(uv, np.float64), np.asarray(depth, np.float64)
+        if self.projection == "orthographic":
+            s = self.pixel_size
+            return np.stack([self.center[0] + (uv[:, 0] - (self.width - 1) / 2) * s,
+                             self.center[1] - (uv[:, 1] - (self.height - 1) / 2) * s, depth], axis=1)
+        K = self.Kmat
+        return np.stack([depth * (uv[:, 0] - K[0, 2]) / K[0, 0], -depth * (uv[:, 1] - K[1, 2]) / K[1, 1], -depth],
+                        axis=1)
+
     def backproject(self, depth: np.ndarray) -> np.ndarray:
         """(H, W) depth map (conventions above) -> (H, W, 3) camera-frame points (NaN where depth is)."""
         depth = np.asarray(depth, np.float64)

@@ -10,9 +10,30 @@ import pytest
 from pipeline.camera import Camera
 from pipeline.io import read_ply, write_json, write_png, write_ply
 from pipeline.stage import Inputs, Sample
-from stages.complete.silhouette import PAD, _pixels, clamp_to_silhouette, signed_distance
+from stages.complete.silhouette import PAD, clamp_to_silhouette, signed_distance
 from stages.complete.stage import CompleteParams, complete_variants, run
 from stages.complete.synthetic import band_sphere
+
+
+def _pixels(cam, P):
+    return cam.project(P)[0]
+
+
+def test_camera_project_and_unproject_are_inverse_and_match_the_rays():
+    ortho = Camera(width=40, height=30, pixel_size=0.01, center=(0.1, -0.2))
+    persp = Camera(width=64, height=48, projection="perspective",
+                   K=((90.0, 0.0, 30.0), (0.0, 95.0, 25.0), (0.0, 0.0, 1.0)))
+    rng = np.random.default_rng(1)
+    for cam in (ortho, persp):
+        P = rng.normal(0, 0.2, (50, 3)) + (0.0, 0.0, -2.0)
+        uv, depth = cam.project(P)
+        assert np.allclose(cam.unproject(uv, depth), P)
+        # a pixel centre projects to itself: the backprojected map at every pixel
+        D = np.full((cam.height, cam.width), 1.5)
+        Q = cam.backproject(D).reshape(-1, 3)
+        v, u = np.mgrid[0:cam.height, 0:cam.width]
+        got, dq = cam.project(Q)
+        assert np.allclose(got, np.stack([u.ravel(), v.ravel()], 1)) and np.allclose(dq, 1.5)
 
 
 def _signed_distance_reference(mask):

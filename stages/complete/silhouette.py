@@ -75,32 +75,6 @@ def signed_distance(mask: np.ndarray) -> SignedDistance:
     return SignedDistance(sd, gv, gu)
 
 
-def _pixels(camera: Camera, P: np.ndarray) -> np.ndarray:
-    """(n, 2) pixel coordinates (u, v) of camera-frame points (n, 3)."""
-    if camera.projection == "orthographic":
-        s = camera.pixel_size
-        return np.stack([(P[:, 0] - camera.center[0]) / s + (camera.width - 1) / 2,
-                         (camera.center[1] - P[:, 1]) / s + (camera.height - 1) / 2], axis=1)
-    K = camera.Kmat
-    d = -P[:, 2]                                    # distance along the optical axis
-    return np.stack([K[0, 0] * P[:, 0] / d + K[0, 2], -K[1, 1] * P[:, 1] / d + K[1, 2]], axis=1)
-
-
-def _points(camera: Camera, uv: np.ndarray, P: np.ndarray) -> np.ndarray:
-    """Camera-frame points at pixels (n, 2) (u, v), each at the depth of the matching point of P."""
-    Q = np.array(P, np.float64)
-    if camera.projection == "orthographic":
-        s = camera.pixel_size
-        Q[:, 0] = camera.center[0] + (uv[:, 0] - (camera.width - 1) / 2) * s
-        Q[:, 1] = camera.center[1] - (uv[:, 1] - (camera.height - 1) / 2) * s
-        return Q
-    K = camera.Kmat
-    d = -P[:, 2]
-    Q[:, 0] = d * (uv[:, 0] - K[0, 2]) / K[0, 0]
-    Q[:, 1] = -d * (uv[:, 1] - K[1, 2]) / K[1, 1]
-    return Q
-
-
 @dataclass(frozen=True)
 class Clamp:
     """The result of :func:`clamp_to_silhouette`.
@@ -166,13 +140,13 @@ def clamp_to_silhouette(V: np.ndarray, region: np.ndarray, mask: np.ndarray, cam
     sdf = signed_distance(mask) if sdf is None else sdf
     out = P.copy()
     idx = np.nonzero(reg)[0]
-    d, g = sdf.sample(_pixels(camera, out[idx]))
+    d, g = sdf.sample(camera.project(out[idx])[0])
     far = d > margin
     excess = float(np.max(d - margin, initial=0.0))
     live, d, g = idx[far], d[far], g[far]
     moved = np.zeros(len(P), bool)
     if len(live):
-        uv = _pixels(camera, out[live])
+        uv, depth = camera.project(out[live])
         t0 = d - margin
         # where the distance runs with slope 1 (a straight stretch of outline) the step by the
         # excess lands on the margin exactly; elsewhere bisect within one pixel more than it
@@ -188,8 +162,8 @@ def clamp_to_silhouette(V: np.ndarray, region: np.ndarray, mask: np.ndarray, cam
             dm, _ = sdf.sample(uv - mid[:, None] * g)
             lo, hi = np.where(dm > margin, mid, lo), np.where(dm > margin, hi, mid)
         hi = np.where(exact, t0, hi)
-        live, uv, g, hi = live[ok], uv[ok], g[ok], hi[ok]
-        out[live] = _points(camera, uv - hi[:, None] * g, out[live])
+        live, uv, depth, g, hi = live[ok], uv[ok], depth[ok], g[ok], hi[ok]
+        out[live] = camera.unproject(uv - hi[:, None] * g, depth)
         moved[live] = True
-    d, _ = sdf.sample(_pixels(camera, out[idx]))
+    d, _ = sdf.sample(camera.project(out[idx])[0])
     return Clamp(out, moved, int(far.sum()), int((d > margin + 1e-6).sum()), excess)
