@@ -90,6 +90,7 @@ stages:
     - stages/normals/train.py
     - stages/normals/weights/README.md
     - stages/normals/weights/normals_512.pt
+    - stages/normals/weights/normals_512_fitted.pt
     - dvc/prepare.json
     - dvc/body.json
     params:

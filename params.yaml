@@ -38,6 +38,7 @@ normals:
   source: network
   resolution: 512
   checkpoint: ''
+  fitted_checkpoint: ''
   network_size: 0
   smooth_normals: true
   mirror: true

@@ -2,8 +2,10 @@
 from __future__ import annotations
 
 import json
+import shutil
 import sys
 import types
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -259,6 +261,57 @@ def test_normals_files_needs_maps(mesh_prep, tmp_path):
 
 
 # --------------------------------------------------------------------------- network
+def _fake_infer(predict_normals):
+    """stages.normals.infer with the network replaced (the checkpoint choice kept)."""
+    from stages.normals import infer
+
+    fake = types.ModuleType("stages.normals.infer")
+    fake.predict_normals = predict_normals
+    fake.checkpoint_for = infer.checkpoint_for
+    fake.checkpoint_info = lambda ck, expect_size=0: {"checkpoint": Path(ck).name, "checkpoint_sha256": "0" * 64,
+                                                      "network_size": 32, "checkpoint_step": 1}
+    return fake
+
+
+def test_checkpoint_for_a_fitted_body():
+    from stages.normals.infer import DEFAULT_CHECKPOINT, FITTED_CHECKPOINT, checkpoint_for
+
+    assert FITTED_CHECKPOINT.is_file() and DEFAULT_CHECKPOINT.is_file()      # both ship
+    assert checkpoint_for("", "", "given") == ""
+    assert checkpoint_for("", "", "fitted") == str(FITTED_CHECKPOINT)
+    assert checkpoint_for(str(DEFAULT_CHECKPOINT), "", "fitted") == str(FITTED_CHECKPOINT)
+    assert checkpoint_for("mine.pt", "", "fitted") == "mine.pt"             # one's own network throughout
+    assert checkpoint_for("mine.pt", "fit.pt", "fitted") == "fit.pt"
+    assert checkpoint_for("mine.pt", "fit.pt", "given") == "mine.pt"
+    assert checkpoint_for("", "same", "fitted") == ""
+
+
+def test_normals_network_takes_the_fitted_checkpoint_for_a_fitted_body(mesh_prep, tmp_path, monkeypatch):
+    _, prep, _, _ = mesh_prep
+    from stages.normals.infer import FITTED_CHECKPOINT
+
+    seen = []
+
+    def predict_normals(image, mask, body_front, body_back, checkpoint, expect_size=0, mirror=False):
+        seen.append(checkpoint)
+        return body_front, body_back
+
+    monkeypatch.setitem(sys.modules, "stages.normals.infer", _fake_infer(predict_normals))
+    body = tmp_path / "body"
+    body.mkdir()
+    shutil.copyfile(prep / "body.ply", body / "body.ply")
+    write_json(body / "body.json", {"source": "fitted", "mask": "given"})
+    for kw, want in (({}, str(FITTED_CHECKPOINT)), ({"fitted_checkpoint": "same"}, ""),
+                     ({"checkpoint": "w.pt"}, "w.pt")):
+        out = tmp_path / f"n{len(seen)}"
+        out.mkdir()
+        run_normals(Inputs(Sample("t", "s"), {"prepare": prep, "body": body}),
+                    NormalsParams(source="network", resolution=32, **kw), out)
+        prov = read_json(out / "normals.json")
+        assert seen[-1] == want and prov["prior_source"] == "fitted"
+        assert prov["checkpoint"] == (Path(want).name if want else "")
+
+
 def test_normals_network_gets_body_normals(mesh_prep, tmp_path, monkeypatch):
     _, prep, _, _ = mesh_prep
     seen = {}
@@ -267,11 +320,7 @@ def test_normals_network_gets_body_normals(mesh_prep, tmp_path, monkeypatch):
         seen.update(image=image, mask=mask, bf=body_front, bb=body_back, ck=checkpoint, mirror=mirror)
         return body_front * 2.0, body_back  # not unit: the stage renormalises
 
-    fake = types.ModuleType("stages.normals.infer")
-    fake.predict_normals = predict_normals
-    fake.checkpoint_info = lambda ck, expect_size=0: {"checkpoint": ck, "checkpoint_sha256": "0" * 64,
-                                                      "network_size": 32, "checkpoint_step": 1}
-    monkeypatch.setitem(sys.modules, "stages.normals.infer", fake)
+    monkeypatch.setitem(sys.modules, "stages.normals.infer", _fake_infer(predict_normals))
     out = _normals(prep, tmp_path / "n", source="network", resolution=48, checkpoint="w.pt")
     prov = read_json(out / "normals.json")
     assert prov["source"] == "network" and prov["checkpoint"] == "w.pt" and "w.pt 000000000000" in prov["label"]

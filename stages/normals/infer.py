@@ -26,6 +26,9 @@ import numpy as np
 
 WEIGHTS_DIR = Path(__file__).parent / "weights"
 DEFAULT_CHECKPOINT = WEIGHTS_DIR / "normals_512.pt"
+# the same network fine-tuned with bodies fitted to photos as its prior input (its card:
+# weights/README.md); the stage takes it for a sample whose body the body stage fitted
+FITTED_CHECKPOINT = WEIGHTS_DIR / "normals_512_fitted.pt"
 FILL = 0.9          # fraction of the crop side the person's silhouette box spans (training framing)
 
 _MODELS: dict = {}
@@ -34,6 +37,24 @@ _MODELS: dict = {}
 def default_checkpoint() -> Path:
     """The shipped checkpoint in ``stages/normals/weights/``."""
     return DEFAULT_CHECKPOINT
+
+
+def checkpoint_for(checkpoint: str | Path, fitted_checkpoint: str | Path, prior_source: str) -> str:
+    """The ``normals.checkpoint`` value that predicts a sample whose body prior is ``prior_source``
+    ("given" or "fitted").
+
+    A given body takes ``checkpoint``. A fitted one takes ``fitted_checkpoint`` when set (a path,
+    or "same" for ``checkpoint``); left '' it takes :data:`FITTED_CHECKPOINT` while
+    ``checkpoint`` is the shipped one too, and ``checkpoint`` otherwise (a network of one's own
+    is used for every sample unless a fitted one is named beside it).
+    """
+    if prior_source != "fitted" or str(fitted_checkpoint) == "same":
+        return str(checkpoint)
+    if str(fitted_checkpoint):
+        return str(fitted_checkpoint)
+    if str(checkpoint) and resolve_checkpoint(checkpoint).resolve() != DEFAULT_CHECKPOINT.resolve():
+        return str(checkpoint)
+    return str(FITTED_CHECKPOINT)
 
 
 def resolve_checkpoint(checkpoint: str | Path = "") -> Path:

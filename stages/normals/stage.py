@@ -70,6 +70,12 @@ class NormalsParams:
     source: Literal["network", "files", "render"] = "network"
     resolution: int = 512          # rows of the maps; columns follow the image's aspect ratio
     checkpoint: str = ""           # network weights (source=network); '' = the shipped checkpoint
+    # the weights for a body the body stage fitted to the photo: '' = the shipped fine-tuned
+    # normals_512_fitted.pt while `checkpoint` is the shipped one (else `checkpoint`), "same" =
+    # `checkpoint`, or a path (infer.checkpoint_for). From the photo alone (`ours` Chamfer mean)
+    # it took the 16 held-out generated people from 2.210 to 2.003 cm (better on 11), the 8
+    # bundled from 2.602 to 2.493 (6); a given body keeps `checkpoint` (README)
+    fitted_checkpoint: str = ""
     network_size: int = 0          # > 0: the checkpoint must be trained at this size (0 = its own)
     smooth_normals: bool = True    # interpolated vertex normals (else face normals) when rendering
     # source=network: average with the mirrored picture's prediction (infer.run_network_mirrored):
@@ -85,15 +91,16 @@ class NormalsParams:
             raise ValueError(f"normals.network_size must be an integer >= 0, got {self.network_size!r}")
 
 
-def provenance(params: NormalsParams) -> dict:
-    """What ``normals.json`` records about the source of the maps (see the module docstring)."""
+def provenance(params: NormalsParams, checkpoint: str | None = None) -> dict:
+    """What ``normals.json`` records about the source of the maps (see the module docstring);
+    ``checkpoint``: the one that predicted them (None: ``params.checkpoint``)."""
     if params.source == "render":
         return {"source": "render", "label": "ground-truth normals (rendered from the scan; upper bound)"}
     if params.source == "files":
         return {"source": "files", "label": "normal maps given with the sample"}
     from stages.normals.infer import checkpoint_info
 
-    info = checkpoint_info(params.checkpoint, params.network_size)
+    info = checkpoint_info(params.checkpoint if checkpoint is None else checkpoint, params.network_size)
     return {"source": "network",
             "label": f"network normals from the image ({info['checkpoint']} {info['checkpoint_sha256'][:12]}"
                      f"{', mirror-averaged' if params.mirror else ''})",
@@ -227,6 +234,13 @@ def _render_body(body_dir: Path, cam: Camera, params: NormalsParams):
     return renderer.render(cam, smooth=params.smooth_normals), (largest_gap(layers, cam), gaps_in_order(layers, cam, 3))
 
 
+def network_checkpoint(params: NormalsParams, body_dir: Path) -> str:
+    """The checkpoint that predicts this sample (:func:`stages.normals.infer.checkpoint_for`)."""
+    from stages.normals.infer import checkpoint_for
+
+    return checkpoint_for(params.checkpoint, params.fitted_checkpoint, _prior_source(body_dir))
+
+
 def _from_network(prep: Path, body_dir: Path, cam: Camera, params: NormalsParams, rb):
     import cv2
 
@@ -246,7 +260,7 @@ def _from_network(prep: Path, body_dir: Path, cam: Camera, params: NormalsParams
     image = _resize_image(read_png(prep / "image.png")[..., :3], W, H)
     mask = cv2.resize(read_mask(sample_mask_path(prep, body_dir)).astype(np.uint8), (W, H),
                       interpolation=cv2.INTER_NEAREST) > 0
-    nf, nb = predict_normals(image, mask, rb.normal_front, rb.normal_back, params.checkpoint,
+    nf, nb = predict_normals(image, mask, rb.normal_front, rb.normal_back, network_checkpoint(params, body_dir),
                              expect_size=params.network_size, mirror=params.mirror)
     out = []
     for name, n in (("front", nf), ("back", nb)):
@@ -305,7 +319,8 @@ def run(inputs: Inputs, params: NormalsParams, out: Path) -> None:
         write_mask(out / f"mask_{side}.png", m)
     write_json(out / "camera.json", cam.to_json())
     prior = {"prior_source": _prior_source(body_dir)} if rb is not None else {}
-    write_json(out / "normals.json", {**provenance(params), **prior})
+    used = network_checkpoint(params, body_dir) if params.source == "network" else None
+    write_json(out / "normals.json", {**provenance(params, used), **prior})
     write_png(out / "preview.png", preview_pair(nf, nb, mf, mb))
     if rb is not None:  # the body prior's depth, for depth.prior_weight > 0 (ECON's d-BiNI)
         for side, z in (("front", rb.depth_front), ("back", rb.depth_back)):
