@@ -11,7 +11,7 @@ from pipeline.io import read_json, read_ply, write_exr, write_json, write_ply
 from pipeline.stage import Inputs, Sample
 from stages.complete.carve import carve_mesh, carve_pixels, gap_slab, union
 from stages.complete.laplacian import is_watertight_manifold
-from stages.complete.stage import CompleteParams, run
+from stages.complete.stage import CompleteParams, Variant, _carve_inputs, carve_variant, run
 
 
 def _volume(V, F):
@@ -133,6 +133,14 @@ def test_stage_carves_the_slab_between_two_limbs(tmp_path):
     assert entry["surface"]["genus"] == 0 and entry["surface"]["self_intersecting_faces"] == 0
     assert _volume(m.V, m.F) < whole - 0.8 * 0.22 * 0.16 * 0.35
     assert np.asarray(m.vertex["interpolated"]).any()
+    # what the earlier steps did (the untangling, the silhouette clamp) stays with the carved mesh
+    src = read_ply(tmp_path / "interpolate" / "interpolated.ply")
+    var = Variant(src.V, src.F, src.vertex["interpolated"] > 0, np.zeros(0, np.int64), 1.0,
+                  untangled={"rounds": 2}, clamped={"moved": 3})
+    cut, info = carve_variant(var, _carve_inputs(inputs, tmp_path / "interpolate" / "camera.json"),
+                              CompleteParams(carve_margin=0.01))
+    assert info["carved"] and cut.untangled == {"rounds": 2} and cut.clamped == {"moved": 3}
+    assert len(cut.V) != len(var.V) and cut.seconds >= 1.0
 
 
 def test_stage_does_not_cut_a_limb_off(tmp_path):

@@ -70,7 +70,7 @@ crease of the anchors' delta coordinates and were worse than ``linear`` on the b
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Literal, Optional
 
@@ -379,7 +379,7 @@ def _silhouette(inputs: Inputs, camera_path: Path):
     normals stage's ``mask_front.png`` and ``mask_back.png``; None when they or the camera are
     missing."""
     from pipeline.camera import Camera
-    from pipeline.io import read_png
+    from pipeline.io import read_mask
 
     n = inputs.dirs.get("normals")
     if n is None or not camera_path.is_file():
@@ -390,11 +390,10 @@ def _silhouette(inputs: Inputs, camera_path: Path):
     cam = Camera.load(camera_path)
     mask = np.zeros((cam.height, cam.width), bool)
     for p in paths:
-        m = read_png(p)
-        m = m[..., 0] if m.ndim == 3 else m
+        m = read_mask(p)
         if m.shape != mask.shape:
             raise InputError(p, f"mask must be ({cam.height}, {cam.width}) like {camera_path}, got {m.shape}")
-        mask |= m > 127
+        mask |= m
     if not mask.any():
         raise InputError(paths[0], "the masks have no pixel set (expected the person's silhouette)")
     return mask, cam
@@ -470,8 +469,8 @@ def carve_variant(var: Variant, carve_in, params: CompleteParams) -> tuple[Varia
             region = c.source < 0
             if var.region is not None:
                 region |= np.where(c.source >= 0, var.region[np.maximum(c.source, 0)], False)
-            out = Variant(c.V, c.F, region, np.zeros(0, np.int64), var.seconds + time.perf_counter() - t0,
-                          var.untangled)
+            out = replace(var, V=c.V, F=c.F, region=region, reset=np.zeros(0, np.int64),
+                          seconds=var.seconds + time.perf_counter() - t0)
             return out, {"carved": True, "pixels": pixels, **c.stats, "keep_off": keep_off, "tries": tries,
                          "seconds": time.perf_counter() - t0}
     return var, {"carved": False, "tries": tries, "genus_before": genus_in, "seconds": time.perf_counter() - t0,

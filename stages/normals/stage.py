@@ -242,6 +242,7 @@ def network_checkpoint(params: NormalsParams, body_dir: Path) -> str:
 
 
 def _from_network(prep: Path, body_dir: Path, cam: Camera, params: NormalsParams, rb):
+    """(front, back, mask, mask, the checkpoint that predicted them) from the network."""
     import cv2
 
     if rb is None:
@@ -260,7 +261,8 @@ def _from_network(prep: Path, body_dir: Path, cam: Camera, params: NormalsParams
     image = _resize_image(read_png(prep / "image.png")[..., :3], W, H)
     mask = cv2.resize(read_mask(sample_mask_path(prep, body_dir)).astype(np.uint8), (W, H),
                       interpolation=cv2.INTER_NEAREST) > 0
-    nf, nb = predict_normals(image, mask, rb.normal_front, rb.normal_back, network_checkpoint(params, body_dir),
+    checkpoint = network_checkpoint(params, body_dir)
+    nf, nb = predict_normals(image, mask, rb.normal_front, rb.normal_back, checkpoint,
                              expect_size=params.network_size, mirror=params.mirror)
     out = []
     for name, n in (("front", nf), ("back", nb)):
@@ -272,7 +274,7 @@ def _from_network(prep: Path, body_dir: Path, cam: Camera, params: NormalsParams
         n = np.divide(n, length, out=np.zeros_like(n), where=length > 1e-6)
         n[~mask] = 0.0
         out.append(n)
-    return out[0], out[1], mask, mask
+    return out[0], out[1], mask, mask, checkpoint
 
 
 def preview_pair(front: np.ndarray, back: np.ndarray, mask_front: np.ndarray, mask_back: np.ndarray) -> np.ndarray:
@@ -302,12 +304,13 @@ def run(inputs: Inputs, params: NormalsParams, out: Path) -> None:
     body_dir = inputs.dirs.get("body", prep)
     cam = rescale_camera(Camera.load(prep / "camera.json"), params.resolution)
     rb, gap = _render_body(body_dir, cam, params)  # once: the network's input and the depth prior
+    used = None                                    # the network's checkpoint for this sample
     if params.source == "render":
         nf, nb, mf, mb = _from_render(prep, cam, params)
     elif params.source == "files":
         nf, nb, mf, mb = _from_files(prep, cam)
     elif params.source == "network":
-        nf, nb, mf, mb = _from_network(prep, body_dir, cam, params, rb)
+        nf, nb, mf, mb, used = _from_network(prep, body_dir, cam, params, rb)
     else:
         raise ConfigError(f"normals.source must be render, files or network, got {params.source!r}")
     if not mf.any() or not mb.any():
@@ -319,7 +322,6 @@ def run(inputs: Inputs, params: NormalsParams, out: Path) -> None:
         write_mask(out / f"mask_{side}.png", m)
     write_json(out / "camera.json", cam.to_json())
     prior = {"prior_source": _prior_source(body_dir)} if rb is not None else {}
-    used = network_checkpoint(params, body_dir) if params.source == "network" else None
     write_json(out / "normals.json", {**provenance(params, used), **prior})
     write_png(out / "preview.png", preview_pair(nf, nb, mf, mb))
     if rb is not None:  # the body prior's depth, for depth.prior_weight > 0 (ECON's d-BiNI)

@@ -342,14 +342,15 @@ def stitch(height_front: np.ndarray, height_back: np.ndarray, camera: Camera, pa
     if dropped:                     # as if the sample had no prior
         prior_front = prior_back = None
         prior_fitted = False
+    skip_gap = prior_fitted and not params.fitted_layered      # a fitted body's gaps are the fit's guess
     if params.anchor == "fit":
         hf, hb2, labels, anchor, comps = fit_regions(
             hf, hb, camera, params, prior_front, prior_back,
             prior_share=FITTED_PRIOR_SHARE[params.fitted_prior_depth] if prior_fitted else 1.0,
-            gap=None if dropped or (prior_fitted and not params.fitted_layered) else prior_gap)
+            gap=None if dropped or skip_gap else prior_gap)
         if prior_gap is not None and not dropped:
-            anchor["layered_from"] = "not used: the prior is fitted (stitch.fitted_layered)" \
-                if prior_fitted and not params.fitted_layered else "the body prior's gaps"
+            anchor["layered_from"] = "not used: the prior is fitted (stitch.fitted_layered)" if skip_gap \
+                else "the body prior's gaps"
         bad = back_in_front(hf, hb2)
         hb2 = np.where(bad, np.nan, hb2)
         offs = [0.0]
